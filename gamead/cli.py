@@ -1,0 +1,68 @@
+"""`gamead <verb>`: thin argument parsing that calls library functions.
+
+Each verb is a pair: `_add_<verb>(subparsers)` builds its parser and sets `func` to a `_run_<verb>(args) -> int`.
+Heavy imports happen inside the run functions so that `gamead --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def _add_eval_planning(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval-planning", help="open-loop planning metrics (L2, collision, PRE, TPC) of a results .npz")
+    p.add_argument("results", help="RESULTS.npz with pred, gt, gt_mask, boxes, box_mask, box_vel (README: format)")
+    p.add_argument("--convention", choices=["cumulative", "at-step"], default="cumulative")
+    p.add_argument("--tau", type=float, default=None, help="PRE TTC decay in s (default 2.0)")
+    p.add_argument("--sigma", type=float, default=None, help="PRE distance decay in m (default 5.0)")
+    p.add_argument("--eps", type=float, default=None, help="TTC epsilon (default 1e-3)")
+    p.add_argument("--ttc-max", type=float, default=None, help="TTC cap in s (default 8.0)")
+    p.add_argument("--json", dest="json_out", default=None, help="write the metrics JSON here (atomically)")
+    p.set_defaults(func=_run_eval_planning)
+
+
+def _run_eval_planning(args: argparse.Namespace) -> int:
+    from gamead.metrics import planning
+
+    params = planning.PlanningMetricParams()
+    overrides = {"tau": args.tau, "sigma": args.sigma, "eps": args.eps, "ttc_max": args.ttc_max}
+    params = planning.PlanningMetricParams(
+        **{**params.__dict__, **{k: v for k, v in overrides.items() if v is not None}}
+    )
+    inputs = planning.load_results(args.results)
+    result = planning.evaluate_planning(inputs, convention=args.convention, params=params)
+    print(planning.format_table(result))
+    if args.json_out:
+        planning.write_json(result, args.json_out)
+        print(f"wrote {args.json_out}")
+    return 0
+
+
+# Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
+_VERBS = [
+    _add_eval_planning,
+    # -- verbs end --
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gamead", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    for add in _VERBS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"gamead {args.verb}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,195 @@
+"""The one home of the geometry everyone shares.
+
+Metrics, the expert, collision-aware rescoring and MRSA all use these functions instead of writing their own box test
+or TTC. Everything is vectorised and broadcasts over leading axes. Functions marked "array" accept numpy arrays or
+torch tensors and return the same kind; the others are torch only.
+
+Frames: SE(2) poses are (..., 3) = x, y, yaw of a frame's origin and heading expressed in a parent frame.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TypeVar
+
+import numpy as np
+import torch
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+TTC_EPS = 1e-3
+"""Added to the closing speed in the TTC denominator (paper: epsilon = 1e-3)."""
+TTC_MAX = 8.0
+"""TTC cap in seconds (paper: 8.0)."""
+RISK_TAU = 2.0
+"""TTC decay of the risk kernel in seconds (paper leaves it open; REFERENCE default)."""
+RISK_SIGMA = 5.0
+"""Distance decay of the risk kernel in metres (paper leaves it open; REFERENCE default)."""
+STATIC_MOTION = 0.5
+"""A trajectory that moves less than this many metres in total keeps heading straight ahead (SparseDrive)."""
+
+
+def _xp(x: Array):
+    return torch if isinstance(x, torch.Tensor) else np
+
+
+def wrap_angle(angle: Array) -> Array:
+    """(array) Angles wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def rotate(points: Array, yaw: Array | float) -> Array:
+    """(array) Rotate points (..., 2) counter-clockwise by yaw, which broadcasts against points[..., 0]."""
+    xp = _xp(points)
+    if isinstance(yaw, np.ndarray | torch.Tensor):
+        c, s = xp.cos(yaw), xp.sin(yaw)
+    else:
+        c, s = math.cos(yaw), math.sin(yaw)
+    x, y = points[..., 0], points[..., 1]
+    return xp.stack([c * x - s * y, s * x + c * y], -1)
+
+
+def to_frame(points: Array, pose: Array) -> Array:
+    """(array) Points (..., 2) given in a parent frame -> the frame whose pose (..., 3) is given in that parent.
+
+    pose[..., :2] broadcasts against points and pose[..., 2] against points[..., 0]: add axes for extra point axes,
+    e.g. to_frame(traj (B, T, 2), pose[:, None] (B, 1, 3)).
+    """
+    return rotate(points - pose[..., :2], -pose[..., 2])
+
+
+def from_frame(points: Array, pose: Array) -> Array:
+    """(array) Points (..., 2) in the frame with pose (..., 3) -> the parent frame. Inverse of to_frame."""
+    return rotate(points, pose[..., 2]) + pose[..., :2]
+
+
+def relative_pose(pose: Array, reference: Array) -> Array:
+    """(array) `pose` (..., 3) expressed in the frame of `reference` (..., 3); both given in the same parent."""
+    xp = _xp(pose)
+    xy = to_frame(pose[..., :2], reference)
+    return xp.concatenate([xy, wrap_angle(pose[..., 2:3] - reference[..., 2:3])], -1)
+
+
+def box_corners(boxes: Array) -> Array:
+    """(array) BEV boxes (..., 5) = x, y, length, width, yaw -> corners (..., 4, 2), counter-clockwise."""
+    xp = _xp(boxes)
+    signs = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]], dtype=np.float64)
+    if xp is torch:
+        signs = torch.as_tensor(signs, dtype=boxes.dtype, device=boxes.device)
+    half = boxes[..., None, 2:4] * signs  # (..., 4, 2)
+    return rotate(half, boxes[..., None, 4]) + boxes[..., None, 0:2]
+
+
+def boxes_intersect(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
+    """Whether BEV boxes a (..., 5) and b (..., 5) intersect (broadcast), by the separating-axis theorem.
+
+    Touching boundaries count as intersecting (shapely's `intersects`): the boxes are apart only when some axis shows a
+    gap larger than `tol` metres.
+    """
+    ca, cb = box_corners(a), box_corners(b)  # (..., 4, 2)
+    ca, cb = torch.broadcast_tensors(ca, cb)
+    ya, yb = torch.broadcast_tensors(a[..., 4], b[..., 4])
+    # Axes: each box's heading and its normal -> (..., 4, 2)
+    axes = torch.stack(
+        [
+            torch.cos(ya),
+            torch.sin(ya),
+            -torch.sin(ya),
+            torch.cos(ya),
+            torch.cos(yb),
+            torch.sin(yb),
+            -torch.sin(yb),
+            torch.cos(yb),
+        ],
+        -1,
+    ).reshape(*ya.shape, 4, 2)
+    pa = torch.einsum("...kd,...ad->...ak", ca, axes)  # (..., 4 axes, 4 corners)
+    pb = torch.einsum("...kd,...ad->...ak", cb, axes)
+    gap = torch.maximum(pb.amin(-1) - pa.amax(-1), pa.amin(-1) - pb.amax(-1))  # (..., 4)
+    return (gap <= tol).all(-1)
+
+
+def trajectory_headings(traj: torch.Tensor, static_motion: float = STATIC_MOTION) -> torch.Tensor:
+    """Heading per step of trajectories (..., T, 2) that start at the origin (not included), SparseDrive convention.
+
+    With the origin prepended (q_0 = 0), step t's heading is the direction of q_{t+1} - q_{t-1} (central difference);
+    the last step uses q_T - q_{T-1}. A trajectory whose path length is under `static_motion` metres heads straight
+    ahead (yaw 0) at every step; a zero-length difference also gives yaw 0. Returns (..., T) radians.
+    """
+    zero = torch.zeros_like(traj[..., :1, :])
+    q = torch.cat([zero, traj], -2)  # (..., T+1, 2)
+    diff = torch.cat([q[..., 2:, :] - q[..., :-2, :], q[..., -1:, :] - q[..., -2:-1, :]], -2)  # (..., T, 2)
+    yaw = torch.atan2(diff[..., 1], diff[..., 0])
+    path = (q[..., 1:, :] - q[..., :-1, :]).norm(dim=-1).sum(-1, keepdim=True)  # (..., 1)
+    return torch.where(path < static_motion, torch.zeros_like(yaw), yaw)
+
+
+def velocity_from_positions(traj: Array, origin: Array | None = None, dt: float = 0.5) -> Array:
+    """(array) Finite-difference velocity (..., T, 2) of positions (..., T, 2) with `origin` (..., 2) prepended.
+
+    origin defaults to zeros (the ego at the frame origin); pass an agent's current position for agent futures.
+    """
+    xp = _xp(traj)
+    first = xp.zeros_like(traj[..., :1, :]) if origin is None else origin[..., None, :]
+    q = xp.concatenate([first + 0 * traj[..., :1, :], traj], -2)  # (..., T+1, 2)
+    return (q[..., 1:, :] - q[..., :-1, :]) / dt
+
+
+def time_to_collision(
+    p_rel: torch.Tensor, v_rel: torch.Tensor, eps: float = TTC_EPS, ttc_max: float = TTC_MAX
+) -> torch.Tensor:
+    """TTC = min(d / (max(0, -(p_rel . v_rel) / |p_rel|) + eps), ttc_max) for (..., 2) relative states -> (...).
+
+    p_rel = p_agent - p_ego, v_rel = v_agent - v_ego. At d = 0 the TTC is 0 (already at the same spot).
+    """
+    dist = p_rel.norm(dim=-1)
+    closing = torch.clamp(-(p_rel * v_rel).sum(-1) / dist.clamp_min(1e-12), min=0.0)
+    return torch.clamp(dist / (closing + eps), max=ttc_max)
+
+
+def risk_kernel(
+    ttc: torch.Tensor, dist: torch.Tensor, tau: float = RISK_TAU, sigma: float = RISK_SIGMA
+) -> torch.Tensor:
+    """The joint exponential exp(-TTC / tau) * exp(-d / sigma), in (0, 1]."""
+    return torch.exp(-ttc / tau - dist / sigma)
+
+
+def pairwise_risk(
+    ego_pos: torch.Tensor,
+    ego_vel: torch.Tensor,
+    agent_pos: torch.Tensor,
+    agent_vel: torch.Tensor,
+    tau: float = RISK_TAU,
+    sigma: float = RISK_SIGMA,
+    eps: float = TTC_EPS,
+    ttc_max: float = TTC_MAX,
+) -> torch.Tensor:
+    """Risk r = exp(-TTC/tau) exp(-d/sigma) between ego and agent states (..., 2), broadcast -> (...).
+
+    The PRE metric and MRSA's risk matrix both reduce this same kernel (max over agents / modes / steps).
+    """
+    p_rel = agent_pos - ego_pos
+    v_rel = agent_vel - ego_vel
+    ttc = time_to_collision(p_rel, v_rel, eps, ttc_max)
+    return risk_kernel(ttc, p_rel.norm(dim=-1), tau, sigma)
+
+
+def hausdorff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric Hausdorff distance between point sets a (..., T, 2) and b (..., U, 2), broadcast -> (...)."""
+    d = (a[..., :, None, :] - b[..., None, :, :]).norm(dim=-1)  # (..., T, U)
+    return torch.maximum(d.amin(-1).amax(-1), d.amin(-2).amax(-1))
+
+
+def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
+    """Resample a polyline (L, 2) to `num` points evenly spaced by arc length (endpoints kept). Returns (num, 2)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[0] == 0:
+        raise ValueError(f"resample_polyline: expected a (L, 2) polyline with L >= 1, got shape {points.shape}")
+    if points.shape[0] == 1:
+        return np.repeat(points, num, axis=0)
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(points[:1], num, axis=0)
+    target = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])], -1)
