@@ -441,7 +441,7 @@ class Batch:
 
 
 def _pad_stack(arrays: Sequence[np.ndarray], axis: int, fill: float | bool = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Stack arrays that differ only along `axis`, padding with `fill`. Returns (stacked, mask (B, ..max along axis))."""
+    """Stack arrays that differ only along `axis`, padding with `fill`. Returns (stacked, mask (B, max size))."""
     size = max((a.shape[axis] for a in arrays), default=0)
     out, masks = [], []
     for a in arrays:
