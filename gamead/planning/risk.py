@@ -1,0 +1,123 @@
+"""The ego-agent risk matrix of MRSA (paper section "Minimax Risk-Aware Sparse Attention", stage 1).
+
+For every ego plan mode p, agent k, agent motion mode a and step t:
+
+    p_rel = p_agent - p_ego,  v_rel = v_agent - v_ego                      (paper eqs. for p_rel, v_rel)
+    TTC   = min(d / (max(0, -(p_rel . v_rel) / |p_rel|) + eps), ttc_max)  (paper TTC equation)
+    r     = exp(-TTC / tau) * exp(-d / sigma)                              (the joint exponential)
+    R_pk  = max_a max_t r * clamp(s_k, 0, 1)                               (paper eqs. for R_pk)
+
+The kernel is `geometry.pairwise_risk`, the same one the PRE metric reduces (REFERENCE section 2), so the risk the
+planner attends to and the risk the metric reports can never drift apart. Velocities are finite differences over the
+step time (0.5 s) with the ego origin (plan) or the agent's current position (motion) prepended.
+
+All positions are in the current ego frame (x forward, y left, metres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from gamead import geometry
+
+
+@dataclass(frozen=True)
+class RiskConfig:
+    """Constants of the risk kernel.
+
+    Attributes:
+        tau: TTC decay in seconds (the paper leaves it open; REFERENCE default 2.0).
+        sigma: distance decay in metres (the paper leaves it open; REFERENCE default 5.0).
+        eps: added to the closing speed in the TTC denominator (paper: 1e-3).
+        ttc_max: TTC cap in seconds (paper: 8.0; the paper's TTC equation calls it sigma).
+        dt: seconds between trajectory steps, used for the finite-difference velocities.
+    """
+
+    tau: float = geometry.RISK_TAU
+    sigma: float = geometry.RISK_SIGMA
+    eps: float = geometry.TTC_EPS
+    ttc_max: float = geometry.TTC_MAX
+    dt: float = 0.5
+
+
+def _check_shape(name: str, x: torch.Tensor, ndim: int, layout: str) -> None:
+    if x.dim() != ndim or x.shape[-1] != 2:
+        raise ValueError(f"risk: {name} must have shape {layout}, got {tuple(x.shape)}")
+
+
+def risk_tensor(
+    plan: torch.Tensor,
+    motion: torch.Tensor,
+    agent_pos: torch.Tensor,
+    cfg: RiskConfig = RiskConfig(),
+) -> torch.Tensor:
+    """Per-step risk r between every plan mode and every agent motion mode.
+
+    Args:
+        plan: (B, P, T, 2) ego plan waypoints, ego frame, steps 1..T (the origin is step 0, not included).
+        motion: (B, N, A, T', 2) agent future positions per motion mode, ego frame, steps 1..T'.
+        agent_pos: (B, N, 2) agents' current positions, ego frame (step 0 of each motion mode).
+        cfg: kernel constants.
+
+    Returns:
+        r: (B, P, N, A, min(T, T')) in (0, 1]; only the first min(T, T') steps are compared.
+    """
+    _check_shape("plan", plan, 4, "(B, P, T, 2)")
+    _check_shape("motion", motion, 5, "(B, N, A, T, 2)")
+    _check_shape("agent_pos", agent_pos, 3, "(B, N, 2)")
+    if motion.shape[:2] != agent_pos.shape[:2] or plan.shape[0] != motion.shape[0]:
+        raise ValueError(
+            f"risk: batch/agent axes disagree: plan {tuple(plan.shape)}, motion {tuple(motion.shape)}, "
+            f"agent_pos {tuple(agent_pos.shape)}"
+        )
+    steps = min(plan.shape[2], motion.shape[3])
+    plan, motion = plan[:, :, :steps], motion[:, :, :, :steps]
+    ego_vel = geometry.velocity_from_positions(plan, None, cfg.dt)  # (B, P, T, 2)
+    agent_vel = geometry.velocity_from_positions(motion, agent_pos[:, :, None, :], cfg.dt)  # (B, N, A, T, 2)
+    return geometry.pairwise_risk(
+        plan[:, :, None, None],  # (B, P, 1, 1, T, 2)
+        ego_vel[:, :, None, None],
+        motion[:, None],  # (B, 1, N, A, T, 2)
+        agent_vel[:, None],
+        tau=cfg.tau,
+        sigma=cfg.sigma,
+        eps=cfg.eps,
+        ttc_max=cfg.ttc_max,
+    )  # (B, P, N, A, T)
+
+
+def risk_matrix(
+    plan: torch.Tensor,
+    motion: torch.Tensor,
+    agent_pos: torch.Tensor,
+    confidence: torch.Tensor,
+    agent_mask: torch.Tensor,
+    cfg: RiskConfig = RiskConfig(),
+) -> torch.Tensor:
+    """The minimax risk matrix R (B, P, N): worst agent mode and worst step, times clamp(confidence, 0, 1).
+
+    Args:
+        plan, motion, agent_pos, cfg: as `risk_tensor`.
+        confidence: (B, N) detection confidence s_k (clamped into [0, 1]).
+        agent_mask: (B, N) bool, True for real agents. Padded agents get exactly 0 (their coordinates may hold
+            anything, even NaN: they are replaced before the kernel so no NaN reaches values or gradients).
+
+    Returns:
+        R: (B, P, N) in [0, 1].
+    """
+    if confidence.shape != agent_mask.shape or agent_mask.shape != agent_pos.shape[:2]:
+        raise ValueError(
+            f"risk_matrix: confidence {tuple(confidence.shape)} and agent_mask {tuple(agent_mask.shape)} must both be "
+            f"(B, N) = {tuple(agent_pos.shape[:2])}"
+        )
+    if agent_mask.dtype != torch.bool:
+        raise ValueError(f"risk_matrix: agent_mask must be bool, got {agent_mask.dtype}")
+    mask = agent_mask[:, :, None]  # (B, N, 1)
+    agent_pos = torch.where(mask, agent_pos, torch.zeros_like(agent_pos))
+    motion = torch.where(mask[..., None, None], motion, torch.zeros_like(motion))  # (B, N, A, T, 2)
+    r = risk_tensor(plan, motion, agent_pos, cfg)  # (B, P, N, A, T)
+    worst = r.amax(dim=(-2, -1)) if r.shape[-1] * r.shape[-2] > 0 else r.new_zeros(r.shape[:3])  # (B, P, N)
+    conf = torch.where(agent_mask, confidence.clamp(0.0, 1.0), torch.zeros_like(confidence))  # (B, N)
+    return worst * conf[:, None, :]
