@@ -120,8 +120,14 @@ def trajectory_headings(traj: torch.Tensor, static_motion: float = STATIC_MOTION
     q = torch.cat([zero, traj], -2)  # (..., T+1, 2)
     diff = torch.cat([q[..., 2:, :] - q[..., :-2, :], q[..., -1:, :] - q[..., -2:-1, :]], -2)  # (..., T, 2)
     yaw = torch.atan2(diff[..., 1], diff[..., 0])
-    path = (q[..., 1:, :] - q[..., :-1, :]).norm(dim=-1).sum(-1, keepdim=True)  # (..., 1)
-    return torch.where(path < static_motion, torch.zeros_like(yaw), yaw)
+    static = path_length(traj)[..., None] < static_motion  # (..., 1)
+    return torch.where(static, torch.zeros_like(yaw), yaw)
+
+
+def path_length(traj: torch.Tensor) -> torch.Tensor:
+    """Length (...,) of the path through trajectories (..., T, 2) that start at the origin (not included)."""
+    q = torch.cat([torch.zeros_like(traj[..., :1, :]), traj], -2)  # (..., T+1, 2)
+    return (q[..., 1:, :] - q[..., :-1, :]).norm(dim=-1).sum(-1)
 
 
 def velocity_from_positions(traj: Array, origin: Array | None = None, dt: float = 0.5) -> Array:
