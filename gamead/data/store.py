@@ -1,0 +1,655 @@
+"""The on-disk record store: one directory per scene, a Dataset of frames and the streaming sequence sampler.
+
+Layout (docs/store.md has the full description), `STORE_VERSION` 1:
+
+    root/dataset.json                      {"version": 1, ...free metadata}
+    root/<scene_id>/scene.json             version, scene id, frame count, sources, camera description, field dtypes
+    root/<scene_id>/frames.npz             every array field of every frame: fixed-size fields stacked (T, ...),
+                                           variable-size fields concatenated along their variable axis with offsets
+    root/<scene_id>/images/<t>_<v>.jpg     camera v of the t-th stored frame (JPEG or PNG, RGB)
+    root/<scene_id>/depth/<t>.npz          optional (V, H, W) float32 depth of the t-th frame (lossless)
+
+Arrays are stored losslessly; only JPEG images are lossy (PNG is exact). A scene is written into a temporary directory
+under root and renamed into place, so `list_scenes` never reports a half-written scene.
+
+The sampler implements REFERENCE section 1 "Streaming": each of the batch slots walks one scene in time order and
+`is_first` marks where a slot starts a new scene (its temporal memory must be reset).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.utils.data
+
+from gamead import io
+from gamead.types import Batch, CameraSet, Command, Frame, ValidationError, collate
+
+STORE_VERSION: int = 1
+"""Version of the on-disk layout; readers refuse any other."""
+
+DATASET_META = "dataset.json"
+SCENE_META = "scene.json"
+FRAMES_FILE = "frames.npz"
+IMAGE_DIR = "images"
+DEPTH_DIR = "depth"
+IMAGE_FORMATS = ("jpg", "png")
+
+_SCENE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:+\-]*$")
+
+# Variable-size field groups: the group's length per frame and the axis of each field that has that length.
+_GROUPS: dict[str, dict[str, int]] = {
+    "agents": {
+        "agent_boxes": 0,
+        "agent_velocity": 0,
+        "agent_class": 0,
+        "agent_track_id": 0,
+        "agent_num_points": 0,
+        "agent_future": 0,
+        "agent_future_mask": 0,
+    },
+    "future_boxes": {"future_boxes": 1, "future_box_mask": 1, "future_box_velocity": 1},
+    "map": {"map_polylines": 0, "map_class": 0},
+}
+_FIXED = ("ego_pose", "ego_status", "ego_history", "ego_history_mask", "ego_future", "ego_future_mask")
+_SCALARS = {"frame_index": np.int64, "timestamp": np.float64, "command": np.int64}
+_CAMERA_ARRAYS = {"camera_intrinsics": "intrinsics", "camera_sensor2ego": "sensor2ego"}
+
+
+class StoreError(ValueError):
+    """A store file is missing, of another version, or has a field of the wrong shape or type; names file and field."""
+
+
+# --- writing ------------------------------------------------------------------------------------------------------
+
+
+def _check_scene_id(scene_id: str) -> None:
+    if not isinstance(scene_id, str) or not _SCENE_ID.match(scene_id):
+        raise StoreError(
+            f"scene_id: expected a directory-safe name (letters, digits, _ . : + -, not starting with '.' or '-'),"
+            f" got {scene_id!r}"
+        )
+
+
+def _validate_frames(scene_id: str, frames: Sequence[Frame]) -> None:
+    """Frame.validate() every frame, and check that they belong together (same scene, time order, same cameras)."""
+    if len(frames) == 0:
+        raise StoreError(f"scene {scene_id}: expected at least one frame, got none")
+    for i, frame in enumerate(frames):
+        try:
+            frame.validate()
+        except ValidationError as err:
+            raise StoreError(f"scene {scene_id}, frame {i}: {err}") from err
+        if frame.scene_id != scene_id:
+            raise StoreError(f"scene {scene_id}, frame {i}: scene_id: expected {scene_id!r}, got {frame.scene_id!r}")
+    indices = np.array([f.frame_index for f in frames])
+    if np.any(np.diff(indices) <= 0):
+        raise StoreError(f"scene {scene_id}: frame_index: expected strictly increasing, got {indices.tolist()}")
+    times = np.array([f.timestamp for f in frames], dtype=np.float64)
+    if np.any(np.diff(times) < 0):
+        raise StoreError(f"scene {scene_id}: timestamp: expected non-decreasing (time order), got {times.tolist()}")
+    has_cameras = {f.cameras is not None for f in frames}
+    if len(has_cameras) > 1:
+        raise StoreError(f"scene {scene_id}: cameras: expected on every frame or on none, got a mix")
+    if frames[0].cameras is not None:
+        first = frames[0].cameras
+        for i, frame in enumerate(frames):
+            cams = frame.cameras
+            if cams.images.shape != first.images.shape or tuple(cams.names) != tuple(first.names):
+                raise StoreError(
+                    f"scene {scene_id}, frame {i}: cameras: expected the scene's rig {tuple(first.names)} at"
+                    f" {first.images.shape}, got {tuple(cams.names)} at {cams.images.shape}"
+                )
+            if (cams.depth is None) != (first.depth is None):
+                raise StoreError(f"scene {scene_id}, frame {i}: cameras.depth: expected on every frame or on none")
+
+
+def _pack_arrays(frames: Sequence[Frame]) -> dict[str, np.ndarray]:
+    """Stack the fixed fields (T, ...) and concatenate the variable ones along their variable axis, with offsets."""
+    arrays: dict[str, np.ndarray] = {}
+    for name, dtype in _SCALARS.items():
+        arrays[name] = np.array([int(getattr(f, name)) if dtype is np.int64 else getattr(f, name) for f in frames])
+        arrays[name] = arrays[name].astype(dtype)
+    for name in _FIXED:
+        arrays[name] = np.stack([getattr(f, name) for f in frames])  # (T, ...)
+    for group, fields in _GROUPS.items():
+        first_field, first_axis = next(iter(fields.items()))
+        sizes = [getattr(f, first_field).shape[first_axis] for f in frames]
+        arrays[f"{group}__offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)  # (T + 1,)
+        for name, axis in fields.items():
+            # Variable axis first, then concatenate: (sum of sizes, ...rest).
+            arrays[name] = np.concatenate([np.moveaxis(getattr(f, name), axis, 0) for f in frames], axis=0)
+    if frames[0].cameras is not None:
+        for key, attr in _CAMERA_ARRAYS.items():
+            arrays[key] = np.stack([getattr(f.cameras, attr) for f in frames])  # (T, V, ...)
+    return arrays
+
+
+def _encode_image(image: np.ndarray, fmt: str, jpeg_quality: int) -> bytes:
+    bgr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if fmt == "jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    ok, buf = cv2.imencode(f".{fmt}", bgr, params)
+    if not ok:
+        raise StoreError(f"cameras.images: OpenCV could not encode a {image.shape} image as {fmt}")
+    return buf.tobytes()
+
+
+def _write_cameras(scene_dir: Path, frames: Sequence[Frame], fmt: str, jpeg_quality: int) -> None:
+    (scene_dir / IMAGE_DIR).mkdir()
+    with_depth = frames[0].cameras.depth is not None
+    if with_depth:
+        (scene_dir / DEPTH_DIR).mkdir()
+    for t, frame in enumerate(frames):
+        for v, image in enumerate(frame.cameras.images):
+            (scene_dir / IMAGE_DIR / f"{t:06d}_{v}.{fmt}").write_bytes(_encode_image(image, fmt, jpeg_quality))
+        if with_depth:
+            np.savez_compressed(scene_dir / DEPTH_DIR / f"{t:06d}.npz", depth=frame.cameras.depth)
+
+
+def _scene_meta(scene_id: str, frames: Sequence[Frame], arrays: dict[str, np.ndarray], fmt: str) -> dict[str, Any]:
+    cams = frames[0].cameras
+    return {
+        "version": STORE_VERSION,
+        "scene_id": scene_id,
+        "num_frames": len(frames),
+        "frame_index": [int(f.frame_index) for f in frames],
+        "sources": [f.source for f in frames],
+        "fields": {name: {"dtype": a.dtype.str, "shape": list(a.shape)} for name, a in arrays.items()},
+        "frame_dtypes": _mixed_dtypes(frames),
+        "cameras": None
+        if cams is None
+        else {
+            "names": list(cams.names),
+            "num": int(cams.images.shape[0]),
+            "height": int(cams.images.shape[1]),
+            "width": int(cams.images.shape[2]),
+            "image_format": fmt,
+            "depth": cams.depth is not None,
+        },
+    }
+
+
+def _mixed_dtypes(frames: Sequence[Frame]) -> dict[str, list[str]]:
+    """Per-frame dtypes of the array fields whose dtype varies within the scene (restored on read, so lossless)."""
+    out = {}
+    for name in (*_FIXED, *(n for fields in _GROUPS.values() for n in fields)):
+        dtypes = [getattr(f, name).dtype.str for f in frames]
+        if len(set(dtypes)) > 1:
+            out[name] = dtypes
+    return out
+
+
+def _ensure_dataset_meta(root: Path) -> None:
+    """Create root/dataset.json with the version if it does not exist; never overwrite one (race-free via link)."""
+    path = root / DATASET_META
+    if path.exists():
+        return
+    fd, tmp = tempfile.mkstemp(prefix=".dataset.", suffix=".tmp", dir=root)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump({"version": STORE_VERSION}, handle, indent=2)
+            handle.write("\n")
+        with contextlib.suppress(FileExistsError):
+            os.link(tmp, path)
+    finally:
+        os.unlink(tmp)
+
+
+def write_scene(
+    root: str | os.PathLike,
+    scene_id: str,
+    frames: Sequence[Frame],
+    image_format: str = "jpg",
+    jpeg_quality: int = 95,
+) -> Path:
+    """Validate `frames` (one scene, time order) and write them to root/<scene_id>/ atomically. Returns that path.
+
+    The scene is written into a temporary directory under root and renamed into place; an existing scene of the same
+    id is replaced. Images are JPEG (`jpeg_quality`) or PNG (`image_format="png"`, lossless). Creates
+    root/dataset.json with the version when it does not exist yet.
+    """
+    if image_format not in IMAGE_FORMATS:
+        raise StoreError(f"image_format: expected one of {IMAGE_FORMATS}, got {image_format!r}")
+    _check_scene_id(scene_id)
+    frames = list(frames)
+    _validate_frames(scene_id, frames)
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    _ensure_dataset_meta(root)
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{scene_id}-", dir=root))
+    try:
+        arrays = _pack_arrays(frames)
+        np.savez_compressed(tmp / FRAMES_FILE, **arrays)
+        if frames[0].cameras is not None:
+            _write_cameras(tmp, frames, image_format, jpeg_quality)
+        io.write_json(_scene_meta(scene_id, frames, arrays, image_format), tmp / SCENE_META)
+        _fsync_dir(tmp)
+        _replace_dir(tmp, root / scene_id)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root / scene_id
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _replace_dir(src: Path, dst: Path) -> None:
+    """Rename src to dst; an existing dst is first renamed aside (still atomic for readers), then removed."""
+    old = None
+    if dst.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".old-{dst.name}-", dir=dst.parent))
+        os.rename(dst, old / dst.name)
+    os.rename(src, dst)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# --- metadata -----------------------------------------------------------------------------------------------------
+
+
+def write_dataset_meta(root: str | os.PathLike, meta: dict) -> None:
+    """Write root/dataset.json atomically: `meta` plus "version" (STORE_VERSION)."""
+    if "version" in meta and meta["version"] != STORE_VERSION:
+        raise StoreError(f"{DATASET_META}: version: expected {STORE_VERSION}, got {meta['version']!r}")
+    Path(root).mkdir(parents=True, exist_ok=True)
+    io.write_json({**meta, "version": STORE_VERSION}, Path(root) / DATASET_META)
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise StoreError(f"{path}: file not found")
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise StoreError(f"{path}: not readable JSON ({err})") from err
+    if not isinstance(obj, dict):
+        raise StoreError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    if obj.get("version") != STORE_VERSION:
+        raise StoreError(f"{path}: version: expected {STORE_VERSION}, got {obj.get('version')!r}")
+    return obj
+
+
+def read_dataset_meta(root: str | os.PathLike) -> dict:
+    """Read root/dataset.json and check its version."""
+    return _read_json(Path(root) / DATASET_META)
+
+
+def scene_complete(root: str | os.PathLike, scene_id: str) -> bool:
+    """True when root/<scene_id>/ was written completely (its scene.json exists; it is written last)."""
+    return (Path(root) / scene_id / SCENE_META).is_file()
+
+
+def list_scenes(root: str | os.PathLike) -> list[str]:
+    """Ids of the complete scenes under root, sorted (temporary and half-written directories are skipped)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and (p / SCENE_META).is_file())
+
+
+# --- reading ------------------------------------------------------------------------------------------------------
+
+
+class _SceneArrays:
+    """The validated contents of one scene's scene.json and frames.npz (no images)."""
+
+    def __init__(self, scene_dir: Path) -> None:
+        self.dir = scene_dir
+        self.meta = read_scene_meta(scene_dir)
+        self.num_frames = int(self.meta["num_frames"])
+        path = scene_dir / FRAMES_FILE
+        if not path.is_file():
+            raise StoreError(f"{path}: file not found")
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                self.arrays = {key: npz[key] for key in npz.files}
+        except (OSError, ValueError) as err:
+            raise StoreError(f"{path}: not a readable npz ({err})") from err
+        self._check(path)
+
+    def _check(self, path: Path) -> None:
+        t = self.num_frames
+        expected = [*_SCALARS, *_FIXED, *(f"{g}__offsets" for g in _GROUPS)]
+        expected += [name for fields in _GROUPS.values() for name in fields]
+        if self.meta["cameras"] is not None:
+            expected += list(_CAMERA_ARRAYS)
+        for name in expected:
+            if name not in self.arrays:
+                raise StoreError(f"{path}: {name}: field missing")
+        for name in (*_SCALARS, *_FIXED):
+            if self.arrays[name].shape[:1] != (t,):
+                raise StoreError(f"{path}: {name}: expected {t} frames, got shape {self.arrays[name].shape}")
+        for group, fields in _GROUPS.items():
+            offsets = self.arrays[f"{group}__offsets"]
+            if offsets.shape != (t + 1,) or offsets[0] != 0 or np.any(np.diff(offsets) < 0):
+                raise StoreError(f"{path}: {group}__offsets: expected {t + 1} non-decreasing offsets from 0")
+            for name in fields:
+                if self.arrays[name].shape[0] != offsets[-1]:
+                    raise StoreError(
+                        f"{path}: {name}: expected {offsets[-1]} rows (from {group}__offsets), "
+                        f"got {self.arrays[name].shape[0]}"
+                    )
+        for name in _CAMERA_ARRAYS if self.meta["cameras"] is not None else ():
+            if self.arrays[name].shape[:2] != (t, self.meta["cameras"]["num"]):
+                raise StoreError(f"{path}: {name}: expected ({t}, {self.meta['cameras']['num']}, ...)")
+
+    def frame(self, t: int, cameras: bool) -> Frame:
+        """The t-th stored frame (position within the scene), validated."""
+        a = self.arrays
+        fields: dict[str, Any] = {name: a[name][t] for name in _FIXED}
+        for group, group_fields in _GROUPS.items():
+            start, stop = a[f"{group}__offsets"][t : t + 2]
+            for name, axis in group_fields.items():
+                fields[name] = np.moveaxis(a[name][start:stop], 0, axis)  # back to the Frame's axis order
+        for name, dtypes in self.meta.get("frame_dtypes", {}).items():
+            if name in fields:
+                fields[name] = fields[name].astype(np.dtype(dtypes[t]))
+        frame = Frame(
+            scene_id=self.meta["scene_id"],
+            frame_index=int(a["frame_index"][t]),
+            timestamp=float(a["timestamp"][t]),
+            command=Command(int(a["command"][t])),
+            source=self.meta["sources"][t],
+            cameras=self._cameras(t) if cameras and self.meta["cameras"] is not None else None,
+            **fields,
+        )
+        try:
+            return frame.validate()
+        except ValidationError as err:
+            raise StoreError(f"{self.dir / FRAMES_FILE}: frame {t}: {err}") from err
+
+    def _cameras(self, t: int) -> CameraSet:
+        cam = self.meta["cameras"]
+        images = np.stack(
+            [_read_image(self.dir / IMAGE_DIR / f"{t:06d}_{v}.{cam['image_format']}", cam) for v in range(cam["num"])]
+        )  # (V, H, W, 3)
+        depth = None
+        if cam["depth"]:
+            depth = _read_depth(self.dir / DEPTH_DIR / f"{t:06d}.npz", (cam["num"], cam["height"], cam["width"]))
+        return CameraSet(
+            images=images,
+            intrinsics=self.arrays["camera_intrinsics"][t],
+            sensor2ego=self.arrays["camera_sensor2ego"][t],
+            names=tuple(cam["names"]),
+            depth=depth,
+        )
+
+
+def _read_image(path: Path, cam: dict) -> np.ndarray:
+    if not path.is_file():
+        raise StoreError(f"{path}: image file not found")
+    bgr = cv2.imdecode(np.frombuffer(path.read_bytes(), dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise StoreError(f"{path}: not a decodable {cam['image_format']} image")
+    if bgr.shape != (cam["height"], cam["width"], 3):
+        raise StoreError(f"{path}: expected an image of {cam['height']}x{cam['width']}, got {bgr.shape[:2]}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _read_depth(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
+    if not path.is_file():
+        raise StoreError(f"{path}: depth file not found")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            depth = npz["depth"]
+    except (OSError, ValueError, KeyError) as err:
+        raise StoreError(f"{path}: depth: not a readable npz with a 'depth' array ({err})") from err
+    if depth.shape != shape:
+        raise StoreError(f"{path}: depth: expected shape {shape}, got {depth.shape}")
+    return depth
+
+
+def read_scene_meta(scene_dir: str | os.PathLike) -> dict:
+    """Read and check root/<scene_id>/scene.json (version, frame count, camera description)."""
+    path = Path(scene_dir) / SCENE_META
+    meta = _read_json(path)
+    for key, kind in (("scene_id", str), ("num_frames", int), ("frame_index", list), ("sources", list)):
+        if not isinstance(meta.get(key), kind):
+            raise StoreError(f"{path}: {key}: expected a {kind.__name__}, got {meta.get(key)!r}")
+    n = meta["num_frames"]
+    if n < 1 or len(meta["frame_index"]) != n or len(meta["sources"]) != n:
+        raise StoreError(f"{path}: num_frames: expected >= 1 and matching frame_index and sources, got {n}")
+    for name, dtypes in meta.get("frame_dtypes", {}).items():
+        if not isinstance(dtypes, list) or len(dtypes) != n:
+            raise StoreError(f"{path}: frame_dtypes.{name}: expected {n} dtype strings")
+        try:
+            [np.dtype(d) for d in dtypes]
+        except TypeError as err:
+            raise StoreError(f"{path}: frame_dtypes.{name}: not a numpy dtype ({err})") from err
+    cam = meta.get("cameras", "missing")
+    if cam == "missing":
+        raise StoreError(f"{path}: cameras: field missing (null when the scene has no cameras)")
+    if cam is not None:
+        for key in ("names", "num", "height", "width", "image_format", "depth"):
+            if key not in cam:
+                raise StoreError(f"{path}: cameras.{key}: field missing")
+        if cam["image_format"] not in IMAGE_FORMATS:
+            raise StoreError(
+                f"{path}: cameras.image_format: expected one of {IMAGE_FORMATS}, got {cam['image_format']!r}"
+            )
+    return meta
+
+
+def _load_scene(root: Path, scene_id: str) -> _SceneArrays:
+    _check_scene_id(scene_id)
+    scene_dir = root / scene_id
+    if not scene_complete(root, scene_id):
+        raise StoreError(f"{scene_dir}: not a complete scene (no {SCENE_META})")
+    arrays = _SceneArrays(scene_dir)
+    if arrays.meta["scene_id"] != scene_id:
+        raise StoreError(f"{scene_dir / SCENE_META}: scene_id: expected {scene_id!r}, got {arrays.meta['scene_id']!r}")
+    return arrays
+
+
+def read_scene(root: str | os.PathLike, scene_id: str, cameras: bool = True) -> list[Frame]:
+    """Read every frame of root/<scene_id>/ in time order, validated; `cameras=False` skips the images."""
+    scene = _load_scene(Path(root), scene_id)
+    return [scene.frame(t, cameras) for t in range(scene.num_frames)]
+
+
+# --- dataset, sampler, loader -------------------------------------------------------------------------------------
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """The frames of a store, scene by scene in the given (default: sorted) order, time order within a scene.
+
+    Attributes:
+        root: the store directory.
+        scenes: scene ids in dataset order.
+        cameras: whether frames carry their CameraSet (images decoded on access).
+        index: (scene_id, frame_index) of every item, scenes in order, time order within a scene.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        scenes: Sequence[str] | None = None,
+        cameras: bool = True,
+        cache_scenes: int = 32,
+    ) -> None:
+        self.root = Path(root)
+        read_dataset_meta(self.root)
+        self.scenes = list_scenes(self.root) if scenes is None else list(scenes)
+        self.cameras = cameras
+        self.index: list[tuple[str, int]] = []
+        self._position: list[int] = []
+        for scene_id in self.scenes:
+            _check_scene_id(scene_id)
+            if not scene_complete(self.root, scene_id):
+                raise StoreError(f"{self.root / scene_id}: not a complete scene (no {SCENE_META})")
+            meta = read_scene_meta(self.root / scene_id)
+            self.index += [(scene_id, int(i)) for i in meta["frame_index"]]
+            self._position += list(range(meta["num_frames"]))
+        self._cache: collections.OrderedDict[str, _SceneArrays] = collections.OrderedDict()
+        self._cache_size = max(1, cache_scenes)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> Frame:
+        if not 0 <= i < len(self.index):
+            raise IndexError(f"FrameDataset: index {i} out of range for {len(self.index)} frames")
+        scene_id = self.index[i][0]
+        return self._scene(scene_id).frame(self._position[i], self.cameras)
+
+    def _scene(self, scene_id: str) -> _SceneArrays:
+        """The scene's arrays from a small LRU cache (streaming reads a few scenes at once, frame by frame)."""
+        if scene_id in self._cache:
+            self._cache.move_to_end(scene_id)
+            return self._cache[scene_id]
+        scene = _load_scene(self.root, scene_id)
+        self._cache[scene_id] = scene
+        while len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return scene
+
+
+def _scene_runs(index: Sequence[tuple[str, int]]) -> list[range]:
+    """Dataset positions of each scene: consecutive runs of equal scene_id in `index`."""
+    runs: list[range] = []
+    start = 0
+    for i in range(1, len(index) + 1):
+        if i == len(index) or index[i][0] != index[start][0]:
+            runs.append(range(start, i))
+            start = i
+    return runs
+
+
+def _greedy_split(order: Sequence[int], sizes: Sequence[int], bins: int) -> list[list[int]]:
+    """Assign items (in `order`) to `bins` bins, each to the bin with the smallest total so far (ties: lowest bin)."""
+    totals = [0] * bins
+    out: list[list[int]] = [[] for _ in range(bins)]
+    for item in order:
+        b = min(range(bins), key=lambda j: (totals[j], j))
+        out[b].append(item)
+        totals[b] += sizes[item]
+    return out
+
+
+class SequenceSampler(torch.utils.data.Sampler):
+    """Streaming batches (REFERENCE section 1): each of the `batch_size` slots walks whole scenes in time order.
+
+    Per epoch the scene order is shuffled with (seed, epoch) (the same on every rank), scenes are split across ranks
+    (disjoint, balanced by frame count) and then across the slots of a rank (balanced likewise). Every rank yields the
+    same number of batches: the longest slot stream over all ranks. A slot whose stream is shorter is padded by
+    walking its rank's scenes again from the start (whole scenes, in time order, truncated at the end), so within an
+    epoch every frame of the rank is visited once, plus those padding repeats.
+
+    Each batch is a list of `batch_size` items (dataset index, is_first); is_first is True exactly where the slot
+    starts a scene (always at the first batch of an epoch).
+    """
+
+    def __init__(
+        self,
+        dataset: Any,
+        batch_size: int,
+        shuffle: bool = True,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"SequenceSampler: batch_size: expected >= 1, got {batch_size}")
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(
+                f"SequenceSampler: rank/world_size: expected 0 <= rank < world_size, got {rank}/{world_size}"
+            )
+        self.runs = _scene_runs(dataset.index)
+        if len(self.runs) < world_size:
+            raise ValueError(f"SequenceSampler: expected at least world_size={world_size} scenes, got {len(self.runs)}")
+        self.batch_size, self.shuffle, self.seed = batch_size, shuffle, seed
+        self.rank, self.world_size = rank, world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose scene order the next iteration uses."""
+        self.epoch = int(epoch)
+
+    def _plan(self) -> tuple[list[list[list[int]]], int]:
+        """Scenes per (rank, slot) for this epoch, and the common number of batches."""
+        order = list(range(len(self.runs)))
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.runs)).tolist()
+        sizes = [len(r) for r in self.runs]
+        ranks = _greedy_split(order, sizes, self.world_size)
+        slots = [_greedy_split(scenes, sizes, self.batch_size) for scenes in ranks]
+        num_batches = max(sum(sizes[s] for s in slot) for rank_slots in slots for slot in rank_slots)
+        return slots, num_batches
+
+    def _slot_stream(self, own: list[int], rank_scenes: list[int], slot: int, length: int) -> list[tuple[int, bool]]:
+        """The slot's scenes walked in time order, padded to `length` by its rank's scenes from position `slot`."""
+        stream = [(i, j == 0) for s in own for j, i in enumerate(self.runs[s])]
+        k = slot
+        while len(stream) < length:
+            run = self.runs[rank_scenes[k % len(rank_scenes)]]
+            stream += [(i, j == 0) for j, i in enumerate(run)]
+            k += 1
+        return stream[:length]
+
+    def __len__(self) -> int:
+        return self._plan()[1]
+
+    def __iter__(self) -> Iterator[list[tuple[int, bool]]]:
+        slots, num_batches = self._plan()
+        rank_slots = slots[self.rank]
+        rank_scenes = [s for slot in rank_slots for s in slot]
+        streams = [self._slot_stream(own, rank_scenes, b, num_batches) for b, own in enumerate(rank_slots)]
+        for t in range(num_batches):
+            yield [stream[t] for stream in streams]
+
+
+def collate_indexed(items: list[tuple[Frame, bool]]) -> Batch:
+    """Collate (frame, is_first) pairs into a Batch (gamead.types.collate with is_first)."""
+    return collate([frame for frame, _ in items], is_first=[bool(first) for _, first in items])
+
+
+class _IndexedDataset(torch.utils.data.Dataset):
+    """Wraps a frame dataset so that a sampler item (index, is_first) gives (frame, is_first)."""
+
+    def __init__(self, dataset: torch.utils.data.Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item: tuple[int, bool]) -> tuple[Frame, bool]:
+        index, first = item
+        return self.dataset[index], first
+
+
+def make_loader(
+    dataset: FrameDataset,
+    batch_size: int,
+    shuffle: bool = True,
+    seed: int = 0,
+    num_workers: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+) -> torch.utils.data.DataLoader:
+    """A DataLoader of streaming Batches (SequenceSampler + collate_indexed). Call `loader.batch_sampler.set_epoch`."""
+    sampler = SequenceSampler(dataset, batch_size, shuffle=shuffle, seed=seed, rank=rank, world_size=world_size)
+    return torch.utils.data.DataLoader(
+        _IndexedDataset(dataset),
+        batch_sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=collate_indexed,
+        persistent_workers=False,
+    )
