@@ -40,9 +40,33 @@ def _run_eval_planning(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_anchors(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("anchors", help="k-means detection, map, motion and planning anchors of a record store")
+    p.add_argument("--data", required=True, help="store directory (with dataset.json and scene directories)")
+    p.add_argument("--out", default=None, help="anchors .npz to write (default DATA/anchors.npz)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-frames", type=int, default=None, help="use this many frames spread over the dataset")
+    p.set_defaults(func=_run_anchors)
+
+
+def _run_anchors(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gamead.data import anchors
+
+    out = Path(args.out) if args.out else Path(args.data) / "anchors.npz"
+    result = anchors.compute_anchors(args.data, seed=args.seed, max_frames=args.max_frames)
+    anchors.save_anchors(result, out)
+    for name in ("detection", "map", "motion", "planning"):
+        print(f"{name:9s} {tuple(getattr(result, name).shape)}")
+    print(f"wrote {out}")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
+    _add_anchors,
     # -- verbs end --
 ]
 
