@@ -1,0 +1,651 @@
+"""nuScenes -> Frame records through nuscenes-devkit (REFERENCE section 1, "Data conversion").
+
+The canonical ego frame of a keyframe (DESIGN.md: x forward, y left, z up) is built from its LIDAR_TOP sample_data,
+as peers use the LIDAR_TOP frame: the origin is the LiDAR's mounting point projected to the ego's ground level (x, y
+of the LiDAR in global coordinates, z of the ego pose), the axes are the ego pose's heading (flat: yaw only). For a
+perfectly mounted LiDAR this is the LIDAR_TOP frame (x right, y forward) turned by +90 degrees about z, so positions
+and trajectories match peers' up to that rotation, and the collision convention "ego box centre 0.5 m ahead of the
+waypoint" means the same thing. `Frame.ego_pose` is this frame's (x, y, yaw) in the global (map) frame.
+
+Per keyframe (one `Frame`):
+- agents: annotations of the 10 detection classes (devkit mapping `category_to_detection_name`), boxes (centre,
+  length along the heading, width, height, yaw), velocity from `NuScenes.box_velocity` (NaN -> 0), track id = the
+  instance's index in the instance table, LiDAR point count, 12-step future centres with a mask (no annotation in
+  that future keyframe -> masked);
+- ego: 4 past and 6 future positions of the canonical origin with masks (at the scene end the last valid position is
+  repeated, mask False), the command (`command_from_future`), the 10-d status from the CAN bus (`pose` accel,
+  rotation_rate, vel and `steeranglefeedback` value of the last message at or before the keyframe) or zeros with one
+  warning per scene without CAN data;
+- future_boxes: every annotation (any category) with >= 1 LiDAR point in each of the 6 future keyframes, BEV in this
+  frame, for the collision metric;
+- map: in the 60 m (x) x 30 m (y) patch around the origin, dividers (road and lane dividers), pedestrian crossings
+  (overlapping ones merged, their outlines) and boundaries (outlines of the union of road segments and lanes), each
+  clipped to the patch and resampled to MAP_POINTS points;
+- cameras: the 6 images resized by width and bottom-cropped (REFERENCE: 1600 x 900 -> x0.44 -> 704 x 396 -> bottom 256
+  rows; by default x0.22 -> 352 x 128), intrinsics adjusted to match, camera -> canonical transforms through the global
+  frame (each camera has its own timestamp and ego pose).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from gamead.geometry import resample_polyline, to_frame, wrap_angle
+from gamead.types import (
+    AGENT_CLASSES,
+    CAMERA_NAMES,
+    EGO_STATUS_DIM,
+    HISTORY_STEPS,
+    MAP_CLASSES,
+    MAP_POINTS,
+    MOTION_STEPS,
+    PLAN_STEPS,
+    BevBoxIndex,
+    BoxIndex,
+    CameraSet,
+    EgoStatusIndex,
+    Frame,
+    command_from_future,
+)
+
+SOURCE = "nuscenes"
+LIDAR = "LIDAR_TOP"
+
+
+class CanBusMissingWarning(UserWarning):
+    """A scene has no CAN bus data; its ego status is zeros."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvertConfig:
+    """How nuScenes keyframes become records.
+
+    Attributes:
+        image_size: (width, height) of the stored images after resize (by width) and bottom crop; None: no cameras.
+        map_patch: (longitudinal, lateral) size in metres of the map patch centred on the ego (x, y extents).
+        min_future_points: LiDAR points an annotation needs to count as a future box (collision metric).
+        workers: scene-level worker processes (1: in this process).
+    """
+
+    image_size: tuple[int, int] | None = (352, 128)
+    map_patch: tuple[float, float] = (60.0, 30.0)
+    min_future_points: int = 1
+    workers: int = 1
+
+    def meta(self) -> dict[str, Any]:
+        """The settings that define the records (stored in dataset.json, checked on resume)."""
+        return {
+            "image_size": None if self.image_size is None else list(self.image_size),
+            "map_patch": list(self.map_patch),
+            "min_future_points": self.min_future_points,
+        }
+
+
+# --- poses and boxes ----------------------------------------------------------------------------------------------
+
+
+def quaternion_yaw(q: Sequence[float]) -> float:
+    """Heading (rotation of the x axis about z) of a (w, x, y, z) quaternion."""
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _rotation(q: Sequence[float]) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def transform(translation: Sequence[float], rotation: Sequence[float]) -> np.ndarray:
+    """(4, 4) matrix of a nuScenes (translation, rotation quaternion) record: child -> parent."""
+    out = np.eye(4)
+    out[:3, :3] = _rotation(rotation)
+    out[:3, 3] = translation
+    return out
+
+
+def flat_transform(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
+    """(4, 4) matrix of a pose rotated about z only."""
+    out = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    out[:2, :2] = [[c, -s], [s, c]]
+    out[:3, 3] = [x, y, z]
+    return out
+
+
+def canonical_from_lidar(ego_pose: dict, lidar_calib: dict) -> np.ndarray:
+    """(4, 4) canonical -> global transform of a keyframe from its LIDAR_TOP ego_pose and calibrated_sensor records.
+
+    Origin: the LiDAR's global (x, y) with the ego pose's z; axes: the ego heading, flat (see the module docstring).
+    """
+    ego2global = transform(ego_pose["translation"], ego_pose["rotation"])
+    lidar_xyz = ego2global[:3, :3] @ np.asarray(lidar_calib["translation"], dtype=np.float64) + ego2global[:3, 3]
+    yaw = quaternion_yaw(ego_pose["rotation"])
+    return flat_transform(lidar_xyz[0], lidar_xyz[1], yaw, float(ego_pose["translation"][2]))
+
+
+def canonical_pose(nusc: Any, sample_token: str) -> np.ndarray:
+    """(4, 4) canonical -> global transform of a sample (from its LIDAR_TOP sample_data)."""
+    sample = nusc.get("sample", sample_token)
+    if LIDAR not in sample["data"]:
+        raise ValueError(f"sample {sample_token}: data: expected a {LIDAR} sample_data, got {sorted(sample['data'])}")
+    sd = nusc.get("sample_data", sample["data"][LIDAR])
+    return canonical_from_lidar(
+        nusc.get("ego_pose", sd["ego_pose_token"]), nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    )
+
+
+def pose2d(c2g: np.ndarray) -> np.ndarray:
+    """(3,) global x, y, yaw of a flat (4, 4) canonical -> global transform."""
+    return np.array([c2g[0, 3], c2g[1, 3], math.atan2(c2g[1, 0], c2g[0, 0])])
+
+
+def global_box_to_canonical(
+    translation: Sequence[float], size: Sequence[float], rotation: Sequence[float], c2g: np.ndarray
+) -> np.ndarray:
+    """A nuScenes box (global centre, size (w, l, h), rotation) -> (7,) BoxIndex layout in the canonical frame."""
+    g2c = np.linalg.inv(c2g)
+    centre = g2c[:3, :3] @ np.asarray(translation, dtype=np.float64) + g2c[:3, 3]
+    yaw = wrap_angle(quaternion_yaw(rotation) - math.atan2(c2g[1, 0], c2g[0, 0]))
+    out = np.zeros(len(BoxIndex))
+    out[[BoxIndex.X, BoxIndex.Y, BoxIndex.Z]] = centre
+    out[BoxIndex.LENGTH], out[BoxIndex.WIDTH], out[BoxIndex.HEIGHT] = size[1], size[0], size[2]
+    out[BoxIndex.YAW] = yaw
+    return out
+
+
+def canonical_box_to_global(box: np.ndarray, c2g: np.ndarray) -> tuple[list[float], list[float], list[float]]:
+    """(7,) BoxIndex box in the canonical frame -> nuScenes (translation, size (w, l, h), rotation (w, x, y, z))."""
+    centre = c2g[:3, :3] @ np.asarray(box[[BoxIndex.X, BoxIndex.Y, BoxIndex.Z]], dtype=np.float64) + c2g[:3, 3]
+    yaw = float(box[BoxIndex.YAW]) + math.atan2(c2g[1, 0], c2g[0, 0])
+    size = [float(box[BoxIndex.WIDTH]), float(box[BoxIndex.LENGTH]), float(box[BoxIndex.HEIGHT])]
+    return centre.tolist(), size, [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+def rotate_velocity(velocity: np.ndarray, yaw: float) -> np.ndarray:
+    """Velocities (..., 2) rotated by -yaw (global -> a frame with heading yaw)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    v = np.asarray(velocity, dtype=np.float64)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def detection_class(category_name: str) -> int | None:
+    """Index into AGENT_CLASSES of a nuScenes category (devkit mapping), None for classes outside detection."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    name = category_to_detection_name(category_name)
+    return None if name is None else AGENT_CLASSES.index(name)
+
+
+def scene_samples(nusc: Any, scene_name: str) -> list[dict]:
+    """The sample records of a scene, in time order."""
+    scene = next((s for s in nusc.scene if s["name"] == scene_name), None)
+    if scene is None:
+        raise ValueError(f"scene: no scene named {scene_name!r} in {nusc.dataroot}/{nusc.version}")
+    samples, tok = [], scene["first_sample_token"]
+    while tok:
+        sample = nusc.get("sample", tok)
+        samples.append(sample)
+        tok = sample["next"]
+    return samples
+
+
+# --- map polylines ------------------------------------------------------------------------------------------------
+
+
+class MapGeometry:
+    """The shapes of one map-expansion location, indexed once for patch queries (shapely STRtree).
+
+    dividers: road_divider and lane_divider lines; crossings: ped_crossing polygons; drivable: road_segment and lane
+    polygons (their union's outlines are the boundaries).
+    """
+
+    def __init__(self, nusc_map: Any):
+        from shapely import STRtree
+
+        explorer = nusc_map.explorer
+        self.dividers = [
+            explorer.extract_line(r["line_token"]) for r in (*nusc_map.road_divider, *nusc_map.lane_divider)
+        ]
+        self.crossings = [explorer.extract_polygon(r["polygon_token"]) for r in nusc_map.ped_crossing]
+        self.drivable = [explorer.extract_polygon(r["polygon_token"]) for r in (*nusc_map.road_segment, *nusc_map.lane)]
+        self.dividers = [g for g in self.dividers if not g.is_empty]
+        self.crossings = [g.buffer(0) if not g.is_valid else g for g in self.crossings if not g.is_empty]
+        self.drivable = [g.buffer(0) if not g.is_valid else g for g in self.drivable if not g.is_empty]
+        self.trees = {name: STRtree(getattr(self, name)) for name in ("dividers", "crossings", "drivable")}
+
+    def query(self, name: str, patch: Any) -> list[Any]:
+        """Geometries of layer `name` whose bounding box meets the (global) patch polygon."""
+        geoms = getattr(self, name)
+        return [geoms[i] for i in sorted(self.trees[name].query(patch))]
+
+
+def _patch(pose: np.ndarray, size: tuple[float, float]) -> tuple[Any, Any, list[float]]:
+    """(global patch polygon, canonical patch polygon, shapely affine global -> canonical) around `pose` (3,)."""
+    from shapely import affinity, box
+
+    length, width = size
+    local = box(-length / 2, -width / 2, length / 2, width / 2)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    to_local = [c, s, -s, c, -(c * pose[0] + s * pose[1]), s * pose[0] - c * pose[1]]
+    to_global = [c, -s, s, c, pose[0], pose[1]]
+    return affinity.affine_transform(local, to_global), local, to_local
+
+
+def _pieces(geom: Any) -> Iterator[np.ndarray]:
+    """(L, 2) coordinate arrays of every line piece in a clipped geometry (empty, points and zero lengths skipped)."""
+    from shapely.ops import linemerge
+
+    if geom.is_empty:
+        return
+    if geom.geom_type == "MultiLineString":
+        geom = linemerge(geom)
+    parts = getattr(geom, "geoms", [geom])
+    for part in parts:
+        if part.geom_type == "LineString" and part.length > 1e-6:
+            yield np.asarray(part.coords)[:, :2]
+        elif part.geom_type in ("MultiLineString", "GeometryCollection"):
+            yield from _pieces(part)
+
+
+def _outlines(polygons: Any) -> Iterator[Any]:
+    """Exterior and interior rings (as LineStrings) of a Polygon or MultiPolygon."""
+    from shapely.geometry import LineString
+
+    for poly in getattr(polygons, "geoms", [polygons]):
+        if poly.geom_type != "Polygon" or poly.is_empty:
+            continue
+        yield LineString(poly.exterior.coords)
+        for ring in poly.interiors:
+            yield LineString(ring.coords)
+
+
+def map_polylines(
+    geometry: MapGeometry, pose: np.ndarray, size: tuple[float, float] = (60.0, 30.0)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map elements in the patch around `pose` (3,) (global x, y, yaw of the canonical frame), in that frame.
+
+    Returns polylines (K, MAP_POINTS, 2) and classes (K,) indexing MAP_CLASSES, ordered divider, ped_crossing,
+    boundary, each clipped to the patch and resampled by arc length.
+    """
+    from shapely import affinity
+    from shapely.ops import unary_union
+
+    patch_global, patch_local, to_local = _patch(pose, size)
+    lines: list[np.ndarray] = []
+    classes: list[int] = []
+
+    def add(geom: Any, cls: str) -> None:
+        clipped = affinity.affine_transform(geom, to_local).intersection(patch_local)
+        for piece in _pieces(clipped):
+            lines.append(resample_polyline(piece, MAP_POINTS))
+            classes.append(MAP_CLASSES.index(cls))
+
+    for line in geometry.query("dividers", patch_global):
+        add(line, "divider")
+    for ring in _outlines(unary_union(geometry.query("crossings", patch_global))):
+        add(ring, "ped_crossing")
+    for ring in _outlines(unary_union(geometry.query("drivable", patch_global))):
+        add(ring, "boundary")
+    if not lines:
+        return np.zeros((0, MAP_POINTS, 2)), np.zeros(0, dtype=np.int64)
+    return np.stack(lines), np.asarray(classes, dtype=np.int64)
+
+
+# --- CAN bus ------------------------------------------------------------------------------------------------------
+
+
+def ego_status_series(can_bus: Any, scene_name: str, timestamps_us: Sequence[int]) -> np.ndarray | None:
+    """(T, 10) EgoStatusIndex rows from the CAN bus at each keyframe timestamp, or None if the scene has none.
+
+    Each row uses the last `pose` / `steeranglefeedback` message at or before the keyframe (the first message if
+    none is earlier). Values are in the ego frame, which has the canonical axes.
+    """
+    if can_bus is None:
+        warnings.warn(
+            f"{scene_name}: no CAN bus directory; ego status set to zeros", CanBusMissingWarning, stacklevel=2
+        )
+        return None
+    try:
+        pose = can_bus.get_messages(scene_name, "pose", print_warnings=False)
+        steer = can_bus.get_messages(scene_name, "steeranglefeedback", print_warnings=False)
+    except Exception as err:  # the devkit raises a bare Exception for scenes known to lack CAN data
+        warnings.warn(
+            f"{scene_name}: no CAN bus data ({err}); ego status set to zeros", CanBusMissingWarning, stacklevel=2
+        )
+        return None
+    if not pose or not steer:
+        warnings.warn(
+            f"{scene_name}: empty CAN bus messages; ego status set to zeros", CanBusMissingWarning, stacklevel=2
+        )
+        return None
+    pose_t = np.array([m["utime"] for m in pose])
+    steer_t = np.array([m["utime"] for m in steer])
+    out = np.zeros((len(timestamps_us), EGO_STATUS_DIM))
+    for i, t in enumerate(timestamps_us):
+        p = pose[max(int(np.searchsorted(pose_t, t, side="right")) - 1, 0)]
+        s = steer[max(int(np.searchsorted(steer_t, t, side="right")) - 1, 0)]
+        out[i, EgoStatusIndex.ACC_X : EgoStatusIndex.ACC_Z + 1] = p["accel"]
+        out[i, EgoStatusIndex.RATE_X : EgoStatusIndex.RATE_Z + 1] = p["rotation_rate"]
+        out[i, EgoStatusIndex.VEL_X : EgoStatusIndex.VEL_Z + 1] = p["vel"]
+        out[i, EgoStatusIndex.STEERING] = s["value"]
+    return out
+
+
+def open_can_bus(dataroot: str | os.PathLike) -> Any:
+    """NuScenesCanBus for the dataroot, or None when dataroot/can_bus does not exist (each scene then warns)."""
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+
+    if not (Path(dataroot) / "can_bus").is_dir():
+        return None
+    return NuScenesCanBus(dataroot=str(dataroot))
+
+
+# --- cameras ------------------------------------------------------------------------------------------------------
+
+
+def resize_crop(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Resize an (H, W, 3) image by width to size[0], keep the bottom size[1] rows; adjust the (3, 3) intrinsics."""
+    out_w, out_h = size
+    h, w = image.shape[:2]
+    scale = out_w / w
+    resized_h = round(h * scale)
+    if resized_h < out_h:
+        raise ValueError(f"image_size: {size} needs images at least {out_h / scale:.0f} px high, got {w} x {h}")
+    resized = cv2.resize(image, (out_w, resized_h), interpolation=cv2.INTER_AREA)
+    top = resized_h - out_h
+    k = np.asarray(intrinsic, dtype=np.float64).copy()
+    k[:2] *= scale
+    k[1, 2] -= top
+    return np.ascontiguousarray(resized[top:]), k
+
+
+def load_cameras(nusc: Any, sample: dict, c2g: np.ndarray, size: tuple[int, int]) -> CameraSet:
+    """The 6 cameras of a sample: RGB images at `size`, intrinsics, camera -> canonical (through the global frame)."""
+    g2c = np.linalg.inv(c2g)
+    images, intrinsics, sensor2ego = [], [], []
+    for name in CAMERA_NAMES:
+        if name not in sample["data"]:
+            raise ValueError(f"sample {sample['token']}: data: expected camera {name}, got {sorted(sample['data'])}")
+        sd = nusc.get("sample_data", sample["data"][name])
+        calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        ego = nusc.get("ego_pose", sd["ego_pose_token"])
+        path = Path(nusc.dataroot) / sd["filename"]
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FileNotFoundError(f"{path}: camera image missing or unreadable (sample_data {sd['token']})")
+        image, k = resize_crop(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.asarray(calib["camera_intrinsic"]), size)
+        cam2global = transform(ego["translation"], ego["rotation"]) @ transform(calib["translation"], calib["rotation"])
+        images.append(image)
+        intrinsics.append(k)
+        sensor2ego.append(g2c @ cam2global)
+    return CameraSet(np.stack(images), np.stack(intrinsics), np.stack(sensor2ego), CAMERA_NAMES)
+
+
+# --- scenes -------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _SceneIndex:
+    """Per-scene lookups: samples, canonical transforms, annotations by keyframe and by instance."""
+
+    samples: list[dict]
+    c2g: list[np.ndarray]
+    poses: np.ndarray  # (T, 3)
+    anns: list[list[dict]]
+    by_instance: dict[str, dict[int, dict]]
+
+
+def _index_scene(nusc: Any, scene_name: str) -> _SceneIndex:
+    samples = scene_samples(nusc, scene_name)
+    c2g = [canonical_pose(nusc, s["token"]) for s in samples]
+    anns = [[nusc.get("sample_annotation", a) for a in s["anns"]] for s in samples]
+    by_instance: dict[str, dict[int, dict]] = {}
+    for k, records in enumerate(anns):
+        for ann in records:
+            by_instance.setdefault(ann["instance_token"], {})[k] = ann
+    return _SceneIndex(samples, c2g, np.stack([pose2d(m) for m in c2g]), anns, by_instance)
+
+
+def _ego_track(poses: np.ndarray, k: int, offsets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (len(offsets), 2) of the canonical origin at keyframes k + offsets, in frame k, and their mask.
+
+    Offsets outside the scene repeat the nearest valid position (the last one for the future, the first for the
+    past) and are masked False.
+    """
+    idx = np.asarray([k + o for o in offsets])
+    mask = (idx >= 0) & (idx < len(poses))
+    clipped = np.clip(idx, 0, len(poses) - 1)
+    return to_frame(poses[clipped, :2], poses[k]), mask
+
+
+def _agents(nusc: Any, index: _SceneIndex, k: int) -> dict[str, np.ndarray]:
+    """Agent fields of keyframe k (detection classes only)."""
+    c2g, pose = index.c2g[k], index.poses[k]
+    boxes, vel, cls, track, points, future, fmask = [], [], [], [], [], [], []
+    for ann in index.anns[k]:
+        label = detection_class(ann["category_name"])
+        if label is None:
+            continue
+        boxes.append(global_box_to_canonical(ann["translation"], ann["size"], ann["rotation"], c2g))
+        v = np.nan_to_num(nusc.box_velocity(ann["token"])[:2], nan=0.0)
+        vel.append(rotate_velocity(v, pose[2]))
+        cls.append(label)
+        track.append(nusc.getind("instance", ann["instance_token"]))
+        points.append(ann["num_lidar_pts"])
+        traj, mask = np.zeros((MOTION_STEPS, 2)), np.zeros(MOTION_STEPS, dtype=bool)
+        seen = index.by_instance[ann["instance_token"]]
+        for j in range(MOTION_STEPS):
+            later = seen.get(k + j + 1)
+            if later is not None:
+                traj[j] = to_frame(np.asarray(later["translation"][:2], dtype=np.float64), pose)
+                mask[j] = True
+        future.append(traj)
+        fmask.append(mask)
+    n = len(boxes)
+    return {
+        "agent_boxes": np.stack(boxes) if n else np.zeros((0, len(BoxIndex))),
+        "agent_velocity": np.stack(vel) if n else np.zeros((0, 2)),
+        "agent_class": np.asarray(cls, dtype=np.int64),
+        "agent_track_id": np.asarray(track, dtype=np.int64),
+        "agent_num_points": np.asarray(points, dtype=np.int64),
+        "agent_future": np.stack(future) if n else np.zeros((0, MOTION_STEPS, 2)),
+        "agent_future_mask": np.stack(fmask) if n else np.zeros((0, MOTION_STEPS), dtype=bool),
+    }
+
+
+def _future_boxes(nusc: Any, index: _SceneIndex, k: int, min_points: int) -> dict[str, np.ndarray]:
+    """BEV boxes (in frame k) of every annotation with >= min_points LiDAR points at keyframes k+1 ... k+6."""
+    pose, c2g = index.poses[k], index.c2g[k]
+    steps: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
+    for t in range(1, PLAN_STEPS + 1):
+        bev, vel = [], []
+        if k + t < len(index.samples):
+            for ann in index.anns[k + t]:
+                if ann["num_lidar_pts"] < min_points:
+                    continue
+                box = global_box_to_canonical(ann["translation"], ann["size"], ann["rotation"], c2g)
+                bev.append(box[[BoxIndex.X, BoxIndex.Y, BoxIndex.LENGTH, BoxIndex.WIDTH, BoxIndex.YAW]])
+                v = np.nan_to_num(nusc.box_velocity(ann["token"])[:2], nan=0.0)
+                vel.append(rotate_velocity(v, pose[2]))
+        steps.append((bev, vel))
+    f = max(len(b) for b, _ in steps)
+    boxes = np.zeros((PLAN_STEPS, f, len(BevBoxIndex)))
+    velocity = np.zeros((PLAN_STEPS, f, 2))
+    mask = np.zeros((PLAN_STEPS, f), dtype=bool)
+    for t, (bev, vel) in enumerate(steps):
+        if bev:
+            boxes[t, : len(bev)] = np.stack(bev)
+            velocity[t, : len(bev)] = np.stack(vel)
+            mask[t, : len(bev)] = True
+    return {"future_boxes": boxes, "future_box_mask": mask, "future_box_velocity": velocity}
+
+
+def convert_scene(
+    nusc: Any,
+    scene_name: str,
+    geometry: MapGeometry | None,
+    can_bus: Any,
+    config: ConvertConfig = ConvertConfig(),
+) -> list[Frame]:
+    """Every keyframe of a scene as a validated Frame (module docstring). `geometry` None: no map elements."""
+    index = _index_scene(nusc, scene_name)
+    status = ego_status_series(can_bus, scene_name, [s["timestamp"] for s in index.samples])
+    frames = []
+    for k, sample in enumerate(index.samples):
+        future, future_mask = _ego_track(index.poses, k, range(1, PLAN_STEPS + 1))
+        history, history_mask = _ego_track(index.poses, k, range(-HISTORY_STEPS, 0))
+        if geometry is None:
+            polylines, map_class = np.zeros((0, MAP_POINTS, 2)), np.zeros(0, dtype=np.int64)
+        else:
+            polylines, map_class = map_polylines(geometry, index.poses[k], config.map_patch)
+        frame = Frame(
+            scene_id=scene_name,
+            frame_index=k,
+            timestamp=sample["timestamp"] / 1e6,
+            ego_pose=index.poses[k].copy(),
+            ego_status=np.zeros(EGO_STATUS_DIM) if status is None else status[k],
+            ego_history=history,
+            ego_history_mask=history_mask,
+            ego_future=future,
+            ego_future_mask=future_mask,
+            command=command_from_future(future, future_mask),
+            map_polylines=polylines,
+            map_class=map_class,
+            cameras=None if config.image_size is None else load_cameras(nusc, sample, index.c2g[k], config.image_size),
+            source=SOURCE,
+            **_agents(nusc, index, k),
+            **_future_boxes(nusc, index, k, config.min_future_points),
+        )
+        frames.append(frame.validate())
+    return frames
+
+
+# --- the whole dataset --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Job:
+    """What a worker needs (inherited by fork, never pickled: a NuScenes object is large)."""
+
+    nusc: Any
+    maps: dict[str, MapGeometry | None]
+    can_bus: Any
+    config: ConvertConfig
+    out: Path
+
+
+_JOB: _Job | None = None
+
+
+def _scene_location(nusc: Any, scene_name: str) -> str:
+    scene = next(s for s in nusc.scene if s["name"] == scene_name)
+    return nusc.get("log", scene["log_token"])["location"]
+
+
+def _convert_one(scene_name: str) -> tuple[str, int]:
+    """Convert and store one scene (in a worker or in this process)."""
+    from gamead.data.store import write_scene
+
+    job = _JOB
+    assert job is not None, "_convert_one: no conversion job set"
+    geometry = job.maps.get(_scene_location(job.nusc, scene_name))
+    frames = convert_scene(job.nusc, scene_name, geometry, job.can_bus, job.config)
+    write_scene(job.out, scene_name, frames)
+    return scene_name, len(frames)
+
+
+def load_maps(dataroot: str | os.PathLike, locations: Sequence[str]) -> dict[str, MapGeometry | None]:
+    """MapGeometry per location; None (with a warning) where maps/expansion/<location>.json is missing."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    out: dict[str, MapGeometry | None] = {}
+    for loc in sorted(set(locations)):
+        path = Path(dataroot) / "maps" / "expansion" / f"{loc}.json"
+        if not path.is_file():
+            warnings.warn(f"{path}: map expansion missing; frames of {loc} get no map elements", stacklevel=2)
+            out[loc] = None
+            continue
+        out[loc] = MapGeometry(NuScenesMap(dataroot=str(dataroot), map_name=loc))
+    return out
+
+
+def split_scenes(nusc: Any, split: str | None) -> list[str]:
+    """Scene names of a predefined devkit split (train, val, mini_train, ...), a custom one in
+    <version>/splits.json, or every scene of the version (None), keeping only scenes present in the tables."""
+    present = [s["name"] for s in nusc.scene]
+    if split is None:
+        return present
+    from nuscenes.utils.splits import create_splits_scenes, get_scenes_of_custom_split, is_predefined_split
+
+    names = create_splits_scenes()[split] if is_predefined_split(split) else get_scenes_of_custom_split(split, nusc)
+    wanted = set(names)
+    return [n for n in present if n in wanted]
+
+
+def convert_nuscenes(
+    dataroot: str | os.PathLike,
+    version: str,
+    out: str | os.PathLike,
+    config: ConvertConfig = ConvertConfig(),
+    split: str | None = None,
+    progress: bool = True,
+) -> list[str]:
+    """Convert a nuScenes version to the record store at `out`; resumable (complete scenes are skipped).
+
+    Scenes are converted in `config.workers` forked processes, each writing its scene atomically. Returns the
+    names of the scenes converted in this call.
+    """
+    global _JOB
+    from nuscenes.nuscenes import NuScenes
+    from tqdm import tqdm
+
+    from gamead.data.store import read_dataset_meta, scene_complete, write_dataset_meta
+
+    out = Path(out)
+    meta = {"source": SOURCE, "nuscenes_version": version, "converter": config.meta()}
+    if (out / "dataset.json").is_file():
+        old = read_dataset_meta(out)
+        if "converter" in old and (old["converter"] != meta["converter"] or old.get("nuscenes_version") != version):
+            raise ValueError(
+                f"{out}/dataset.json: converter settings: expected {meta['converter']} for {version} (this run), got"
+                f" {old.get('converter')} for {old.get('nuscenes_version')}: use another --out or the same settings"
+            )
+    write_dataset_meta(out, meta)
+    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    scenes = split_scenes(nusc, split)
+    todo = [s for s in scenes if not scene_complete(out, s)]
+    maps = load_maps(dataroot, [_scene_location(nusc, s) for s in todo])
+    _JOB = _Job(nusc, maps, open_can_bus(dataroot), config, out)
+    done = []
+    bar = tqdm(total=len(todo), desc="convert-nuscenes", unit="scene", disable=not progress)
+    try:
+        if config.workers <= 1 or len(todo) <= 1:
+            results: Iterator[tuple[str, int]] = map(_convert_one, todo)
+            for name, _ in results:
+                done.append(name)
+                bar.update()
+        else:
+            with multiprocessing.get_context("fork").Pool(config.workers) as pool:
+                for name, _ in pool.imap_unordered(_convert_one, todo):
+                    done.append(name)
+                    bar.update()
+    finally:
+        bar.close()
+        _JOB = None
+    return sorted(done)
