@@ -1,0 +1,286 @@
+"""RCES: Risk-Consistent Equilibrium Stabilization (paper section "Risk-Consistent Equilibrium Stabilization").
+
+The paper states the idea (match the current candidates to historical strategies with the Hausdorff distance; the
+command gates the history) without equations. Our reading, written to avoid each mistake REFERENCE section 3 lists for
+MomAD's released code:
+
+- History: the last `history` chosen plans per batch slot (default 3, not 1), with their plan query, command, ego pose
+  and timestamp, in an explicit `PlanMemory` that is passed in and returned (detached), never cached on the module.
+  A slot with is_first = True (a new scene) starts from empty memory; the other slots are untouched (batch-safe).
+- Frames and time: each stored plan is moved from the ego frame it was made in into the current ego frame
+  (geometry.from_frame then geometry.to_frame) and aligned in time: a plan made k keyframes ago has its step t + k
+  compared with the current step t, over the T - k overlapping steps (BridgeAD's alignment).
+- Distance: the Hausdorff distance (geometry.hausdorff) over the overlapping steps by default, as the paper says (not a
+  summed pointwise distance); "euclidean" = mean pointwise distance over the overlap, for the paper's ablation.
+- Command gate: history is used only while the command is unchanged (MomAD's code does the opposite). `update` drops
+  the stored plans when the command changes and `forward` ignores entries whose command differs from the current one.
+- Fusion (all layers built in __init__): for candidate p, w_ph = softmax_h(-d_ph / temperature) over the usable
+  history; h_p = W_h (sum_h w_ph q_h); g_p = sigmoid(W_g [q_p; h_p]);
+  q'_p = q_p + exp(-min_h d_ph / temperature) g_p h_p, so the candidates that match a past plan take most of its query.
+- Consistency in the final choice: s'_p = s_p - consistency_weight * min_h d_ph (metres).
+A slot without usable history gets its inputs back unchanged, bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from gamead import geometry
+
+Distance = Literal["hausdorff", "euclidean"]
+
+
+@dataclass(frozen=True)
+class RCESConfig:
+    """RCES hyper-parameters.
+
+    Attributes:
+        embed_dim: channels C of the plan queries.
+        history: number of past chosen plans kept per batch slot (paper's best: 3).
+        distance: "hausdorff" (paper, default) or "euclidean" (mean pointwise) over the overlapping steps.
+        consistency_weight: score penalty per metre of distance to the closest usable past plan.
+        temperature: metres; scale of the softmax over history and of the match strength exp(-d / temperature).
+        dt: seconds between keyframes and between plan steps (the time alignment's unit).
+        detach_distance: compute distances on detached trajectories, so the consistency term steers the mode choice
+            but the score loss does not pull the regressed trajectories towards old plans.
+    """
+
+    embed_dim: int = 256
+    history: int = 3
+    distance: Distance = "hausdorff"
+    consistency_weight: float = 1.0
+    temperature: float = 1.0
+    dt: float = 0.5
+    detach_distance: bool = True
+
+    def __post_init__(self) -> None:
+        if self.distance not in ("hausdorff", "euclidean"):
+            raise ValueError(f"RCESConfig.distance: expected 'hausdorff' or 'euclidean', got {self.distance!r}")
+        if self.history < 1 or self.temperature <= 0 or self.dt <= 0:
+            raise ValueError(f"RCESConfig: history >= 1, temperature > 0 and dt > 0 expected, got {self}")
+
+
+@dataclass
+class PlanMemory:
+    """The last H chosen plans of every batch slot, newest first (h = 0). Explicit, detached temporal state.
+
+    Attributes:
+        plans: (B, H, T, 2) chosen plans, each in the ego frame of the keyframe it was made in (metres).
+        queries: (B, H, C) their plan queries.
+        command: (B, H) int64 Command they were made under (-1 where empty).
+        ego_pose: (B, H, 3) global x, y, yaw of the ego when they were made.
+        timestamp: (B, H) float64 seconds when they were made.
+        valid: (B, H) bool, real entries.
+    """
+
+    plans: torch.Tensor
+    queries: torch.Tensor
+    command: torch.Tensor
+    ego_pose: torch.Tensor
+    timestamp: torch.Tensor
+    valid: torch.Tensor
+
+    @staticmethod
+    def empty(
+        batch: int,
+        history: int,
+        steps: int,
+        dim: int,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> PlanMemory:
+        """A memory with no valid entry."""
+        return PlanMemory(
+            plans=torch.zeros(batch, history, steps, 2, device=device, dtype=dtype),
+            queries=torch.zeros(batch, history, dim, device=device, dtype=dtype),
+            command=torch.full((batch, history), -1, device=device, dtype=torch.int64),
+            ego_pose=torch.zeros(batch, history, 3, device=device, dtype=dtype),
+            timestamp=torch.zeros(batch, history, device=device, dtype=torch.float64),
+            valid=torch.zeros(batch, history, device=device, dtype=torch.bool),
+        )
+
+    def validate(self) -> PlanMemory:
+        """Check shapes and dtypes; raise ValueError naming the field."""
+        b, h = self.plans.shape[:2]
+        expected = {
+            "queries": (b, h, self.queries.shape[-1]),
+            "command": (b, h),
+            "ego_pose": (b, h, 3),
+            "timestamp": (b, h),
+            "valid": (b, h),
+        }
+        for name, shape in expected.items():
+            if tuple(getattr(self, name).shape) != shape:
+                raise ValueError(f"PlanMemory.{name}: expected shape {shape}, got {tuple(getattr(self, name).shape)}")
+        if self.valid.dtype != torch.bool or self.command.dtype != torch.int64:
+            raise ValueError(
+                f"PlanMemory: valid must be bool and command int64, got {self.valid.dtype}, {self.command.dtype}"
+            )
+        return self
+
+    def detach(self) -> PlanMemory:
+        return PlanMemory(**{f.name: getattr(self, f.name).detach() for f in dataclasses.fields(self)})
+
+
+def aligned_history(
+    memory: PlanMemory, ego_pose: torch.Tensor, timestamp: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stored plans moved into the current ego frame and shifted in time.
+
+    Args:
+        memory: the stored plans.
+        ego_pose: (B, 3) current global ego pose.
+        timestamp: (B,) float64 current time in seconds.
+        dt: seconds per step.
+
+    Returns:
+        aligned: (B, H, T, 2) in the current ego frame; row t is the stored step t + k (k = keyframes since the plan
+            was made); rows past the overlap repeat the last overlapping point (so a point-set distance ignores them).
+        overlap: (B, H) int64 number of overlapping steps T - k.
+        in_time: (B, H) bool, valid entries made 0 <= k < T keyframes ago on the keyframe grid.
+    """
+    steps = memory.plans.shape[2]
+    world = geometry.from_frame(memory.plans, memory.ego_pose[:, :, None])  # (B, H, T, 2) global
+    current = geometry.to_frame(world, ego_pose[:, None, None].to(world.dtype))  # (B, H, T, 2) current ego frame
+    lag = (timestamp[:, None] - memory.timestamp) / dt  # (B, H) float64 keyframes
+    k = lag.round()
+    in_time = memory.valid & (k >= 0) & (k < steps) & ((lag - k).abs() < 0.25)
+    k = k.clamp(0, steps - 1).long()  # (B, H)
+    t = torch.arange(steps, device=k.device)
+    idx = (t + k[..., None]).clamp(max=steps - 1)  # (B, H, T)
+    aligned = current.gather(2, idx[..., None].expand(-1, -1, -1, 2))  # (B, H, T, 2)
+    return aligned, steps - k, in_time
+
+
+def plan_distance(
+    candidates: torch.Tensor, aligned: torch.Tensor, overlap: torch.Tensor, kind: Distance = "hausdorff"
+) -> torch.Tensor:
+    """Distance of every candidate (B, P, T, 2) to every aligned past plan (B, H, T, 2) over the first `overlap`
+    (B, H) steps -> (B, P, H) metres. "hausdorff": symmetric Hausdorff of the two point sets (steps past the overlap
+    are replaced by repeats of the last overlapping point, which leaves a point set unchanged); "euclidean": mean
+    pointwise distance."""
+    b, p, steps, _ = candidates.shape
+    t = torch.arange(steps, device=candidates.device)
+    if kind == "euclidean":
+        inside = (t < overlap[..., None])[:, None]  # (B, 1, H, T)
+        gap = (candidates[:, :, None] - aligned[:, None]).norm(dim=-1)  # (B, P, H, T)
+        return (gap * inside).sum(-1) / overlap.clamp_min(1)[:, None]
+    idx = torch.minimum(t, overlap[..., None] - 1).clamp_min(0)  # (B, H, T) repeat the last overlapping step
+    past = aligned.gather(2, idx[..., None].expand(-1, -1, -1, 2))  # (B, H, T, 2)
+    idx = idx[:, None, :, :, None].expand(b, p, -1, -1, 2)  # (B, P, H, T, 2)
+    current = candidates[:, :, None].expand(-1, -1, idx.shape[2], -1, -1).gather(3, idx)  # (B, P, H, T, 2)
+    return geometry.hausdorff(current, past[:, None])  # (B, P, H)
+
+
+def _masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    weights = logits.masked_fill(~valid, torch.finfo(logits.dtype).min).softmax(-1)
+    return torch.where(valid, weights, torch.zeros_like(weights))
+
+
+class RiskConsistentEquilibrium(nn.Module):
+    """Fuses the history of chosen plans into the current candidates and adds the consistency term to their scores."""
+
+    def __init__(self, cfg: RCESConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.embed_dim
+        self.history_proj = nn.Linear(c, c)
+        self.gate = nn.Linear(2 * c, c)
+
+    def empty_memory(self, batch: int, steps: int, device: torch.device | str = "cpu") -> PlanMemory:
+        return PlanMemory.empty(batch, self.cfg.history, steps, self.cfg.embed_dim, device)
+
+    def history_distance(
+        self,
+        memory: PlanMemory,
+        plan_traj: torch.Tensor,
+        command: torch.Tensor,
+        ego_pose: torch.Tensor,
+        timestamp: torch.Tensor,
+        is_first: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Distances (B, P, H) from every candidate to every past plan, and which past plans may be used (B, H):
+        valid, in time, not in a new scene, made under the current command (the gate)."""
+        memory.validate()
+        if memory.plans.shape[0] != plan_traj.shape[0] or memory.plans.shape[2] != plan_traj.shape[2]:
+            raise ValueError(
+                f"RCES: memory plans {tuple(memory.plans.shape)} do not fit plan_traj "
+                f"{tuple(plan_traj.shape)} (batch and steps must agree)"
+            )
+        aligned, overlap, in_time = aligned_history(memory, ego_pose, timestamp, self.cfg.dt)
+        traj = plan_traj.detach() if self.cfg.detach_distance else plan_traj
+        dist = plan_distance(traj, aligned.to(traj.dtype), overlap, self.cfg.distance)  # (B, P, H)
+        usable = in_time & ~is_first[:, None] & (memory.command == command[:, None])  # (B, H)
+        return dist, usable
+
+    def forward(
+        self,
+        plan_query: torch.Tensor,
+        plan_traj: torch.Tensor,
+        plan_score: torch.Tensor,
+        command: torch.Tensor,
+        ego_pose: torch.Tensor,
+        timestamp: torch.Tensor,
+        memory: PlanMemory | None,
+        is_first: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """plan_query (B, P, C), plan_traj (B, P, T, 2) ego frame, plan_score (B, P), command (B,) int64, ego_pose
+        (B, 3) global, timestamp (B,) float64 s, memory, is_first (B,) bool -> (plan_query', plan_score')."""
+        if memory is None:
+            return plan_query, plan_score
+        dist, usable = self.history_distance(memory, plan_traj, command, ego_pose, timestamp, is_first)
+        usable = usable[:, None, :].expand_as(dist)  # (B, P, H)
+        has = usable.any(-1)  # (B, P)
+        closest = dist.masked_fill(~usable, torch.inf).amin(-1)  # (B, P), inf where no history
+        weights = _masked_softmax(-dist / self.cfg.temperature, usable)  # (B, P, H)
+        past = torch.einsum("bph,bhc->bpc", weights, memory.queries.to(plan_query.dtype))  # (B, P, C)
+        past = self.history_proj(past)
+        gate = torch.sigmoid(self.gate(torch.cat([plan_query, past], -1)))  # (B, P, C)
+        match = torch.exp(-closest.masked_fill(~has, 0.0) / self.cfg.temperature)  # (B, P)
+        fused = plan_query + match[..., None] * gate * past
+        query_out = torch.where(has[..., None], fused, plan_query)
+        penalty = self.cfg.consistency_weight * closest.masked_fill(~has, 0.0)
+        score_out = torch.where(has, plan_score - penalty.to(plan_score.dtype), plan_score)
+        return query_out, score_out
+
+    def update(
+        self,
+        memory: PlanMemory | None,
+        chosen_traj: torch.Tensor,
+        chosen_query: torch.Tensor,
+        command: torch.Tensor,
+        ego_pose: torch.Tensor,
+        timestamp: torch.Tensor,
+        is_first: torch.Tensor,
+    ) -> PlanMemory:
+        """Push the chosen plan (B, T, 2) and query (B, C) of this keyframe; returns the new (detached) memory.
+
+        Per slot: a new scene (is_first) or a changed command empties the old entries first; then the newest entry
+        goes to h = 0 and the oldest falls out.
+        """
+        b, steps, _ = chosen_traj.shape
+        if memory is None:
+            memory = PlanMemory.empty(
+                b, self.cfg.history, steps, chosen_query.shape[-1], chosen_traj.device, chosen_traj.dtype
+            )
+        memory.validate()
+        keep = memory.valid & ~is_first[:, None] & (memory.command == command[:, None])  # (B, H)
+        new = PlanMemory(
+            plans=chosen_traj[:, None],  # (B, 1, T, 2)
+            queries=chosen_query[:, None],  # (B, 1, C)
+            command=command[:, None].long(),
+            ego_pose=ego_pose[:, None].to(memory.ego_pose.dtype),
+            timestamp=timestamp[:, None].to(torch.float64),
+            valid=torch.ones_like(keep[:, :1]),
+        )
+        old = dataclasses.replace(memory, valid=keep)
+        shifted = {
+            f.name: torch.cat([getattr(new, f.name).to(getattr(old, f.name).dtype), getattr(old, f.name)[:, :-1]], 1)
+            for f in dataclasses.fields(PlanMemory)
+        }
+        return PlanMemory(**shifted).detach()
