@@ -1,0 +1,395 @@
+"""Deformable feature aggregation, pure PyTorch (REFERENCE section 1, "Deformable feature aggregation").
+
+Each instance owns a set of 3D key points (boxes: 7 fixed points at the centre and +-0.45 x size along each box axis,
+plus learned offsets, rotated by the yaw and moved to the centre; polylines: learned offsets around every point, lifted
+to a few heights). The points are projected into every camera with lidar2img and normalised by the image size.
+Weights come from Linear(instance feature + anchor embedding + camera embedding) and are soft-maxed jointly over
+cameras x levels x points within each channel group. Features are sampled bilinearly (grid_sample's convention: zero
+padding, align_corners=False); points behind a camera or outside (0, 1) contribute nothing.
+
+The fast path (`sample_multiview`) gathers the 4 bilinear neighbours of every point from a channels-last table of
+pixel rows built once per frame (`FeatureTable`) and sums them with F.embedding_bag, weighted by attention weight x
+bilinear coefficient: the same arithmetic as grid_sample (checked against it and against an explicit loop in the
+tests) without materialising a (B, V, C, Q, P) tensor per level. Indices are int64, so there is no int32 limit, and
+`max_elements` bounds memory by chunking the queries. `sample_per_camera` (one grid_sample per camera and level) is
+the naive baseline of bench/deformable_speed.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from gamead.perception.instance_bank import AnchorIndex, anchor_size
+
+INT32_MAX = 2**31 - 1
+_BEHIND_EPS = 1e-5
+_OUTSIDE = -1.0  # normalised coordinate of a point that must sample nothing (grid -3: zero padding)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformableConfig:
+    """Deformable aggregation over cameras x levels x key points.
+
+    Attributes:
+        embed_dims: instance feature channels C (= FPN channels).
+        num_groups: channel groups G, each with its own softmax over cameras x levels x points.
+        num_levels: FPN levels sampled.
+        num_cameras: cameras V (needed only without the camera embedding, which makes weights per camera slot).
+        num_points: key points P per instance (from the key-point generator).
+        camera_embed: add an embedding of each camera's projection matrix before the weight layer (Sparse4D).
+        dropout: dropout on the output projection.
+        max_elements: largest sampled tensor (B * V * C * Q * P elements) built at once; bigger inputs are chunked
+            over queries. The default keeps every index inside int32.
+    """
+
+    embed_dims: int = 256
+    num_groups: int = 8
+    num_levels: int = 4
+    num_cameras: int = 6
+    num_points: int = 13
+    camera_embed: bool = True
+    dropout: float = 0.0
+    max_elements: int = INT32_MAX
+
+    def __post_init__(self) -> None:
+        if self.embed_dims % self.num_groups:
+            raise ValueError(
+                f"DeformableConfig: embed_dims {self.embed_dims} must be divisible by num_groups {self.num_groups}"
+            )
+        if min(self.num_levels, self.num_points, self.num_cameras, self.max_elements) < 1:
+            raise ValueError("DeformableConfig: num_levels, num_points, num_cameras and max_elements must be >= 1")
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxKeyPointsConfig:
+    """Key points of a box anchor.
+
+    Attributes:
+        embed_dims: instance feature channels C.
+        fixed_scale: the 6 fixed non-centre points sit at +-fixed_scale x size along each box axis.
+        num_learned: learned points, each offset by (sigmoid(Linear(feature)) - 0.5) x size in the box frame.
+    """
+
+    embed_dims: int = 256
+    fixed_scale: float = 0.45
+    num_learned: int = 6
+
+    @property
+    def num_points(self) -> int:
+        return 7 + self.num_learned
+
+
+class BoxKeyPoints(nn.Module):
+    """Anchors (B, Q, 11) + features (B, Q, C) -> key points (B, Q, P, 3) in the ego frame, P = 7 + num_learned."""
+
+    def __init__(self, config: BoxKeyPointsConfig) -> None:
+        super().__init__()
+        self.config = config
+        s = config.fixed_scale
+        fixed = [[0, 0, 0], [s, 0, 0], [-s, 0, 0], [0, s, 0], [0, -s, 0], [0, 0, s], [0, 0, -s]]
+        self.register_buffer("fixed", torch.tensor(fixed, dtype=torch.float32), persistent=False)  # (7, 3)
+        self.learned = nn.Linear(config.embed_dims, config.num_learned * 3) if config.num_learned else None
+
+    def forward(self, anchor: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
+        size = anchor_size(anchor)[:, :, None]  # (B, Q, 1, 3)
+        local = self.fixed.expand(*anchor.shape[:2], -1, -1) * size  # (B, Q, 7, 3)
+        if self.learned is not None:
+            offsets = self.learned(feature).unflatten(-1, (self.config.num_learned, 3))  # (B, Q, P_l, 3)
+            local = torch.cat([local, (offsets.sigmoid() - 0.5) * size], 2)  # (B, Q, P, 3)
+        sin = anchor[..., AnchorIndex.SIN_YAW, None]  # (B, Q, 1)
+        cos = anchor[..., AnchorIndex.COS_YAW, None]
+        norm = torch.sqrt(sin.square() + cos.square()).clamp_min(1e-6)
+        sin, cos = sin / norm, cos / norm
+        x = cos * local[..., 0] - sin * local[..., 1]
+        y = sin * local[..., 0] + cos * local[..., 1]
+        rotated = torch.stack([x, y, local[..., 2]], -1)  # (B, Q, P, 3)
+        return rotated + anchor[:, :, None, AnchorIndex.X : AnchorIndex.Z + 1]
+
+
+@dataclasses.dataclass(frozen=True)
+class PolylineKeyPointsConfig:
+    """Key points of a polyline anchor (online map head).
+
+    Attributes:
+        embed_dims: instance feature channels C.
+        num_points: polyline points L.
+        num_learned: learned BEV offsets per polyline point (metres, tanh-bounded by max_offset).
+        max_offset: largest learned offset in metres.
+        heights: z values (ego frame, metres) at which every BEV point is sampled.
+    """
+
+    embed_dims: int = 256
+    num_points: int = 20
+    num_learned: int = 3
+    max_offset: float = 2.0
+    heights: tuple[float, ...] = (-2.0, -1.0, 0.0, 1.0, 2.0)
+
+    @property
+    def num_keypoints(self) -> int:
+        return self.num_points * self.num_learned * len(self.heights)
+
+
+class PolylineKeyPoints(nn.Module):
+    """Polylines (B, Q, L * 2) + features (B, Q, C) -> key points (B, Q, L * num_learned * len(heights), 3)."""
+
+    def __init__(self, config: PolylineKeyPointsConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.learned = nn.Linear(config.embed_dims, config.num_points * config.num_learned * 2)
+        self.register_buffer("heights", torch.tensor(config.heights, dtype=torch.float32), persistent=False)
+
+    def forward(self, anchor: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        b, q = anchor.shape[:2]
+        points = anchor.reshape(b, q, cfg.num_points, 1, 2)  # (B, Q, L, 1, 2)
+        offsets = self.learned(feature).view(b, q, cfg.num_points, cfg.num_learned, 2)  # (B, Q, L, n, 2)
+        bev = (points + cfg.max_offset * offsets.tanh()).flatten(2, 3)  # (B, Q, L*n, 2)
+        z = self.heights.view(1, 1, 1, -1, 1).expand(b, q, bev.shape[2], -1, 1)  # (B, Q, L*n, Z, 1)
+        bev = bev[:, :, :, None].expand(-1, -1, -1, len(cfg.heights), -1)  # (B, Q, L*n, Z, 2)
+        return torch.cat([bev, z], -1).flatten(2, 3)  # (B, Q, P, 3)
+
+
+def project_points(
+    points: torch.Tensor, lidar2img: torch.Tensor, image_size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project ego-frame points (B, Q, P, 3) into every camera.
+
+    Args:
+        points: (B, Q, P, 3) metres, canonical ego frame.
+        lidar2img: (B, V, 4, 4) ego-to-pixel projections of the input image resolution.
+        image_size: (H, W) of the input images in pixels.
+
+    Returns:
+        uv: (B, V, Q, P, 2) pixel position / (W, H), in (0, 1) inside the image; invalid points are set to -1.
+        valid: (B, V, Q, P) bool, in front of the camera and strictly inside the image.
+    """
+    h, w = image_size
+    homo = torch.cat([points, torch.ones_like(points[..., :1])], -1)  # (B, Q, P, 4)
+    cam = torch.einsum("bvij,bqpj->bvqpi", lidar2img, homo)  # (B, V, Q, P, 4)
+    depth = cam[..., 2]
+    uv = cam[..., :2] / depth.clamp_min(_BEHIND_EPS)[..., None]
+    uv = uv / uv.new_tensor([w, h])
+    valid = (depth > _BEHIND_EPS) & (uv > 0).all(-1) & (uv < 1).all(-1)
+    uv = torch.where(valid[..., None], uv, torch.full_like(uv, _OUTSIDE))
+    return uv, valid
+
+
+@dataclasses.dataclass
+class FeatureTable:
+    """Multi-camera, multi-level features as one channels-last table of pixel rows, built once per frame.
+
+    Every layer of every head samples the same frame, so the (B, V, C, H, W) -> rows copy is paid once.
+
+    Attributes:
+        rows: (B * V * sum_l H_l * W_l, C), level-major, then batch, camera, row, column.
+        batch: B.  cameras: V.  channels: C.
+        shapes: (H_l, W_l) of each level.
+        offsets: first row of each level.
+    """
+
+    rows: torch.Tensor
+    batch: int
+    cameras: int
+    channels: int
+    shapes: tuple[tuple[int, int], ...]
+    offsets: tuple[int, ...]
+
+    @classmethod
+    def from_levels(cls, levels: Sequence[torch.Tensor]) -> FeatureTable:
+        """levels: per level (B, V, C, H_l, W_l), finest first."""
+        if not levels or any(lvl.ndim != 5 for lvl in levels):
+            raise ValueError("FeatureTable.from_levels: expected a non-empty list of (B, V, C, H, W) feature maps")
+        b, v, c = levels[0].shape[:3]
+        if any(tuple(lvl.shape[:3]) != (b, v, c) for lvl in levels):
+            shapes = [tuple(x.shape) for x in levels]
+            raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {shapes}")
+        rows = [lvl.permute(0, 1, 3, 4, 2).reshape(-1, c) for lvl in levels]  # (B*V*H_l*W_l, C)
+        offsets, total = [], 0
+        for r in rows:
+            offsets.append(total)
+            total += r.shape[0]
+        shapes = tuple((int(lvl.shape[-2]), int(lvl.shape[-1])) for lvl in levels)
+        return cls(torch.cat(rows, 0), b, v, c, shapes, tuple(offsets))
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.shapes)
+
+
+def sample_multiview(
+    table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor, max_elements: int = INT32_MAX
+) -> torch.Tensor:
+    """Weighted bilinear sampling of multi-camera, multi-level features (the fast path).
+
+    Bilinear interpolation with zero padding and align_corners=False (grid_sample's convention), written as one
+    weighted sum of gathered pixel rows per (batch, query, group): F.embedding_bag over the 4 neighbours of every
+    projected point in every camera and level, each weighted by attention weight x bilinear coefficient. Indices are
+    int64, so there is no int32 limit; `max_elements` bounds the gathered entries by chunking the queries.
+
+    Args:
+        table: the frame's FeatureTable (C channels).
+        uv: (B, V, Q, P, 2) normalised image coordinates (see project_points).
+        weights: (B, V, Q, L, P, G), already zero for invalid points.
+        max_elements: largest number of gathered (row, weight) entries built at once.
+
+    Returns:
+        (B, Q, C): sum over cameras, levels and points of weight x bilinear sample, per channel group.
+    """
+    b, v, q, p = uv.shape[:4]
+    per_query = b * v * table.num_levels * p * 4 * weights.shape[-1]
+    chunk = max(1, max_elements // max(1, per_query))
+    if q <= chunk:
+        return _sample_chunk(table, uv, weights)
+    parts = [_sample_chunk(table, uv[:, :, i : i + chunk], weights[:, :, i : i + chunk]) for i in range(0, q, chunk)]
+    return torch.cat(parts, 1)
+
+
+def _bilinear_taps(
+    uv: torch.Tensor, shape: tuple[int, int], first_row: int, cameras: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows (B, V, Q, P, 4) and coefficients (B, V, Q, P, 4) of the 4 neighbours; outside pixels get weight 0."""
+    h, w = shape
+    x = uv[..., 0] * w - 0.5  # pixel centres at integer + 0.5 (align_corners=False)
+    y = uv[..., 1] * h - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)  # (B, V, Q, P, 4)
+    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    coef = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    inside = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    rows = first_row + (cameras * h + ys.clamp(0, h - 1).long()) * w + xs.clamp(0, w - 1).long()
+    return rows, coef * inside.to(coef.dtype)
+
+
+def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    b, v, q = uv.shape[:3]
+    c, g = table.channels, weights.shape[-1]
+    cameras = torch.arange(b * v, device=uv.device).view(b, v, 1, 1, 1)  # flat (batch, camera) index
+    rows, coefs = [], []
+    for lvl, (shape, first) in enumerate(zip(table.shapes, table.offsets)):
+        r, coef = _bilinear_taps(uv, shape, first, cameras)
+        rows.append(r)
+        coefs.append(coef[..., None] * weights[:, :, :, lvl, :, None, :])  # (B, V, Q, P, 4, G)
+    rows = torch.stack(rows, 3)  # (B, V, Q, L, P, 4)
+    taps = torch.stack(coefs, 3)  # (B, V, Q, L, P, 4, G)
+    index = rows[..., None] * g + torch.arange(g, device=uv.device)  # (B, V, Q, L, P, 4, G): row of group g
+    index = index.permute(0, 2, 6, 1, 3, 4, 5).reshape(b * q * g, -1)  # (B*Q*G, V*L*P*4)
+    taps = taps.permute(0, 2, 6, 1, 3, 4, 5).reshape(b * q * g, -1)  # (B*Q*G, V*L*P*4)
+    group_rows = table.rows.view(-1, c // g)  # (rows*G, C/G)
+    out = F.embedding_bag(index, group_rows, per_sample_weights=taps, mode="sum")  # (B*Q*G, C/G)
+    return out.view(b, q, c)  # (B, Q, C)
+
+
+def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The naive path: one grid_sample per camera and level, same result as sample_multiview (benchmark baseline)."""
+    b, v, q, p = uv.shape[:4]
+    c, g = levels[0].shape[2], weights.shape[-1]
+    out = uv.new_zeros(b, q, g, c // g)
+    for cam in range(v):
+        grid = 2.0 * uv[:, cam] - 1.0  # (B, Q, P, 2)
+        for lvl, feat in enumerate(levels):
+            sampled = F.grid_sample(feat[:, cam], grid, padding_mode="zeros", align_corners=False)  # (B, C, Q, P)
+            sampled = sampled.view(b, g, c // g, q, p)  # (B, G, C/G, Q, P)
+            out = out + torch.einsum("bgcqp,bqpg->bqgc", sampled, weights[:, cam, :, lvl])  # (B, Q, G, C/G)
+    return out.flatten(2)  # (B, Q, C)
+
+
+def camera_parameters(lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """(B, V, 4, 4) projections -> (B, V, 12): the top 3x4 block with the pixel rows divided by (W, H).
+
+    Dividing by the image size makes the embedding independent of the input resolution.
+    """
+    h, w = image_size
+    scale = lidar2img.new_tensor([1.0 / w, 1.0 / h, 1.0])[:, None]  # (3, 1)
+    return (lidar2img[..., :3, :] * scale).flatten(-2)  # (B, V, 12)
+
+
+class DeformableAggregation(nn.Module):
+    """Instance features (B, Q, C) + key points (B, Q, P, 3) + multi-view features -> aggregated features (B, Q, C)."""
+
+    def __init__(self, config: DeformableConfig) -> None:
+        super().__init__()
+        self.config = config
+        c, g = config.embed_dims, config.num_groups
+        per_camera = config.num_levels * config.num_points * g
+        if config.camera_embed:
+            self.camera_encoder = nn.Sequential(
+                nn.Linear(12, c), nn.ReLU(inplace=True), nn.Linear(c, c), nn.ReLU(inplace=True), nn.LayerNorm(c)
+            )
+            self.weights_fc = nn.Linear(c, per_camera)
+        else:
+            self.camera_encoder = None
+            self.weights_fc = nn.Linear(c, config.num_cameras * per_camera)
+        self.output_proj = nn.Linear(c, c)
+        self.dropout = nn.Dropout(config.dropout)
+        nn.init.normal_(self.weights_fc.weight, std=0.01)  # near-uniform weights at the start
+        nn.init.zeros_(self.weights_fc.bias)
+
+    def forward(
+        self,
+        instance_feature: torch.Tensor,
+        anchor_embed: torch.Tensor,
+        key_points: torch.Tensor,
+        features: FeatureTable,
+        lidar2img: torch.Tensor,
+        image_size: tuple[int, int],
+    ) -> torch.Tensor:
+        """See the module docstring; features = FeatureTable.from_levels(levels), lidar2img (B, V, 4, 4), (H, W)."""
+        self._check(instance_feature, key_points, features, lidar2img)
+        uv, valid = project_points(key_points, lidar2img, image_size)
+        weights = self.attention_weights(instance_feature + anchor_embed, lidar2img, image_size)
+        weights = weights * valid[:, :, :, None, :, None].to(weights.dtype)  # (B, V, Q, L, P, G)
+        out = sample_multiview(features, uv, weights, self.config.max_elements)
+        return self.dropout(self.output_proj(out))
+
+    def attention_weights(
+        self, feature: torch.Tensor, lidar2img: torch.Tensor, image_size: tuple[int, int]
+    ) -> torch.Tensor:
+        """(B, Q, C) -> (B, V, Q, L, P, G), soft-maxed over V x L x P per group."""
+        cfg = self.config
+        b, q = feature.shape[:2]
+        v = lidar2img.shape[1]
+        if self.camera_encoder is not None:
+            cam = self.camera_encoder(camera_parameters(lidar2img, image_size))  # (B, V, C)
+            logits = self.weights_fc(feature[:, None] + cam[:, :, None])  # (B, V, Q, L*P*G)
+            logits = logits.view(b, v, q, cfg.num_levels, cfg.num_points, cfg.num_groups)  # (B, V, Q, L, P, G)
+        else:
+            logits = self.weights_fc(feature).view(b, q, v, cfg.num_levels, cfg.num_points, cfg.num_groups)
+            logits = logits.permute(0, 2, 1, 3, 4, 5)  # (B, V, Q, L, P, G)
+        joint = logits.permute(0, 2, 5, 1, 3, 4).flatten(3)  # (B, Q, G, V*L*P)
+        weights = joint.softmax(-1).view(b, q, cfg.num_groups, v, cfg.num_levels, cfg.num_points)  # (B, Q, G, V, L, P)
+        return weights.permute(0, 3, 1, 4, 5, 2)  # (B, V, Q, L, P, G)
+
+    def _check(
+        self,
+        instance_feature: torch.Tensor,
+        key_points: torch.Tensor,
+        features: FeatureTable,
+        lidar2img: torch.Tensor,
+    ) -> None:
+        cfg = self.config
+        if features.num_levels != cfg.num_levels:
+            raise ValueError(
+                f"DeformableAggregation: expected {cfg.num_levels} feature levels, got {features.num_levels}"
+            )
+        if key_points.shape[2] != cfg.num_points or key_points.shape[-1] != 3:
+            raise ValueError(
+                f"DeformableAggregation: key_points expected (B, Q, {cfg.num_points}, 3), got {tuple(key_points.shape)}"
+            )
+        if lidar2img.shape[-2:] != (4, 4) or tuple(lidar2img.shape[:2]) != (features.batch, features.cameras):
+            raise ValueError(
+                f"DeformableAggregation: lidar2img expected (B={features.batch}, V={features.cameras}, 4, 4), "
+                f"got {tuple(lidar2img.shape)}"
+            )
+        if self.camera_encoder is None and lidar2img.shape[1] != cfg.num_cameras:
+            raise ValueError(f"DeformableAggregation: expected {cfg.num_cameras} cameras, got {lidar2img.shape[1]}")
+        if features.channels != instance_feature.shape[-1]:
+            raise ValueError(
+                f"DeformableAggregation: feature channels {features.channels} != "
+                f"embed_dims {instance_feature.shape[-1]}"
+            )
