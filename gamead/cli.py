@@ -63,10 +63,50 @@ def _run_anchors(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_convert_nuscenes(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("convert-nuscenes", help="convert nuScenes (nuscenes-devkit) into the record store")
+    p.add_argument("--dataroot", required=True, help="nuScenes root (holds v1.0-*/, samples/, maps/, can_bus/)")
+    p.add_argument("--version", default="v1.0-trainval", help="table folder, e.g. v1.0-trainval or v1.0-mini")
+    p.add_argument("--out", required=True, help="record store directory (resumable: finished scenes are skipped)")
+    p.add_argument("--split", default=None, help="only this split (train, val, mini_val, or a splits.json name)")
+    p.add_argument("--workers", type=int, default=1, help="scene-level worker processes")
+    p.add_argument("--image-size", type=int, nargs=2, default=[352, 128], metavar=("W", "H"))
+    p.add_argument("--no-cameras", action="store_true", help="store no images (object-mode records)")
+    p.set_defaults(func=_run_convert_nuscenes)
+
+
+def _run_convert_nuscenes(args: argparse.Namespace) -> int:
+    from gamead.data import nuscenes
+
+    config = nuscenes.ConvertConfig(
+        image_size=None if args.no_cameras else tuple(args.image_size), workers=args.workers
+    )
+    done = nuscenes.convert_nuscenes(args.dataroot, args.version, args.out, config, split=args.split)
+    print(f"converted {len(done)} scenes into {args.out}")
+    return 0
+
+
+def _add_make_nuscenes_fixture(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("make-nuscenes-fixture", help="generate a small dataset in the nuScenes format (for tests)")
+    p.add_argument("out", help="directory to write (becomes a nuScenes dataroot)")
+    p.add_argument("--version", default="v1.0-mini")
+    p.set_defaults(func=_run_make_nuscenes_fixture)
+
+
+def _run_make_nuscenes_fixture(args: argparse.Namespace) -> int:
+    from gamead.data import nuscenes_fixture
+
+    info = nuscenes_fixture.make_nuscenes_fixture(args.out, nuscenes_fixture.FixtureConfig(version=args.version))
+    print(f"wrote {len(info.scenes)} scenes ({', '.join(info.scenes)}) at {info.location} into {info.root}")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
     _add_anchors,
+    _add_convert_nuscenes,
+    _add_make_nuscenes_fixture,
     # -- verbs end --
 ]
 
