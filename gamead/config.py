@@ -1,0 +1,299 @@
+"""Frozen configuration dataclasses, one per component, and the named presets.
+
+Configs are built only at the entry point (`gamead train`, the benches, the tests) and handed down as small pieces:
+the object encoder gets an `ObjectEncoderConfig`, the planner a `PlannerConfig`, and so on. Every GameAD module is
+switched on or off by `ModulesConfig`; all off is the SparseDrive baseline (REFERENCE section 6). A whole
+`ExperimentConfig` round-trips through JSON (`to_dict` / `from_dict`), which is how checkpoints and run directories
+record what produced them.
+
+Presets: `tiny-object` (CPU, trains in minutes), `paper-object` (SparseDrive-S scale head, object input). Others add
+camera presets with `PRESETS[name] = factory`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+from gamead.types import MOTION_STEPS, PLAN_STEPS
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectEncoderConfig:
+    """Object mode: boxes and polylines from the record -> agent and map tokens (REFERENCE section 1, DESIGN).
+
+    Attributes:
+        embed_dim: C, token width.
+        hidden_dim: width of the per-point / per-box MLPs.
+        position_scale: metres that map to 1.0 at the input of the MLPs (positions are divided by it).
+        velocity_scale: m/s that map to 1.0.
+        position_noise: std (m) of Gaussian noise on agent centres while training (0 = off).
+        yaw_noise: std (rad) of noise on agent yaw while training.
+        velocity_noise: std (m/s) of noise on agent velocity while training.
+        drop_prob: probability that a real agent is dropped (masked out) while training.
+        confidence_noise: while training, agent confidence = 1 - |N(0, confidence_noise)| clamped to [0, 1]; 0 keeps
+            the GT confidence of exactly 1.
+    """
+
+    embed_dim: int = 64
+    hidden_dim: int = 64
+    position_scale: float = 50.0
+    velocity_scale: float = 10.0
+    position_noise: float = 0.0
+    yaw_noise: float = 0.0
+    velocity_noise: float = 0.0
+    drop_prob: float = 0.0
+    confidence_noise: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModulesConfig:
+    """Which GameAD modules are on, and their hyper-parameters (paper Method; REFERENCE section 6).
+
+    Attributes:
+        spa: Strategic Payload Adapter refines the k-means plan templates (off: templates as they are).
+        mrsa: Minimax Risk-aware Sparse Attention for the plan queries (off: plain cross-attention to all agents).
+        rces: Risk-Consistent Equilibrium Stabilisation after the planner layers (off: no plan history).
+        rta: Risk-aware Topology Anchoring inside perception (camera mode only; ignored in object mode).
+        top_m: MRSA, agents kept per plan mode.
+        beta: MRSA, weight of the normalised risk prior in the attention logits.
+        risk_tau: risk kernel TTC decay (s).
+        risk_sigma: risk kernel distance decay (m).
+        spa_top_k_agents: SPA, agent tokens in the scene sequence.
+        spa_top_k_map: SPA, map tokens in the scene sequence.
+        spa_layers: SPA decoder layers.
+        rces_history: RCES, number of past chosen plans kept.
+        rces_distance: RCES, "hausdorff" or "euclidean".
+        rces_consistency_weight: RCES, weight of the consistency term in the final mode choice.
+        rces_temperature: RCES, metres that scale the trajectory distance.
+    """
+
+    spa: bool = True
+    mrsa: bool = True
+    rces: bool = True
+    rta: bool = True
+    top_m: int = 8
+    beta: float = 2.0
+    risk_tau: float = 2.0
+    risk_sigma: float = 5.0
+    spa_top_k_agents: int = 16
+    spa_top_k_map: int = 8
+    spa_layers: int = 1
+    rces_history: int = 3
+    rces_distance: str = "hausdorff"
+    rces_consistency_weight: float = 1.0
+    rces_temperature: float = 1.0
+
+    def baseline(self) -> ModulesConfig:
+        """The same settings with every module off: the SparseDrive baseline."""
+        return dataclasses.replace(self, spa=False, mrsa=False, rces=False, rta=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The SparseDrive-style motion and planning head (REFERENCE section 1 "Motion and planning").
+
+    Attributes:
+        embed_dim: C.
+        num_heads: attention heads.
+        num_layers: planner layers (temporal, agent-agent, plan-agent, agent-map, FFN, refine).
+        ffn_dim: hidden width of the FFNs.
+        dropout: attention / FFN dropout.
+        motion_modes: A, motion modes per agent.
+        motion_steps: agent future steps (12 x 0.5 s).
+        plan_modes: plan modes per command (6); P = 3 commands x plan_modes.
+        plan_steps: ego plan steps (6 x 0.5 s).
+        max_agent_keys: agent-agent attention keys, the most confident agents (SparseDrive: 50).
+        max_map_keys: agent-map attention keys, the nearest map elements (SparseDrive: 10).
+        rescore_confidence: collision-aware rescoring, agents with confidence >= this count.
+        ego_box_scale: collision-aware rescoring, ego box enlargement (4.08 x 1.73 m x 1.1).
+        ego_forward_shift: metres the ego box centre sits ahead of the waypoint (the intended 0.5 m).
+        use_ego_status: feed the 10-d ego status to the ego token (off by default, as the paper's comparison).
+    """
+
+    embed_dim: int = 64
+    num_heads: int = 4
+    num_layers: int = 1
+    ffn_dim: int = 128
+    dropout: float = 0.0
+    motion_modes: int = 6
+    motion_steps: int = MOTION_STEPS
+    plan_modes: int = 6
+    plan_steps: int = PLAN_STEPS
+    max_agent_keys: int = 50
+    max_map_keys: int = 10
+    rescore_confidence: float = 0.5
+    ego_box_scale: float = 1.1
+    ego_forward_shift: float = 0.5
+    use_ego_status: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights (REFERENCE section 1 "Losses").
+
+    Attributes:
+        motion_cls: motion mode focal loss weight.
+        motion_reg: motion L1 weight (cumulative trajectories).
+        plan_cls: plan mode focal loss weight.
+        plan_reg: plan L1 weight (per-step offsets).
+        ego_status: 10-d ego status L1 weight.
+        focal_alpha: sigmoid focal loss alpha.
+        focal_gamma: sigmoid focal loss gamma.
+        aux_layers: also supervise every intermediate layer's refine (deep supervision).
+    """
+
+    motion_cls: float = 0.2
+    motion_reg: float = 0.2
+    plan_cls: float = 0.5
+    plan_reg: float = 1.0
+    ego_status: float = 1.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    aux_layers: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and bookkeeping (REFERENCE section 1 "Training").
+
+    Attributes:
+        steps: optimiser steps.
+        batch_size: sequences walked in parallel (per process).
+        lr: peak learning rate.
+        weight_decay: AdamW weight decay.
+        warmup_steps: linear warm-up steps.
+        warmup_ratio: learning-rate factor at step 0 of the warm-up.
+        min_lr_ratio: cosine floor as a fraction of lr.
+        grad_clip: gradient-norm clip.
+        amp: autocast on CUDA (always off on CPU).
+        checkpoint_every: steps between atomic checkpoints (the last step always writes one).
+        log_every: steps between TensorBoard scalars.
+        seed: seed for the model, the sampler and the noise.
+        num_workers: DataLoader workers.
+    """
+
+    steps: int = 300
+    batch_size: int = 4
+    lr: float = 3e-4
+    weight_decay: float = 1e-3
+    warmup_steps: int = 20
+    warmup_ratio: float = 1.0 / 3.0
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 25.0
+    amp: bool = True
+    checkpoint_every: int = 100
+    log_every: int = 10
+    seed: int = 0
+    num_workers: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything one run needs.
+
+    Attributes:
+        name: preset name this config came from (informational).
+        mode: "object" (boxes + polylines -> object encoder) or "camera" (images -> perception).
+        encoder: object encoder settings.
+        planner: motion/planning head settings.
+        modules: GameAD module switches.
+        loss: loss weights.
+        train: optimisation settings.
+        anchors: path of an anchors .npz (gamead.data.anchors); "" = compute from the training data, or the
+            data-free defaults when that fails.
+    """
+
+    name: str = "tiny-object"
+    mode: str = "object"
+    encoder: ObjectEncoderConfig = ObjectEncoderConfig()
+    planner: PlannerConfig = PlannerConfig()
+    modules: ModulesConfig = ModulesConfig()
+    loss: LossConfig = LossConfig()
+    train: TrainConfig = TrainConfig()
+    anchors: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> ExperimentConfig:
+        return _from_dict(ExperimentConfig, data, "config")
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @staticmethod
+    def from_json(text: str) -> ExperimentConfig:
+        return ExperimentConfig.from_dict(json.loads(text))
+
+    def replace(self, **changes: Any) -> ExperimentConfig:
+        """A copy with top-level fields replaced, and `section__field=value` for nested ones (e.g. train__steps=5)."""
+        top = {k: v for k, v in changes.items() if "__" not in k}
+        nested: dict[str, dict[str, Any]] = {}
+        for key, value in changes.items():
+            if "__" in key:
+                section, field = key.split("__", 1)
+                nested.setdefault(section, {})[field] = value
+        for section, fields in nested.items():
+            top[section] = dataclasses.replace(getattr(self, section), **fields)
+        return dataclasses.replace(self, **top)
+
+
+T = TypeVar("T")
+
+
+def _from_dict(cls: type[T], data: dict[str, Any], where: str) -> T:
+    """Build dataclass `cls` from a dict, recursing into nested config dataclasses; unknown keys are an error."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; expected some of {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        default = fields[name].default
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _from_dict(type(default), value, f"{where}.{name}")
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def tiny_object() -> ExperimentConfig:
+    """CPU preset that trains in minutes: C = 64, one planner layer."""
+    return ExperimentConfig(name="tiny-object")
+
+
+def paper_object() -> ExperimentConfig:
+    """SparseDrive-S head scale (C = 256, 8 heads, 3 layers) on object input."""
+    width = 256
+    return ExperimentConfig(
+        name="paper-object",
+        encoder=ObjectEncoderConfig(embed_dim=width, hidden_dim=256, position_noise=0.2, yaw_noise=0.05,
+                                    velocity_noise=0.2, drop_prob=0.05),
+        planner=PlannerConfig(embed_dim=width, num_heads=8, num_layers=3, ffn_dim=1024, dropout=0.1),
+        train=TrainConfig(steps=20000, batch_size=16, lr=3e-4, warmup_steps=500, checkpoint_every=1000,
+                          log_every=50),
+    )  # fmt: skip
+
+
+PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
+    "tiny-object": tiny_object,
+    "paper-object": paper_object,
+}
+"""Named presets. Camera presets are added here by the perception side."""
+
+
+def get_config(name: str) -> ExperimentConfig:
+    """A preset by name, or a config JSON file's path."""
+    if name in PRESETS:
+        return PRESETS[name]()
+    if os.path.isfile(name):
+        return ExperimentConfig.from_json(Path(name).read_text())
+    raise ValueError(f"config: unknown preset {name!r}; expected one of {sorted(PRESETS)} or a .json path")

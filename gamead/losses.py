@@ -1,0 +1,174 @@
+"""Motion and planning losses (REFERENCE section 1 "Losses"), pure functions of tensors.
+
+- Motion: winner-takes-all over the A modes on the cumulative trajectories (the mode with the smallest mean
+  displacement over the valid GT steps wins); sigmoid focal loss on the mode scores (target: the winner), weight 0.2;
+  L1 of the winner against the GT future, weight 0.2. Object mode supervises each agent with its own GT future (there
+  is no detection matching).
+- Planning: the GT command's 6 modes; winner-takes-all on the cumulative plan; focal loss (weight 0.5) on the 6
+  scores; L1 (weight 1.0) of the winner's per-step offsets against the GT offsets (the GT future with the origin
+  prepended, differenced).
+- Ego status: L1 (weight 1.0) of the 10-d prediction.
+
+Everything is masked: padded agents, invalid future steps, zero agents and zero valid steps give finite zeros.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from gamead.config import LossConfig
+from gamead.planning.motion_planner import NUM_COMMANDS, LayerPrediction, PlannerOutput
+from gamead.types import Batch
+
+
+@dataclasses.dataclass
+class LossTerms:
+    """Weighted loss terms (scalars). `total` is their sum (over every supervised layer when aux_layers is on).
+
+    Attributes:
+        motion_cls, motion_reg, plan_cls, plan_reg, ego_status: the final layer's weighted terms.
+        total: the sum that is back-propagated.
+    """
+
+    motion_cls: torch.Tensor
+    motion_reg: torch.Tensor
+    plan_cls: torch.Tensor
+    plan_reg: torch.Tensor
+    ego_status: torch.Tensor
+    total: torch.Tensor
+
+    def scalars(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name).detach()) for f in dataclasses.fields(self)}
+
+
+def sigmoid_focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0
+) -> torch.Tensor:
+    """Element-wise sigmoid focal loss (same shape as logits); target in {0, 1}."""
+    prob = logits.sigmoid()
+    ce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p_t = prob * target + (1 - prob) * (1 - target)
+    alpha_t = alpha * target + (1 - alpha) * (1 - target)
+    return alpha_t * (1 - p_t) ** gamma * ce
+
+
+def winner_index(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The mode with the smallest mean displacement over valid steps.
+
+    pred (..., A, T, 2), gt (..., T, 2), mask (..., T) bool -> (...) int64 (0 where no step is valid).
+    """
+    dist = (pred - gt[..., None, :, :]).norm(dim=-1)  # (..., A, T)
+    m = mask[..., None, :].float()  # (..., 1, T)
+    mean = (dist * m).sum(-1) / m.sum(-1).clamp_min(1.0)  # (..., A)
+    return mean.argmin(-1) if mean.shape[-1] else torch.zeros(mean.shape[:-1], dtype=torch.long)
+
+
+def _gather_mode(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (..., A, T, 2), index (...) -> (..., T, 2)."""
+    idx = index[..., None, None, None].expand(*index.shape, 1, *x.shape[-2:])  # (..., 1, T, 2)
+    return x.gather(-3, idx).squeeze(-3)
+
+
+def _one_hot(index: torch.Tensor, num: int, dtype: torch.dtype) -> torch.Tensor:
+    return torch.nn.functional.one_hot(index, num).to(dtype) if num else index.new_zeros(*index.shape, 0).to(dtype)
+
+
+def motion_loss(
+    motion: torch.Tensor,
+    score: torch.Tensor,
+    gt: torch.Tensor,
+    gt_mask: torch.Tensor,
+    agent_mask: torch.Tensor,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unweighted (focal classification, L1 regression) of the agents' motion modes.
+
+    motion (B, N, A, T, 2), score (B, N, A), gt (B, N, T, 2), gt_mask (B, N, T), agent_mask (B, N).
+    Classification is averaged over supervised agents (real, with >= 1 valid step); regression over valid steps.
+    """
+    step_mask = gt_mask & agent_mask[..., None]  # (B, N, T)
+    supervised = step_mask.any(-1)  # (B, N)
+    win = winner_index(motion, gt, step_mask)  # (B, N)
+    target = _one_hot(win, motion.shape[2], score.dtype)  # (B, N, A)
+    focal = sigmoid_focal_loss(score, target, alpha, gamma).sum(-1)  # (B, N)
+    cls = (focal * supervised).sum() / supervised.sum().clamp_min(1)
+    err = (_gather_mode(motion, win) - gt).abs().sum(-1)  # (B, N, T)
+    reg = (err * step_mask).sum() / step_mask.sum().clamp_min(1)
+    return cls, reg
+
+
+def command_modes(x: torch.Tensor, command: torch.Tensor, modes: int) -> torch.Tensor:
+    """Select the command's modes from a command-major P axis: x (B, P, ...) -> (B, modes, ...)."""
+    b = x.shape[0]
+    by = x.view(b, NUM_COMMANDS, modes, *x.shape[2:])  # (B, 3, modes, ...)
+    return by[torch.arange(b, device=x.device), command.clamp(0, NUM_COMMANDS - 1)]
+
+
+def offsets_of(traj: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step offsets of a trajectory (..., T, 2) from the origin, and their validity (both ends valid)."""
+    prev = torch.cat([torch.zeros_like(traj[..., :1, :]), traj[..., :-1, :]], -2)  # (..., T, 2)
+    prev_mask = torch.cat([torch.ones_like(mask[..., :1]), mask[..., :-1]], -1)  # (..., T)
+    return traj - prev, mask & prev_mask
+
+
+def plan_loss(
+    pred: LayerPrediction,
+    gt: torch.Tensor,
+    gt_mask: torch.Tensor,
+    command: torch.Tensor,
+    modes: int,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unweighted (focal classification, L1 offset regression) of the GT command's plan modes.
+
+    pred.plan / plan_offsets (B, P, T, 2), plan_score (B, P); gt (B, T, 2); gt_mask (B, T); command (B,).
+    Samples without a valid GT step are not supervised.
+    """
+    plans = command_modes(pred.plan, command, modes)  # (B, modes, T, 2)
+    offsets = command_modes(pred.plan_offsets, command, modes)
+    scores = command_modes(pred.plan_score, command, modes)  # (B, modes)
+    supervised = gt_mask.any(-1)  # (B,)
+    win = winner_index(plans, gt, gt_mask)  # (B,)
+    target = _one_hot(win, modes, scores.dtype)
+    focal = sigmoid_focal_loss(scores, target, alpha, gamma).sum(-1)  # (B,)
+    cls = (focal * supervised).sum() / supervised.sum().clamp_min(1)
+    gt_off, off_mask = offsets_of(gt, gt_mask)  # (B, T, 2), (B, T)
+    err = (_gather_mode(offsets, win) - gt_off).abs().sum(-1)  # (B, T)
+    reg = (err * off_mask).sum() / off_mask.sum().clamp_min(1)
+    return cls, reg
+
+
+def ego_status_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean L1 over (B, 10); 0 for an empty batch."""
+    return (pred - gt).abs().mean() if pred.numel() else pred.sum()
+
+
+def layer_losses(pred: LayerPrediction, batch: Batch, modes: int, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """The four weighted motion/plan terms of one refine."""
+    m_cls, m_reg = motion_loss(
+        pred.motion, pred.motion_score, batch.agent_future, batch.agent_future_mask, batch.agent_mask,
+        cfg.focal_alpha, cfg.focal_gamma,
+    )  # fmt: skip
+    p_cls, p_reg = plan_loss(
+        pred, batch.ego_future, batch.ego_future_mask, batch.command, modes, cfg.focal_alpha, cfg.focal_gamma
+    )
+    return {
+        "motion_cls": cfg.motion_cls * m_cls,
+        "motion_reg": cfg.motion_reg * m_reg,
+        "plan_cls": cfg.plan_cls * p_cls,
+        "plan_reg": cfg.plan_reg * p_reg,
+    }
+
+
+def compute_losses(out: PlannerOutput, batch: Batch, plan_modes: int, cfg: LossConfig) -> LossTerms:
+    """All terms for one batch: the final layer's (and every earlier layer's when cfg.aux_layers) plus ego status."""
+    layers = out.layers if cfg.aux_layers else out.layers[-1:]
+    per_layer = [layer_losses(pred, batch, plan_modes, cfg) for pred in layers]
+    ego = cfg.ego_status * ego_status_loss(out.ego_status, batch.ego_status)
+    total = ego + sum(sum(terms.values()) for terms in per_layer)
+    final = per_layer[-1]
+    return LossTerms(ego_status=ego, total=total, **final)

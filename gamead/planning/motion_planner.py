@@ -1,0 +1,666 @@
+"""The SparseDrive-style motion and planning head that composes SPA, MRSA and RCES.
+
+REFERENCE section 1 ("Motion and planning") and section 6 (where GameAD's modules sit), paper Method:
+
+1. Queries. One query per agent (its token) and one per plan mode: Q_P (B, P, C) = ego feature + embedding of plan
+   mode p's trajectory (P = 3 commands x 6 modes), from the first layer on (section 6). Mode queries of the agents come
+   from the k-means motion anchors (6 per class x 12 steps in the agent's own frame); the plan trajectories from the
+   k-means planning anchors (6 per command), refined by SPA into scene-conditioned anchors when SPA is on.
+2. L layers of: temporal attention (to the slot's previous-frame agent and ego features, carried in an explicit
+   `PlannerMemory`), agent-agent attention (keys: the most confident agents + the ego), plan-agent attention (MRSA with
+   the minimax risk matrix of the current plan and motion estimates when on; plain cross-attention to every agent when
+   off), agent-map attention (the nearest map elements), FFN, each with a residual and LayerNorm; then a refine into
+   motion offsets (B, N, A, 12, 2) -> cumsum, motion scores, plan offsets (B, P, 6, 2) -> cumsum, plan scores.
+3. RCES after the layers (when on): history plan queries fused into the matching candidates and a consistency term
+   added to the plan scores; the final plan is re-read from the stabilised queries.
+4. Post-processing: the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x 1.73 m x 1.1 placed 0.5 m
+   ahead of each waypoint along its heading, against agents with confidence >= 0.5 along their most likely motion;
+   a colliding mode gets -999 unless every mode collides), the best-scoring mode is the chosen plan.
+
+Temporal state goes in and comes out: `outputs, memory = planner(tokens, batch, memory)`; a slot whose
+`batch.is_first` is True starts from empty memory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+from gamead import geometry
+from gamead.config import ModulesConfig, PlannerConfig
+from gamead.planning.object_encoder import ObjectTokens
+from gamead.types import EGO_STATUS_DIM, HISTORY_STEPS, KEYFRAME_DT, Batch, Command, EgoStatusIndex
+
+NUM_COMMANDS = len(Command)
+RESCORE_EGO_LENGTH = 4.08
+"""Ego box length (m) of collision-aware rescoring (REFERENCE section 1 post-processing)."""
+RESCORE_EGO_WIDTH = 1.73
+"""Ego box width (m) of collision-aware rescoring."""
+COLLISION_PENALTY = -999.0
+"""Score given to a colliding plan mode (unless every mode collides)."""
+POSITION_SCALE = 50.0
+"""Metres mapped to 1.0 before position embeddings."""
+
+
+# --- typed outputs and memory -------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class LayerPrediction:
+    """One refine's predictions, all in the current ego frame.
+
+    Attributes:
+        motion: (B, N, A, Tm, 2) agent future positions per mode (cumulative).
+        motion_score: (B, N, A) logits.
+        plan: (B, P, Tp, 2) ego plan per mode (cumulative), P = commands x modes, command-major.
+        plan_offsets: (B, P, Tp, 2) the per-step offsets whose cumsum is `plan`.
+        plan_score: (B, P) logits.
+    """
+
+    motion: torch.Tensor
+    motion_score: torch.Tensor
+    plan: torch.Tensor
+    plan_offsets: torch.Tensor
+    plan_score: torch.Tensor
+
+
+@dataclasses.dataclass
+class PlannerOutput:
+    """What the head returns.
+
+    Attributes:
+        layers: every supervised refine, first layer first; `layers[-1]` is the final (stabilised when RCES is on).
+        ego_status: (B, 10) predicted ego status (EgoStatusIndex layout).
+        templates: (B, P, Tp, 2) the plan anchors the queries were seeded with (SPA-refined when SPA is on).
+        command_plans: (B, modes, Tp, 2) the command's modes after post-processing.
+        command_scores: (B, modes) rescored logits (COLLISION_PENALTY for colliding modes).
+        chosen_index: (B,) int64 index into P of the chosen mode.
+        plan: (B, Tp, 2) the chosen plan.
+        attention: (B, P, N) head-averaged plan-to-agent attention of the last layer.
+        risk: (B, P, N) the last layer's risk matrix (zeros when MRSA is off).
+    """
+
+    layers: list[LayerPrediction]
+    ego_status: torch.Tensor
+    templates: torch.Tensor
+    command_plans: torch.Tensor
+    command_scores: torch.Tensor
+    chosen_index: torch.Tensor
+    plan: torch.Tensor
+    attention: torch.Tensor
+    risk: torch.Tensor
+
+    @property
+    def final(self) -> LayerPrediction:
+        return self.layers[-1]
+
+
+@dataclasses.dataclass
+class PlannerMemory:
+    """Per batch slot, detached: the previous frame's agent and ego features, and RCES's plan history.
+
+    Attributes:
+        agent_feat: (B, N', C) previous frame's agent queries.
+        agent_mask: (B, N') bool.
+        ego_feat: (B, C) previous frame's chosen plan query.
+        ego_valid: (B,) bool.
+        plan: RCES's PlanMemory, or None when RCES is off.
+    """
+
+    agent_feat: torch.Tensor
+    agent_mask: torch.Tensor
+    ego_feat: torch.Tensor
+    ego_valid: torch.Tensor
+    plan: Any = None
+
+    @staticmethod
+    def empty(batch_size: int, dim: int, device: torch.device | str) -> PlannerMemory:
+        return PlannerMemory(
+            agent_feat=torch.zeros(batch_size, 0, dim, device=device),
+            agent_mask=torch.zeros(batch_size, 0, dtype=torch.bool, device=device),
+            ego_feat=torch.zeros(batch_size, dim, device=device),
+            ego_valid=torch.zeros(batch_size, dtype=torch.bool, device=device),
+        )
+
+    def reset(self, is_first: torch.Tensor) -> PlannerMemory:
+        """A copy with the slots where `is_first` (B,) is True emptied (RCES's plan memory is reset by RCES)."""
+        keep = ~is_first.to(self.agent_mask.device)
+        return dataclasses.replace(self, agent_mask=self.agent_mask & keep[:, None], ego_valid=self.ego_valid & keep)
+
+    def to_state(self) -> dict[str, Any]:
+        """Plain tensors (and None) for checkpoints loadable with torch.load(weights_only=True)."""
+        state: dict[str, Any] = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "plan"}
+        state["plan"] = None if self.plan is None else dataclasses.asdict(self.plan)
+        return state
+
+    @staticmethod
+    def from_state(state: dict[str, Any], plan_cls: type | None = None) -> PlannerMemory:
+        plan = state.get("plan")
+        if plan is not None:
+            if plan_cls is None:
+                raise ValueError("PlannerMemory.from_state: the state holds RCES plan memory but RCES is off")
+            plan = plan_cls(**plan)
+        return PlannerMemory(
+            agent_feat=state["agent_feat"],
+            agent_mask=state["agent_mask"],
+            ego_feat=state["ego_feat"],
+            ego_valid=state["ego_valid"],
+            plan=plan,
+        )
+
+    def detach(self) -> PlannerMemory:
+        plan = self.plan
+        if plan is not None:
+            plan = type(plan)(
+                **{k: v.detach() if torch.is_tensor(v) else v for k, v in dataclasses.asdict(plan).items()}
+            )
+        return PlannerMemory(self.agent_feat.detach(), self.agent_mask, self.ego_feat.detach(), self.ego_valid, plan)
+
+
+# --- building blocks ----------------------------------------------------------------------------------------------
+
+
+def mlp(inp: int, hidden: int, out: int, layers: int = 2) -> nn.Sequential:
+    """Linear-ReLU-LayerNorm blocks and a final Linear."""
+    mods: list[nn.Module] = []
+    width = inp
+    for _ in range(layers - 1):
+        mods += [nn.Linear(width, hidden), nn.ReLU(), nn.LayerNorm(hidden)]
+        width = hidden
+    mods.append(nn.Linear(width, out))
+    return nn.Sequential(*mods)
+
+
+class MaskedAttention(nn.Module):
+    """Multi-head cross-attention with a learned null key, so zero valid keys (no agents, no map) give no NaN."""
+
+    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.null = nn.Parameter(torch.zeros(1, 1, dim))
+
+    def forward(
+        self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, key_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """query (B, Q, C), key/value (B, K, C), key_mask (B, K) bool True = attend -> (B, Q, C)."""
+        b = query.shape[0]
+        null = self.null.expand(b, 1, -1)  # (B, 1, C)
+        key = torch.cat([null, key], 1)  # (B, K + 1, C)
+        value = torch.cat([null, value], 1)
+        ignore = torch.cat([key_mask.new_zeros(b, 1), ~key_mask], 1)  # (B, K + 1)
+        out, _ = self.attn(query, key, value, key_padding_mask=ignore, need_weights=False)
+        return out
+
+
+class ResidualNorm(nn.Module):
+    """x + sublayer output, then LayerNorm."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return self.norm(x + delta)
+
+
+def build_plan_attention(planner: PlannerConfig, modules: ModulesConfig) -> nn.Module:
+    """MRSA when `modules.mrsa`, else plain cross-attention over every agent (the SparseDrive baseline)."""
+    from gamead.planning import sparse_attention
+
+    cfg = sparse_attention.MRSAConfig(
+        embed_dim=planner.embed_dim,
+        num_heads=planner.num_heads,
+        top_m=modules.top_m,
+        beta=modules.beta,
+        dropout=planner.dropout,
+        ffn_dim=planner.ffn_dim,
+    )
+    if modules.mrsa:
+        return sparse_attention.MinimaxRiskSparseAttention(cfg)
+    return sparse_attention.PlainCrossAttention(cfg)
+
+
+def topk_mask(score: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, N) bool: the `k` highest-scoring valid entries of each row (all valid ones when fewer)."""
+    n = score.shape[1]
+    if n <= k:
+        return mask
+    masked = torch.where(mask, score, torch.full_like(score, -torch.inf))
+    idx = masked.topk(k, dim=1).indices  # (B, k)
+    keep = torch.zeros_like(mask).scatter(1, idx, True)
+    return keep & mask
+
+
+# --- one planner layer --------------------------------------------------------------------------------------------
+
+
+class PlannerLayer(nn.Module):
+    """Temporal, agent-agent, plan-agent (MRSA / plain), agent-map attention and FFNs, each residual + LayerNorm."""
+
+    def __init__(self, cfg: PlannerConfig, modules: ModulesConfig) -> None:
+        super().__init__()
+        c, h, d = cfg.embed_dim, cfg.num_heads, cfg.dropout
+        self.agent_temporal = MaskedAttention(c, h, d)
+        self.plan_temporal = MaskedAttention(c, h, d)
+        self.agent_agent = MaskedAttention(c, h, d)
+        self.plan_agent = build_plan_attention(cfg, modules)
+        self.agent_map = MaskedAttention(c, h, d)
+        self.plan_map = MaskedAttention(c, h, d)
+        self.agent_ffn = mlp(c, cfg.ffn_dim, c)
+        self.plan_ffn = mlp(c, cfg.ffn_dim, c)
+        self.agent_norms = nn.ModuleList([ResidualNorm(c) for _ in range(4)])
+        self.plan_norms = nn.ModuleList([ResidualNorm(c) for _ in range(3)])
+
+    def forward(self, state: _LayerInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (agent queries (B, N, C), plan queries (B, P, C), attention (B, P, N))."""
+        s = state
+        mem_kv = torch.cat([s.memory.agent_feat, s.memory.ego_feat[:, None]], 1)  # (B, N' + 1, C)
+        mem_mask = torch.cat([s.memory.agent_mask, s.memory.ego_valid[:, None]], 1)
+        a, p = s.agent_q, s.plan_q
+        an, pn = self.agent_norms, self.plan_norms
+        a = an[0](a, self.agent_temporal(a + s.agent_pe, mem_kv, mem_kv, mem_mask))
+        p = pn[0](p, self.plan_temporal(p, mem_kv, mem_kv, mem_mask))
+        keys = torch.cat([a + s.agent_pe, s.ego_tok[:, None]], 1)  # (B, N + 1, C)
+        values = torch.cat([a, s.ego_tok[:, None]], 1)
+        key_mask = torch.cat([s.agent_key_mask, s.agent_key_mask.new_ones(a.shape[0], 1)], 1)
+        a = an[1](a, self.agent_agent(a + s.agent_pe, keys, values, key_mask))
+        p, attn = self.plan_agent(p, a + s.agent_pe, a, s.risk, s.agent_mask)  # residual + norm + FFN inside
+        map_keys = s.map_feat + s.map_pe
+        a = an[2](a, self.agent_map(a + s.agent_pe, map_keys, s.map_feat, s.map_key_mask))
+        p = pn[1](p, self.plan_map(p, map_keys, s.map_feat, s.map_key_mask))
+        a = an[3](a, self.agent_ffn(a))
+        p = pn[2](p, self.plan_ffn(p))
+        return a * s.agent_mask[..., None], p, attn
+
+
+@dataclasses.dataclass
+class _LayerInputs:
+    agent_q: torch.Tensor  # (B, N, C)
+    plan_q: torch.Tensor  # (B, P, C)
+    ego_tok: torch.Tensor  # (B, C)
+    agent_pe: torch.Tensor  # (B, N, C)
+    agent_mask: torch.Tensor  # (B, N)
+    agent_key_mask: torch.Tensor  # (B, N)
+    map_feat: torch.Tensor  # (B, K, C)
+    map_pe: torch.Tensor  # (B, K, C)
+    map_key_mask: torch.Tensor  # (B, K)
+    memory: PlannerMemory
+    risk: torch.Tensor  # (B, P, N)
+
+
+class Refine(nn.Module):
+    """Queries -> motion offsets (agent frame) -> cumsum -> ego frame, motion scores, plan offsets -> cumsum, scores."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        c = cfg.embed_dim
+        self.cfg = cfg
+        self.motion_reg = mlp(c, c, cfg.motion_steps * 2, 3)
+        self.motion_cls = mlp(c, c, 1, 2)
+        self.plan_reg = mlp(c, c, cfg.plan_steps * 2, 3)
+        self.plan_cls = mlp(c, c, 1, 2)
+
+    def forward(
+        self, agent_mode_q: torch.Tensor, plan_q: torch.Tensor, agent_pos: torch.Tensor, agent_yaw: torch.Tensor
+    ) -> LayerPrediction:
+        """agent_mode_q (B, N, A, C), plan_q (B, P, C), agent pose (B, N, 2) + (B, N) -> LayerPrediction."""
+        b, n, a, _ = agent_mode_q.shape
+        local = self.motion_reg(agent_mode_q).view(b, n, a, self.cfg.motion_steps, 2).cumsum(-2)  # (B, N, A, T, 2)
+        motion = geometry.from_frame(local, _pose(agent_pos, agent_yaw)[:, :, None, None])  # (B, N, A, T, 2)
+        offsets = self.plan_reg(plan_q).view(b, plan_q.shape[1], self.cfg.plan_steps, 2)  # (B, P, T, 2)
+        return LayerPrediction(
+            motion=motion,
+            motion_score=self.motion_cls(agent_mode_q).squeeze(-1),  # (B, N, A)
+            plan=offsets.cumsum(-2),
+            plan_offsets=offsets,
+            plan_score=self.plan_cls(plan_q).squeeze(-1),  # (B, P)
+        )
+
+
+def _pose(pos: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    return torch.cat([pos, yaw[..., None]], -1)  # (..., 3)
+
+
+def ego_motion_from_history(batch: Batch) -> torch.Tensor:
+    """(B, 10) ego status in EgoStatusIndex layout derived from the ego history alone (velocity, yaw rate).
+
+    The current position is the origin; the newest history point (index -1) is 0.5 s earlier. Used when the model is
+    not given the recorded ego status (the paper's fair-comparison setting).
+    """
+    hist, valid = batch.ego_history, batch.ego_history_mask  # (B, H, 2), (B, H)
+    out = hist.new_zeros(hist.shape[0], EGO_STATUS_DIM)
+    vel = -hist[:, -1] / KEYFRAME_DT  # (B, 2)
+    has = valid[:, -1:].float()
+    out[:, EgoStatusIndex.VEL_X] = vel[:, 0] * has[:, 0]
+    out[:, EgoStatusIndex.VEL_Y] = vel[:, 1] * has[:, 0]
+    prev = hist[:, -1] - hist[:, -2]  # (B, 2) displacement one step earlier
+    both = (valid[:, -1] & valid[:, -2]).float()
+    turn = geometry.wrap_angle(torch.atan2(-hist[:, -1, 1], -hist[:, -1, 0]) - torch.atan2(prev[:, 1], prev[:, 0]))
+    moving = ((prev.norm(dim=-1) > 0.1) & (hist[:, -1].norm(dim=-1) > 0.1)).float()
+    out[:, EgoStatusIndex.RATE_Z] = turn / KEYFRAME_DT * both * moving
+    return out
+
+
+# --- the head -----------------------------------------------------------------------------------------------------
+
+
+class MotionPlanner(nn.Module):
+    """The motion + planning head (module docstring). `forward(tokens, batch, memory) -> (PlannerOutput, memory)`.
+
+    Args:
+        cfg: head settings.
+        modules: GameAD switches (spa, mrsa, rces) and their settings.
+        motion_anchors: (classes, A, Tm, 2) k-means agent futures in the agent's own frame.
+        plan_anchors: (commands, modes, Tp, 2) k-means ego futures per Command, ego frame.
+    """
+
+    def __init__(
+        self, cfg: PlannerConfig, modules: ModulesConfig, motion_anchors: torch.Tensor, plan_anchors: torch.Tensor
+    ) -> None:
+        super().__init__()
+        _check_anchors(cfg, motion_anchors, plan_anchors)
+        self.cfg, self.modules_cfg = cfg, modules
+        c = cfg.embed_dim
+        self.register_buffer("motion_anchors", motion_anchors.float().clone())
+        self.register_buffer("plan_anchors", plan_anchors.float().clone())
+        ego_in = HISTORY_STEPS * 3 + (EGO_STATUS_DIM if cfg.use_ego_status else 0)
+        self.ego_encoder = mlp(ego_in, c, c)
+        self.ego_embed = nn.Parameter(torch.zeros(c))
+        self.pos_embed = mlp(2, c, c)
+        self.plan_mode_embed = mlp(cfg.plan_steps * 2, c, c)
+        self.motion_mode_embed = mlp(cfg.motion_steps * 2, c, c)
+        self.layers = nn.ModuleList([PlannerLayer(cfg, modules) for _ in range(cfg.num_layers)])
+        self.refines = nn.ModuleList([Refine(cfg) for _ in range(cfg.num_layers)])
+        self.ego_status_head = mlp(c, c, EGO_STATUS_DIM)
+        self.spa = _build_spa(cfg, modules) if modules.spa else None
+        self.rces = _build_rces(cfg, modules) if modules.rces else None
+        self.risk_cfg = _risk_config(modules) if modules.mrsa else None
+
+    def empty_memory(self, batch_size: int, device: torch.device | str) -> PlannerMemory:
+        memory = PlannerMemory.empty(batch_size, self.cfg.embed_dim, device)
+        if self.rces is not None:
+            from gamead.planning.equilibrium import PlanMemory
+
+            memory.plan = PlanMemory.empty(
+                batch_size, self.modules_cfg.rces_history, self.cfg.plan_steps, self.cfg.embed_dim, device
+            )
+        return memory
+
+    def forward(
+        self, tokens: ObjectTokens, batch: Batch, memory: PlannerMemory | None = None
+    ) -> tuple[PlannerOutput, PlannerMemory]:
+        b = batch.batch_size
+        if memory is None:
+            memory = self.empty_memory(b, tokens.agent_feat.device)
+        memory = memory.reset(batch.is_first)
+        ego_tok = self._ego_token(batch)  # (B, C)
+        templates = self._templates(tokens, batch, b)  # (B, P, T, 2)
+        plan_q = ego_tok[:, None] + self.plan_mode_embed(templates.flatten(-2) / 10.0)  # (B, P, C)
+        inputs = self._layer_inputs(tokens, ego_tok, plan_q, memory)
+        mode_q = self.motion_mode_embed(self._agent_anchors(tokens).flatten(-2) / 10.0)  # (B, N, A, C)
+        plan_est = templates.detach()
+        motion_est = self._anchor_motion(tokens)
+        agent_q, layers, attn, risk = tokens.agent_feat, [], None, None
+        for layer, refine in zip(self.layers, self.refines, strict=True):
+            inputs.risk = risk = self._risk(plan_est, motion_est, tokens)
+            agent_q, plan_q, attn = layer(dataclasses.replace(inputs, agent_q=agent_q, plan_q=plan_q))
+            pred = refine(agent_q[:, :, None] + mode_q, plan_q, tokens.agent_pos, tokens.agent_yaw)
+            layers.append(pred)
+            plan_est, motion_est = pred.plan.detach(), pred.motion.detach()
+        consistency = torch.zeros_like(layers[-1].plan_score)  # (B, P)
+        if self.rces is not None:
+            plan_q, layers[-1], consistency = self._stabilise(
+                plan_q, agent_q[:, :, None] + mode_q, layers[-1], tokens, batch, memory
+            )
+        out = self._post_process(layers, plan_q, templates, attn, risk, consistency, tokens, batch)
+        return out, self._next_memory(memory, agent_q, tokens, plan_q, out, batch)
+
+    # -- pieces of forward --
+
+    def _ego_token(self, batch: Batch) -> torch.Tensor:
+        hist = batch.ego_history / 10.0 * batch.ego_history_mask[..., None]  # (B, H, 2)
+        parts = [hist.flatten(1), batch.ego_history_mask.float()]  # (B, 2H), (B, H)
+        if self.cfg.use_ego_status:
+            parts.append(batch.ego_status)
+        return self.ego_encoder(torch.cat(parts, -1)) + self.ego_embed  # (B, C)
+
+    def _templates(self, tokens: ObjectTokens, batch: Batch, b: int) -> torch.Tensor:
+        """The plan anchors (B, P, T, 2), refined by SPA when it is on."""
+        templates = self.plan_anchors.flatten(0, 1)[None].expand(b, -1, -1, -1)  # (B, P, T, 2)
+        if self.spa is None:
+            return templates
+        ego = batch.ego_status if self.cfg.use_ego_status else ego_motion_from_history(batch)
+        return self.spa(
+            templates,
+            ego,
+            tokens.agent_feat,
+            _proximity_score(tokens.agent_pos, tokens.agent_confidence),
+            tokens.agent_mask,
+            tokens.map_feat,
+            _proximity_score(tokens.map_centre, tokens.map_mask.float()),
+            tokens.map_mask,
+        )
+
+    def _layer_inputs(
+        self, tokens: ObjectTokens, ego_tok: torch.Tensor, plan_q: torch.Tensor, memory: PlannerMemory
+    ) -> _LayerInputs:
+        agent_score = _proximity_score(tokens.agent_pos, tokens.agent_confidence)
+        map_score = _proximity_score(tokens.map_centre, tokens.map_mask.float())
+        b, n = tokens.agent_mask.shape
+        return _LayerInputs(
+            agent_q=tokens.agent_feat,
+            plan_q=plan_q,
+            ego_tok=ego_tok,
+            agent_pe=self.pos_embed(tokens.agent_pos / POSITION_SCALE),
+            agent_mask=tokens.agent_mask,
+            agent_key_mask=topk_mask(agent_score, tokens.agent_mask, self.cfg.max_agent_keys),
+            map_feat=tokens.map_feat,
+            map_pe=self.pos_embed(tokens.map_centre / POSITION_SCALE),
+            map_key_mask=topk_mask(map_score, tokens.map_mask, self.cfg.max_map_keys),
+            memory=memory,
+            risk=plan_q.new_zeros(b, plan_q.shape[1], n),
+        )
+
+    def _agent_anchors(self, tokens: ObjectTokens) -> torch.Tensor:
+        """(B, N, A, Tm, 2) each agent's class motion anchors, in its own frame."""
+        return self.motion_anchors[tokens.agent_class]  # (B, N, A, T, 2)
+
+    def _anchor_motion(self, tokens: ObjectTokens) -> torch.Tensor:
+        """(B, N, A, Tm, 2) the class motion anchors moved into the ego frame (the first risk matrix's motion)."""
+        return geometry.from_frame(
+            self._agent_anchors(tokens), _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None, None]
+        )
+
+    def _risk(self, plan: torch.Tensor, motion: torch.Tensor, tokens: ObjectTokens) -> torch.Tensor:
+        """(B, P, N) minimax risk of the current estimates (zeros, not computed, when MRSA is off)."""
+        if self.risk_cfg is None:
+            return plan.new_zeros(plan.shape[0], plan.shape[1], motion.shape[1])
+        from gamead.planning.risk import risk_matrix
+
+        return risk_matrix(plan, motion, tokens.agent_pos, tokens.agent_confidence, tokens.agent_mask, self.risk_cfg)
+
+    def _stabilise(
+        self,
+        plan_q: torch.Tensor,
+        agent_mode_q: torch.Tensor,
+        last: LayerPrediction,
+        tokens: ObjectTokens,
+        batch: Batch,
+        memory: PlannerMemory,
+    ) -> tuple[torch.Tensor, LayerPrediction, torch.Tensor]:
+        """RCES: fuse history into the candidates and re-read the plan from the stabilised queries.
+
+        Returns (queries (B, P, C), the re-read prediction, the consistency term (B, P) of the mode choice). The
+        consistency term is added only when choosing a mode, not to the supervised scores: it is a distance in metres
+        and would otherwise swamp the focal loss.
+        """
+        fused, score = self.rces(
+            plan_q, last.plan, last.plan_score, batch.command, batch.ego_pose, batch.timestamp, memory.plan,
+            batch.is_first,
+        )  # fmt: skip
+        pred = self.refines[-1](agent_mode_q, fused, tokens.agent_pos, tokens.agent_yaw)
+        pred.motion, pred.motion_score = last.motion, last.motion_score
+        return fused, pred, (score - last.plan_score).detach()
+
+    def _post_process(
+        self,
+        layers: list[LayerPrediction],
+        plan_q: torch.Tensor,
+        templates: torch.Tensor,
+        attn: torch.Tensor,
+        risk: torch.Tensor,
+        consistency: torch.Tensor,
+        tokens: ObjectTokens,
+        batch: Batch,
+    ) -> PlannerOutput:
+        final = layers[-1]
+        plans, scores, index = select_plan(final, tokens, batch.command, self.cfg, consistency)
+        chosen = plans.gather(1, index[:, None, None, None].expand(-1, 1, *plans.shape[2:]))[:, 0]  # (B, T, 2)
+        return PlannerOutput(
+            layers=layers,
+            ego_status=self.ego_status_head(plan_q.mean(1)),
+            templates=templates,
+            command_plans=plans,
+            command_scores=scores,
+            chosen_index=batch.command * self.cfg.plan_modes + index,
+            plan=chosen,
+            attention=attn,
+            risk=risk,
+        )
+
+    def _next_memory(
+        self,
+        memory: PlannerMemory,
+        agent_q: torch.Tensor,
+        tokens: ObjectTokens,
+        plan_q: torch.Tensor,
+        out: PlannerOutput,
+        batch: Batch,
+    ) -> PlannerMemory:
+        idx = out.chosen_index[:, None, None].expand(-1, 1, plan_q.shape[-1])  # (B, 1, C)
+        chosen_q = plan_q.gather(1, idx)[:, 0].detach()  # (B, C)
+        plan_memory = None
+        if self.rces is not None:
+            plan_memory = self.rces.update(
+                memory.plan, out.plan.detach(), chosen_q, batch.command, batch.ego_pose, batch.timestamp,
+                batch.is_first,
+            )  # fmt: skip
+        return PlannerMemory(
+            agent_feat=agent_q.detach(),
+            agent_mask=tokens.agent_mask,
+            ego_feat=chosen_q,
+            ego_valid=torch.ones_like(memory.ego_valid),
+            plan=plan_memory,
+        ).detach()
+
+
+def _proximity_score(pos: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """(B, N) ranking score for the top-K selections: confidence, preferring near entries (object mode has no score)."""
+    return confidence / (1.0 + pos.norm(dim=-1) / 10.0)
+
+
+def _check_anchors(cfg: PlannerConfig, motion: torch.Tensor, plan: torch.Tensor) -> None:
+    if motion.dim() != 4 or tuple(motion.shape[1:]) != (cfg.motion_modes, cfg.motion_steps, 2):
+        raise ValueError(
+            f"anchors.motion: expected (classes, {cfg.motion_modes}, {cfg.motion_steps}, 2), got {tuple(motion.shape)}"
+        )
+    if tuple(plan.shape) != (NUM_COMMANDS, cfg.plan_modes, cfg.plan_steps, 2):
+        raise ValueError(
+            f"anchors.planning: expected ({NUM_COMMANDS}, {cfg.plan_modes}, {cfg.plan_steps}, 2), "
+            f"got {tuple(plan.shape)}"
+        )
+
+
+def _risk_config(modules: ModulesConfig) -> Any:
+    from gamead.planning.risk import RiskConfig
+
+    return RiskConfig(tau=modules.risk_tau, sigma=modules.risk_sigma, dt=KEYFRAME_DT)
+
+
+def _build_spa(cfg: PlannerConfig, modules: ModulesConfig) -> nn.Module:
+    from gamead.planning import payload_adapter as spa
+
+    spa_cfg = spa.SPAConfig(
+        embed_dim=cfg.embed_dim,
+        num_heads=cfg.num_heads,
+        top_k_agents=modules.spa_top_k_agents,
+        top_k_map=modules.spa_top_k_map,
+        num_layers=modules.spa_layers,
+        steps=cfg.plan_steps,
+        ffn_dim=cfg.ffn_dim,
+        dropout=cfg.dropout,
+    )
+    return spa.StrategicPayloadAdapter(spa_cfg)
+
+
+def _build_rces(cfg: PlannerConfig, modules: ModulesConfig) -> nn.Module:
+    from gamead.planning import equilibrium as eq
+
+    rces_cfg = eq.RCESConfig(
+        embed_dim=cfg.embed_dim,
+        history=modules.rces_history,
+        distance=modules.rces_distance,
+        consistency_weight=modules.rces_consistency_weight,
+        temperature=modules.rces_temperature,
+        dt=KEYFRAME_DT,
+    )
+    return eq.RiskConsistentEquilibrium(rces_cfg)
+
+
+# --- post-processing ----------------------------------------------------------------------------------------------
+
+
+def select_plan(
+    pred: LayerPrediction,
+    tokens: ObjectTokens,
+    command: torch.Tensor,
+    cfg: PlannerConfig,
+    consistency: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The command's modes, collision-aware rescoring, the best mode (REFERENCE section 1 post-processing).
+
+    `consistency` (B, P): RCES's term added to the scores before choosing (None: nothing added).
+    Returns (plans (B, modes, T, 2), rescored logits (B, modes), chosen mode index within the command (B,)).
+    """
+    b, _, t, _ = pred.plan.shape
+    by_command = pred.plan.view(b, NUM_COMMANDS, cfg.plan_modes, t, 2)  # (B, 3, modes, T, 2)
+    score = pred.plan_score if consistency is None else pred.plan_score + consistency
+    scores_by = score.view(b, NUM_COMMANDS, cfg.plan_modes)  # (B, 3, modes)
+    sel = command.clamp(0, NUM_COMMANDS - 1)
+    plans = by_command[torch.arange(b), sel]  # (B, modes, T, 2)
+    scores = scores_by[torch.arange(b), sel]  # (B, modes)
+    collide = plan_collisions(plans.detach(), pred, tokens, cfg)  # (B, modes)
+    penalise = collide & ~collide.all(1, keepdim=True)
+    scores = torch.where(penalise, torch.full_like(scores, COLLISION_PENALTY), scores)
+    return plans, scores, scores.argmax(1)
+
+
+def plan_collisions(
+    plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTokens, cfg: PlannerConfig
+) -> torch.Tensor:
+    """(B, modes) bool: whether each plan's ego box meets a confident agent along its most likely motion."""
+    b, m, t, _ = plans.shape
+    heading = geometry.trajectory_headings(plans)  # (B, modes, T)
+    shift = cfg.ego_forward_shift * torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # (B, modes, T, 2)
+    size = plans.new_tensor([RESCORE_EGO_LENGTH, RESCORE_EGO_WIDTH]) * cfg.ego_box_scale
+    ego = torch.cat([plans + shift, size.expand(b, m, t, 2), heading[..., None]], -1)  # (B, modes, T, 5)
+    agents = agent_boxes_along_motion(pred, tokens, t)  # (B, N, T, 5)
+    hit = geometry.boxes_intersect(ego[:, :, None], agents[:, None])  # (B, modes, N, T)
+    valid = tokens.agent_mask & (tokens.agent_confidence >= cfg.rescore_confidence)  # (B, N)
+    return (hit & valid[:, None, :, None]).any(-1).any(-1)
+
+
+def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps: int) -> torch.Tensor:
+    """(B, N, steps, 5) BEV boxes of each agent along its most likely motion mode (heading from the motion)."""
+    b, n, a, tm, _ = pred.motion.shape
+    best = pred.motion_score.argmax(-1) if a else torch.zeros(b, n, dtype=torch.long, device=pred.motion.device)
+    idx = best[:, :, None, None, None].expand(-1, -1, 1, tm, 2)  # (B, N, 1, Tm, 2)
+    traj = pred.motion.detach().gather(2, idx)[:, :, 0, :steps]  # (B, N, T, 2)
+    pose = _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None]  # (B, N, 1, 3)
+    local = geometry.to_frame(traj, pose)  # (B, N, T, 2) in the agent's frame at t = 0
+    yaw = tokens.agent_yaw[..., None] + geometry.trajectory_headings(local)  # (B, N, T)
+    size = tokens.agent_size[:, :, None].expand(-1, -1, traj.shape[2], -1)  # (B, N, T, 2)
+    return torch.cat([traj, size, yaw[..., None]], -1)

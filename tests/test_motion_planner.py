@@ -1,0 +1,159 @@
+"""The motion/planning head: post-processing known cases, memory handling, shapes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from gamead.config import PlannerConfig, get_config
+from gamead.model import build_model
+from gamead.planning.motion_planner import (
+    COLLISION_PENALTY,
+    LayerPrediction,
+    PlannerMemory,
+    ego_motion_from_history,
+    plan_collisions,
+    select_plan,
+    topk_mask,
+)
+from gamead.planning.object_encoder import ObjectTokens
+from gamead.types import EgoStatusIndex, collate
+from tests.fakes import random_frame
+
+CFG = PlannerConfig()
+
+
+def _tokens(pos: list[list[float]], yaw: list[float], size=(4.0, 2.0), conf: list[float] | None = None) -> ObjectTokens:
+    n = len(pos)
+    p = torch.tensor(pos, dtype=torch.float32).view(1, n, 2)
+    mask = torch.ones(1, n, dtype=torch.bool)
+    return ObjectTokens(
+        agent_feat=torch.zeros(1, n, 8),
+        agent_pos=p,
+        agent_yaw=torch.tensor(yaw).view(1, n),
+        agent_velocity=torch.zeros(1, n, 2),
+        agent_size=torch.tensor(size).expand(1, n, 2),
+        agent_class=torch.zeros(1, n, dtype=torch.long),
+        agent_track_id=torch.arange(n)[None],
+        agent_confidence=torch.tensor(conf if conf is not None else [1.0] * n).view(1, n),
+        agent_mask=mask,
+        map_feat=torch.zeros(1, 0, 8),
+        map_centre=torch.zeros(1, 0, 2),
+        map_mask=torch.zeros(1, 0, dtype=torch.bool),
+    )
+
+
+def _pred(plans: torch.Tensor, scores: torch.Tensor, tokens: ObjectTokens) -> LayerPrediction:
+    """18 plans (P, T, 2) and scores (P,); agents stand still (every motion mode at the current position)."""
+    n = tokens.agent_pos.shape[1]
+    motion = tokens.agent_pos[:, :, None, None].expand(1, n, 6, 12, 2).clone()
+    return LayerPrediction(motion, torch.zeros(1, n, 6), plans[None], plans[None], scores[None])
+
+
+def _straight(speed: float) -> torch.Tensor:
+    t = 0.5 * torch.arange(1, 7, dtype=torch.float32)
+    return torch.stack([speed * t, torch.zeros_like(t)], -1)  # (T, 2)
+
+
+def test_rescoring_skips_colliding_mode_and_keeps_command() -> None:
+    plans = torch.stack([_straight(s) for s in (0, 2, 4, 6, 8, 10)] * 3)  # (18, T, 2)
+    scores = torch.zeros(18)
+    scores[6 + 5] = 5.0  # LEFT block: the fastest mode scores best
+    scores[6 + 2] = 3.0
+    tokens = _tokens([[22.0, 0.0]], [0.0])  # a standing car 22 m ahead: modes >= 8 m/s reach it
+    pred = _pred(plans, scores, tokens)
+    got_plans, got_scores, idx = select_plan(pred, tokens, torch.tensor([1]), CFG)
+    assert torch.equal(got_plans[0], plans[6:12])
+    assert got_scores[0, 5] == COLLISION_PENALTY and got_scores[0, 4] == COLLISION_PENALTY
+    assert int(idx) == 2
+    # a low-confidence agent does not count
+    weak = _tokens([[22.0, 0.0]], [0.0], conf=[0.3])
+    _, _, idx = select_plan(_pred(plans, scores, weak), weak, torch.tensor([1]), CFG)
+    assert int(idx) == 5
+
+
+def test_rescoring_keeps_scores_when_every_mode_collides() -> None:
+    plans = torch.stack([_straight(s) for s in (1, 2, 3, 4, 5, 6)] * 3)
+    scores = torch.arange(18, dtype=torch.float32)
+    tokens = _tokens([[0.5, 0.0]], [0.0])  # on top of the ego
+    _, got_scores, idx = select_plan(_pred(plans, scores, tokens), tokens, torch.tensor([2]), CFG)
+    assert torch.equal(got_scores[0], scores[12:])
+    assert int(idx) == 5
+
+
+def test_rescoring_uses_the_forward_shift() -> None:
+    # The ego box is 4.08 * 1.1 = 4.488 m long (front 2.244 m ahead of its centre). Standing plans head straight
+    # ahead; a 1 m agent whose rear edge is 2.6 m ahead is hit only when the box centre sits 0.5 m ahead.
+    plans = torch.zeros(18, 6, 2)
+    tokens = _tokens([[3.1, 0.0]], [0.0], size=(1.0, 1.0))
+    pred = _pred(plans, torch.zeros(18), tokens)
+    assert plan_collisions(plans[None, :6], pred, tokens, CFG).all()
+    assert not plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, ego_forward_shift=0.0)).any()
+
+
+def test_topk_mask() -> None:
+    score = torch.tensor([[0.1, 0.9, 0.5, 0.7]])
+    mask = torch.tensor([[True, False, True, True]])
+    assert topk_mask(score, mask, 2).tolist() == [[False, False, True, True]]
+    assert topk_mask(score, mask, 4).tolist() == mask.tolist()
+
+
+def test_ego_motion_from_history_known_values() -> None:
+    rng = np.random.default_rng(0)
+    frame = random_frame(rng, "s", 0, 0, 0)
+    frame.ego_history = np.array([[-20.0, 0.0], [-15.0, 0.0], [-10.0, 0.0], [-5.0, 0.0]])
+    batch = collate([frame])
+    status = ego_motion_from_history(batch)
+    assert float(status[0, EgoStatusIndex.VEL_X]) == pytest.approx(10.0)
+    assert float(status[0, EgoStatusIndex.VEL_Y]) == pytest.approx(0.0)
+    assert float(status[0, EgoStatusIndex.RATE_Z]) == pytest.approx(0.0)
+    batch.ego_history_mask[:] = False
+    assert float(ego_motion_from_history(batch).abs().sum()) == 0.0
+
+
+def _batch(seed: int):
+    rng = np.random.default_rng(seed)
+    return collate([random_frame(rng, f"s{i}", 0, 4, 2) for i in range(2)])
+
+
+def test_memory_carries_and_resets_per_slot() -> None:
+    torch.manual_seed(0)
+    model = build_model(get_config("tiny-object")).eval()
+    first = _batch(0)
+    _, memory = model(first)
+    assert memory.ego_valid.all() and memory.agent_feat.shape[:2] == (2, 4)
+    second = _batch(1)
+    second.command = first.command
+    second.is_first = torch.tensor([False, True])
+    with torch.no_grad():
+        carried, _ = model(second, memory)
+        fresh, _ = model(second, None)
+    # slot 1 starts a new scene: identical to no memory; slot 0 carries its history: different
+    assert torch.allclose(carried.final.plan[1], fresh.final.plan[1])
+    assert not torch.allclose(carried.final.plan[0], fresh.final.plan[0])
+
+
+def test_memory_state_round_trip() -> None:
+    model = build_model(get_config("tiny-object"))
+    _, memory = model(_batch(0))
+    again = model.memory_from_state(memory.to_state())
+    for name in ("agent_feat", "agent_mask", "ego_feat", "ego_valid"):
+        assert torch.equal(getattr(again, name), getattr(memory, name))
+    assert torch.equal(again.plan.plans, memory.plan.plans)
+    reset = memory.reset(torch.tensor([True, False]))
+    assert reset.ego_valid.tolist() == [False, True] and not reset.agent_mask[0].any()
+    assert isinstance(PlannerMemory.empty(3, 8, "cpu").agent_feat, torch.Tensor)
+
+
+def test_output_shapes() -> None:
+    cfg = get_config("tiny-object")
+    model = build_model(cfg)
+    out, _ = model(_batch(0))
+    assert out.final.motion.shape == (2, 4, 6, 12, 2) and out.final.motion_score.shape == (2, 4, 6)
+    assert out.final.plan.shape == (2, 18, 6, 2) and out.final.plan_score.shape == (2, 18)
+    assert out.command_plans.shape == (2, 6, 6, 2) and out.plan.shape == (2, 6, 2)
+    assert out.ego_status.shape == (2, 10) and out.attention.shape == (2, 18, 4) and out.risk.shape == (2, 18, 4)
+    assert torch.equal(out.chosen_index // 6, _batch(0).command)

@@ -1,0 +1,81 @@
+"""Training loop: falling loss, exact resume, weights_only checkpoints, the schedule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gamead.config import get_config
+from gamead.data import store
+from gamead.train import CHECKPOINT, load_checkpoint, lr_factor, model_from_checkpoint, train
+from tests.fakes import random_scene
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> str:
+    root = tmp_path_factory.mktemp("store")
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        store.write_scene(root, f"s{i}", random_scene(rng, f"s{i}", 8, max_agents=6, max_map=4))
+    return str(root)
+
+
+def _cfg(steps: int, **modules: bool):
+    cfg = get_config("tiny-object")
+    return cfg.replace(
+        train__steps=steps,
+        train__batch_size=3,
+        train__lr=1e-3,
+        train__warmup_steps=3,
+        train__checkpoint_every=4,
+        **{f"modules__{k}": v for k, v in modules.items()},
+    )
+
+
+def test_lr_factor_known_values() -> None:
+    assert lr_factor(0, 100, 10, 1 / 3, 0.0) == pytest.approx(1 / 3)
+    assert lr_factor(5, 100, 10, 1 / 3, 0.0) == pytest.approx(2 / 3)
+    assert lr_factor(10, 100, 10, 1 / 3, 0.0) == pytest.approx(1.0)
+    assert lr_factor(55, 100, 10, 1 / 3, 0.0) == pytest.approx(0.5)
+    assert lr_factor(100, 100, 10, 1 / 3, 0.1) == pytest.approx(0.1)
+
+
+@pytest.mark.slow
+def test_tiny_training_loss_falls(world: str, tmp_path) -> None:
+    torch.set_num_threads(1)
+    result = train(_cfg(60), world, tmp_path / "run", progress=False)
+    totals = [r["total"] for r in result.losses]
+    assert len(totals) == 60 and all(math.isfinite(t) for t in totals)
+    assert np.mean(totals[-15:]) < 0.8 * np.mean(totals[:5])
+    plan = [r["plan_reg"] for r in result.losses]
+    assert np.mean(plan[-15:]) < np.mean(plan[:5])
+    assert (tmp_path / "run" / "tb").is_dir()
+
+
+def test_resume_is_exact(world: str, tmp_path) -> None:
+    torch.set_num_threads(1)
+    full = train(_cfg(10), world, tmp_path / "full", progress=False)
+    first = train(_cfg(10), world, tmp_path / "cut", progress=False, stop_after=6)
+    assert first.step == 6
+    rest = train(_cfg(10), world, tmp_path / "cut", resume=True, progress=False)
+    assert [r["step"] for r in rest.losses] == [7, 8, 9, 10]
+    for a, b in zip(full.losses[6:], rest.losses, strict=True):
+        assert a == b  # bit for bit on CPU (every term, the lr and the gradient norm)
+
+
+def test_checkpoint_loads_weights_only_and_rebuilds(world: str, tmp_path) -> None:
+    train(_cfg(2), world, tmp_path / "run", progress=False)
+    state = load_checkpoint(tmp_path / "run" / CHECKPOINT)  # torch.load(weights_only=True) inside
+    assert state["step"] == 2 and set(state) >= {"model", "optimizer", "scheduler", "rng", "memory", "config"}
+    model, cfg, _ = model_from_checkpoint(tmp_path / "run" / CHECKPOINT)
+    assert cfg.train.steps == 2
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, state["model"][name])
+
+
+def test_missing_checkpoint_names_the_file(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
+        load_checkpoint(tmp_path / "nope.pt")
