@@ -1,0 +1,177 @@
+"""Risk-Aware Topology Anchoring (RTA), paper section "Risk-Aware Topology Anchoring".
+
+Map element embeddings E_map (K, C) are mean-pooled into a scene embedding E_bar (1, C) (paper eq. 1); a global gate
+g (1, C) comes from self-attention with a residual connection followed by a sigmoid (eq. 2). Detection embeddings
+E_det pass through pointwise 1-d convolutions and an activation to give a modulation delta; the fused detections are
+E_det + g * delta (the asymmetric gated fusion the paper describes in words).
+
+Our reading of eq. 2, g = sigmoid(Attention(E_bar + E_map)): the pooled token E_bar is the query; the keys and values
+are E_bar itself and the map tokens E_bar + E_map (the sum in the equation); the attention output is added to E_bar
+(the residual) before the sigmoid. Keeping E_bar among the keys makes a scene with zero map instances well defined
+(g = sigmoid(E_bar + Attention(E_bar)) with E_bar = 0 there). The 1-d convolutions use kernel size 1, because the
+detection instances are an unordered set: a wider kernel would mix whichever queries happen to be neighbours.
+
+Unidirectional by default (map -> detection, REFERENCE section 6): the map embeddings are detached, so the detection
+losses do not train the map branch through RTA; `stop_map_gradient=False` lets the gradient flow. The bidirectional
+variant (the paper's ablation, which it reports as worse) adds the mirror path detection -> map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+
+@dataclasses.dataclass(frozen=True)
+class TopologyAnchoringConfig:
+    """RTA.
+
+    Attributes:
+        embed_dims: channels C of both the map and the detection embeddings.
+        num_heads: heads of the gate's attention.
+        delta_layers: pointwise conv layers producing delta (each but the last followed by the activation; the last is
+            followed by it too when `delta_final_activation`).
+        delta_final_activation: apply the activation after the last delta layer as well ("conv + activation").
+        zero_init_delta: zero-initialise the last delta layer, so that RTA starts as the identity.
+        stop_map_gradient: detach the map embeddings (unidirectional: no gradient from detection into the map branch).
+        dropout: attention dropout.
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    delta_layers: int = 2
+    delta_final_activation: bool = False
+    zero_init_delta: bool = True
+    stop_map_gradient: bool = True
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.embed_dims % self.num_heads:
+            raise ValueError(
+                f"TopologyAnchoringConfig: embed_dims {self.embed_dims} not divisible by num_heads {self.num_heads}"
+            )
+        if self.delta_layers < 1:
+            raise ValueError(f"TopologyAnchoringConfig.delta_layers: expected >= 1, got {self.delta_layers}")
+
+
+def masked_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean over the token axis of (B, K, C) -> (B, 1, C), counting only mask (B, K) True; 0 where none is."""
+    if mask is None:
+        return (
+            tokens.mean(1, keepdim=True) if tokens.shape[1] else tokens.new_zeros(tokens.shape[0], 1, tokens.shape[2])
+        )
+    weight = mask.to(tokens.dtype)[..., None]  # (B, K, 1)
+    return (tokens * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1.0)
+
+
+class TopologyGate(nn.Module):
+    """Source embeddings (B, K, C) + mask (B, K) -> the global gate g (B, 1, C) in (0, 1) (paper eqs. 1-2)."""
+
+    def __init__(self, config: TopologyAnchoringConfig) -> None:
+        super().__init__()
+        self.attention = nn.MultiheadAttention(
+            config.embed_dims, config.num_heads, dropout=config.dropout, batch_first=True
+        )
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        pooled = masked_mean(tokens, mask)  # (B, 1, C) = E_bar
+        keys = torch.cat([pooled, pooled + tokens], 1)  # (B, 1 + K, C)
+        if mask is None:
+            mask = torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
+        always = torch.ones(mask.shape[0], 1, dtype=torch.bool, device=mask.device)
+        valid = torch.cat([always, mask.bool()], 1)  # (B, 1 + K); E_bar is always a key
+        attended, _ = self.attention(pooled, keys, keys, key_padding_mask=~valid, need_weights=False)
+        return torch.sigmoid(pooled + attended)  # (B, 1, C)
+
+
+class Modulation(nn.Module):
+    """Target embeddings (B, N, C) -> delta (B, N, C) by pointwise 1-d convolutions and ReLU."""
+
+    def __init__(self, config: TopologyAnchoringConfig) -> None:
+        super().__init__()
+        c = config.embed_dims
+        layers: list[nn.Module] = []
+        for i in range(config.delta_layers):
+            layers.append(nn.Conv1d(c, c, kernel_size=1))
+            if i < config.delta_layers - 1 or config.delta_final_activation:
+                layers.append(nn.ReLU(inplace=True))
+        self.net = nn.Sequential(*layers)
+        if config.zero_init_delta:
+            last = [m for m in self.net if isinstance(m, nn.Conv1d)][-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x.transpose(1, 2)).transpose(1, 2)  # (B, C, N) for Conv1d, back to (B, N, C)
+
+
+class TopologyAnchoring(nn.Module):
+    """RTA, map -> detection: E_det_bar = E_det + g(E_map) * delta(E_det)."""
+
+    def __init__(self, config: TopologyAnchoringConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.gate = TopologyGate(config)
+        self.modulation = Modulation(config)
+
+    def forward(
+        self, det_embed: torch.Tensor, map_embed: torch.Tensor, map_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """det_embed (B, N, C), map_embed (B, K, C), map_mask (B, K) real map instances -> fused (B, N, C)."""
+        _check(det_embed, map_embed, map_mask)
+        if self.config.stop_map_gradient:
+            map_embed = map_embed.detach()
+        g = self.gate(map_embed, map_mask)  # (B, 1, C)
+        return det_embed + g * self.modulation(det_embed)
+
+
+@dataclasses.dataclass
+class BidirectionalOutput:
+    """Both fused embeddings of the bidirectional ablation.
+
+    Attributes:
+        det: (B, N, C) detection embeddings gated by the map.
+        map: (B, K, C) map embeddings gated by the detections.
+    """
+
+    det: torch.Tensor
+    map: torch.Tensor
+
+
+class BidirectionalTopologyAnchoring(nn.Module):
+    """The paper's bidirectional ablation: map -> detection and detection -> map, gradients flowing both ways."""
+
+    def __init__(self, config: TopologyAnchoringConfig) -> None:
+        super().__init__()
+        both_ways = dataclasses.replace(config, stop_map_gradient=False)
+        self.map_to_det = TopologyAnchoring(both_ways)
+        self.det_to_map = TopologyAnchoring(both_ways)
+
+    def forward(
+        self,
+        det_embed: torch.Tensor,
+        map_embed: torch.Tensor,
+        det_mask: torch.Tensor | None = None,
+        map_mask: torch.Tensor | None = None,
+    ) -> BidirectionalOutput:
+        """Both directions read the un-fused inputs, so the result does not depend on an update order."""
+        return BidirectionalOutput(
+            det=self.map_to_det(det_embed, map_embed, map_mask),
+            map=self.det_to_map(map_embed, det_embed, det_mask),
+        )
+
+
+def _check(det_embed: torch.Tensor, map_embed: torch.Tensor, map_mask: torch.Tensor | None) -> None:
+    if det_embed.ndim != 3 or map_embed.ndim != 3 or det_embed.shape[-1] != map_embed.shape[-1]:
+        raise ValueError(
+            f"TopologyAnchoring: expected det (B, N, C) and map (B, K, C), got {tuple(det_embed.shape)} and "
+            f"{tuple(map_embed.shape)}"
+        )
+    if det_embed.shape[0] != map_embed.shape[0]:
+        raise ValueError(f"TopologyAnchoring: batch sizes differ: {det_embed.shape[0]} vs {map_embed.shape[0]}")
+    if map_mask is not None and tuple(map_mask.shape) != tuple(map_embed.shape[:2]):
+        raise ValueError(
+            f"TopologyAnchoring: map_mask expected {tuple(map_embed.shape[:2])}, got {tuple(map_mask.shape)}"
+        )

@@ -1,0 +1,141 @@
+"""Tests for gamead.perception.topology_anchoring (RTA)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gamead.perception.topology_anchoring import (
+    BidirectionalTopologyAnchoring,
+    TopologyAnchoring,
+    TopologyAnchoringConfig,
+    masked_mean,
+)
+
+C = 16
+CFG = TopologyAnchoringConfig(embed_dims=C, num_heads=4, zero_init_delta=False)
+
+
+def _inputs(b: int = 2, n: int = 5, k: int = 4, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(b, n, C, generator=gen), torch.randn(b, k, C, generator=gen)
+
+
+def test_zero_init_delta_is_identity_but_learns() -> None:
+    rta = TopologyAnchoring(dataclasses.replace(CFG, zero_init_delta=True))
+    det, map_ = _inputs()
+    det.requires_grad_()
+    out = rta(det, map_)
+    torch.testing.assert_close(out, det)
+    out.square().sum().backward()
+    torch.testing.assert_close(det.grad, 2 * det.detach())
+    last = rta.modulation.net[-1]
+    assert last.weight.grad.abs().sum() > 0 and last.bias.grad.abs().sum() > 0
+
+
+def test_known_value_with_silent_attention() -> None:
+    """Attention output zeroed -> g = sigmoid(mean(E_map)); one identity conv -> delta = E_det."""
+    cfg = dataclasses.replace(CFG, delta_layers=1)
+    rta = TopologyAnchoring(cfg)
+    with torch.no_grad():
+        rta.gate.attention.out_proj.weight.zero_()
+        rta.gate.attention.out_proj.bias.zero_()
+        conv = rta.modulation.net[0]
+        conv.weight.copy_(torch.eye(C)[:, :, None])
+        conv.bias.zero_()
+    det, map_ = _inputs()
+    mask = torch.tensor([[True, True, False, False], [True, True, True, True]])
+    expected_g = torch.sigmoid(torch.stack([map_[0, :2].mean(0), map_[1].mean(0)]))[:, None]  # (B, 1, C)
+    torch.testing.assert_close(rta(det, map_, mask), det + expected_g * det)
+
+
+def test_gradient_stops_at_the_map_by_default() -> None:
+    det, map_ = _inputs()
+    det.requires_grad_()
+    map_.requires_grad_()
+    TopologyAnchoring(CFG)(det, map_).sum().backward()
+    assert map_.grad is None
+    assert det.grad.abs().sum() > 0
+
+    map_.grad = None
+    flowing = TopologyAnchoring(dataclasses.replace(CFG, stop_map_gradient=False))
+    flowing(det, map_).sum().backward()
+    assert map_.grad is not None and map_.grad.abs().sum() > 0
+
+
+def test_gate_parameters_train_even_with_stopped_map_gradient() -> None:
+    rta = TopologyAnchoring(CFG)
+    det, map_ = _inputs()
+    rta(det, map_).square().sum().backward()
+    for name, p in rta.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_zero_map_instances() -> None:
+    rta = TopologyAnchoring(CFG)
+    det, map_ = _inputs()
+    empty = rta(det, map_[:, :0])
+    masked = rta(det, map_, torch.zeros(2, 4, dtype=torch.bool))
+    assert torch.isfinite(empty).all()
+    torch.testing.assert_close(empty, masked)
+    g = torch.sigmoid(torch.zeros(1))  # E_bar = 0 and attention over E_bar alone: g = sigmoid(out_proj.bias)
+    with torch.no_grad():
+        rta.gate.attention.out_proj.bias.zero_()
+    out = rta(det, map_[:, :0])
+    torch.testing.assert_close(out, det + g * rta.modulation(det))
+
+
+def test_masked_map_tokens_are_ignored() -> None:
+    rta = TopologyAnchoring(CFG)
+    det, map_ = _inputs()
+    mask = torch.tensor([[True, False, True, False], [True, True, False, False]])
+    other = map_.clone()
+    other[~mask] = 100.0
+    torch.testing.assert_close(rta(det, map_, mask), rta(det, other, mask))
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 1000))
+def test_permutations(seed: int) -> None:
+    """Equivariant in the detections, invariant to the order of map instances."""
+    torch.manual_seed(0)
+    rta = TopologyAnchoring(CFG)
+    det, map_ = _inputs(seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    pd, pm = torch.randperm(5, generator=gen), torch.randperm(4, generator=gen)
+    base = rta(det, map_)
+    torch.testing.assert_close(rta(det[:, pd], map_)[:, :], base[:, pd], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(rta(det, map_[:, pm]), base, atol=1e-5, rtol=1e-5)
+
+
+def test_bidirectional_gradients_flow_both_ways() -> None:
+    bi = BidirectionalTopologyAnchoring(dataclasses.replace(CFG, stop_map_gradient=True))
+    det, map_ = _inputs()
+    det.requires_grad_()
+    map_.requires_grad_()
+    out = bi(det, map_)
+    assert out.det.shape == det.shape and out.map.shape == map_.shape
+    out.det.sum().backward(retain_graph=True)
+    assert map_.grad is not None and map_.grad.abs().sum() > 0  # detection loss reaches the map branch
+    det.grad = None
+    out.map.sum().backward()
+    assert det.grad is not None and det.grad.abs().sum() > 0  # map loss reaches the detection branch
+
+
+def test_masked_mean_and_errors() -> None:
+    tokens = torch.tensor([[[1.0], [3.0], [100.0]]])
+    torch.testing.assert_close(masked_mean(tokens, torch.tensor([[True, True, False]])), torch.tensor([[[2.0]]]))
+    torch.testing.assert_close(masked_mean(tokens, torch.zeros(1, 3, dtype=torch.bool)), torch.zeros(1, 1, 1))
+    torch.testing.assert_close(masked_mean(tokens[:, :0], None), torch.zeros(1, 1, 1))
+    rta = TopologyAnchoring(CFG)
+    det, map_ = _inputs()
+    with pytest.raises(ValueError, match="map_mask"):
+        rta(det, map_, torch.ones(2, 3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="batch sizes"):
+        rta(det, map_[:1])
+    with pytest.raises(ValueError, match="divisible"):
+        TopologyAnchoringConfig(embed_dims=10, num_heads=4)
