@@ -183,3 +183,19 @@ def test_matches_scalar_loop(seed: int, p: int, n: int, a: int, t: int) -> None:
                     ag_prev = motion[0, k, m, s - 1] if s > 0 else pos[0, k]
                     worst = max(worst, _scalar_risk(plan[0, i, s], ego_prev, motion[0, k, m, s], ag_prev))
             assert R[0, i, k].item() == pytest.approx(worst * min(max(conf[0, k], 0.0), 1.0), rel=1e-9, abs=1e-300)
+
+
+def test_max_agents_keeps_the_most_confident() -> None:
+    g = torch.Generator().manual_seed(0)
+    plan = torch.randn(2, 3, 6, 2, generator=g).cumsum(-2)
+    motion = torch.randn(2, 10, 2, 6, 2, generator=g).cumsum(-2)
+    pos = torch.randn(2, 10, 2, generator=g)
+    conf = torch.rand(2, 10, generator=g)
+    mask = torch.rand(2, 10, generator=g) < 0.8
+    full = risk_matrix(plan, motion, pos, conf, mask)
+    torch.testing.assert_close(risk_matrix(plan, motion, pos, conf, mask, max_agents=10), full)
+    part = risk_matrix(plan, motion, pos, conf, mask, max_agents=4)
+    top = conf.masked_fill(~mask, -1).topk(4, -1).indices
+    kept = torch.zeros(2, 10, dtype=torch.bool).scatter(1, top, True)
+    torch.testing.assert_close(part[kept[:, None].expand_as(part)], full[kept[:, None].expand_as(full)])
+    assert torch.all(part[~kept[:, None].expand_as(part)] == 0)

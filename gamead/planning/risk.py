@@ -95,6 +95,7 @@ def risk_matrix(
     confidence: torch.Tensor,
     agent_mask: torch.Tensor,
     cfg: RiskConfig = RiskConfig(),
+    max_agents: int | None = None,
 ) -> torch.Tensor:
     """The minimax risk matrix R (B, P, N): worst agent mode and worst step, times clamp(confidence, 0, 1).
 
@@ -103,10 +104,16 @@ def risk_matrix(
         confidence: (B, N) detection confidence s_k (clamped into [0, 1]).
         agent_mask: (B, N) bool, True for real agents. Padded agents get exactly 0 (their coordinates may hold
             anything, even NaN: they are replaced before the kernel so no NaN reaches values or gradients).
+        max_agents: if set, evaluate only the `max_agents` most confident real agents and give the others 0 (R never
+            exceeds the confidence, so these are the only ones that can rank high; SparseDrive's ego-agent
+            attention likewise keeps the top 50 detections). The kernel costs B*P*N*A*T evaluations: at the paper's
+            scale (900 agents) this is most of MRSA's time. None (default) evaluates every agent.
 
     Returns:
         R: (B, P, N) in [0, 1].
     """
+    if max_agents is not None and agent_mask.shape[1] > max_agents:
+        return _risk_matrix_of_most_confident(plan, motion, agent_pos, confidence, agent_mask, cfg, max_agents)
     if confidence.shape != agent_mask.shape or agent_mask.shape != agent_pos.shape[:2]:
         raise ValueError(
             f"risk_matrix: confidence {tuple(confidence.shape)} and agent_mask {tuple(agent_mask.shape)} must both be "
@@ -121,3 +128,23 @@ def risk_matrix(
     worst = r.amax(dim=(-2, -1)) if r.shape[-1] * r.shape[-2] > 0 else r.new_zeros(r.shape[:3])  # (B, P, N)
     conf = torch.where(agent_mask, confidence.clamp(0.0, 1.0), torch.zeros_like(confidence))  # (B, N)
     return worst * conf[:, None, :]
+
+
+def _risk_matrix_of_most_confident(
+    plan: torch.Tensor,
+    motion: torch.Tensor,
+    agent_pos: torch.Tensor,
+    confidence: torch.Tensor,
+    agent_mask: torch.Tensor,
+    cfg: RiskConfig,
+    max_agents: int,
+) -> torch.Tensor:
+    """risk_matrix over the `max_agents` most confident real agents, scattered back to (B, P, N) with 0 elsewhere."""
+    b, n, a, t, _ = motion.shape
+    ranked = confidence.detach().masked_fill(~agent_mask, -torch.inf)  # (B, N)
+    idx = ranked.topk(max_agents, dim=-1).indices  # (B, K)
+    sub_motion = motion.gather(1, idx[:, :, None, None, None].expand(-1, -1, a, t, 2))  # (B, K, A, T, 2)
+    sub_pos = agent_pos.gather(1, idx[..., None].expand(-1, -1, 2))  # (B, K, 2)
+    sub = risk_matrix(plan, sub_motion, sub_pos, confidence.gather(1, idx), agent_mask.gather(1, idx), cfg)
+    out = sub.new_zeros(b, plan.shape[1], n)  # (B, P, N)
+    return out.scatter(-1, idx[:, None, :].expand(-1, plan.shape[1], -1), sub)
