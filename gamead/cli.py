@@ -101,12 +101,72 @@ def _run_make_nuscenes_fixture(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train an object-mode GameAD (or baseline) on a record store")
+    p.add_argument("--config", default="tiny-object", help="preset name or config .json (default tiny-object)")
+    p.add_argument("--data", required=True, help="record store directory (gamead.data.store)")
+    p.add_argument("--out", required=True, help="run directory: checkpoint.pt, config.json, losses.json, tb/")
+    p.add_argument("--steps", type=int, default=None, help="override train.steps")
+    p.add_argument("--batch-size", type=int, default=None, help="override train.batch_size")
+    p.add_argument("--seed", type=int, default=None, help="override train.seed")
+    p.add_argument("--baseline", action="store_true", help="switch every GameAD module off (SparseDrive baseline)")
+    p.add_argument("--off", action="append", default=[], choices=["spa", "mrsa", "rces", "rta"],
+                   help="switch one module off (repeatable)")  # fmt: skip
+    p.add_argument("--scenes", default=None, help="a text file of scene ids to train on (default: every scene)")
+    p.add_argument("--resume", action="store_true", help="continue exactly from OUT/checkpoint.pt if present")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gamead.config import get_config
+    from gamead.train import train
+
+    cfg = get_config(args.config)
+    overrides = {"train__steps": args.steps, "train__batch_size": args.batch_size, "train__seed": args.seed}
+    cfg = cfg.replace(**{k: v for k, v in overrides.items() if v is not None})
+    modules = cfg.modules.baseline() if args.baseline else cfg.modules
+    cfg = cfg.replace(modules=modules, **{f"modules__{m}": False for m in args.off})
+    scenes = Path(args.scenes).read_text().split() if args.scenes else None
+    result = train(cfg, args.data, args.out, resume=args.resume, scenes=scenes)
+    last = result.losses[-1] if result.losses else {}
+    print(f"trained to step {result.step}; last loss {last.get('total', float('nan')):.4f}; {result.checkpoint}")
+    return 0
+
+
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="open-loop planning evaluation of a checkpoint on a record store")
+    p.add_argument("--ckpt", required=True, help="checkpoint.pt written by `gamead train`")
+    p.add_argument("--data", required=True, help="record store directory")
+    p.add_argument("--out", required=True, help="directory for planning.npz and metrics.json")
+    p.add_argument("--scenes", default=None, help="a text file of scene ids to evaluate (default: every scene)")
+    p.add_argument("--convention", choices=["cumulative", "at-step"], default="cumulative")
+    p.add_argument("--batch-size", type=int, default=8, help="scenes walked in parallel")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gamead.evaluate import evaluate
+    from gamead.metrics.planning import format_table
+
+    scenes = Path(args.scenes).read_text().split() if args.scenes else None
+    result = evaluate(args.ckpt, args.data, args.out, scenes, args.convention, args.batch_size)
+    print(format_table(result))
+    print(f"wrote {Path(args.out) / 'planning.npz'} and {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
     _add_anchors,
     _add_convert_nuscenes,
     _add_make_nuscenes_fixture,
+    _add_train,
+    _add_eval,
     # -- verbs end --
 ]
 

@@ -79,3 +79,16 @@ def test_checkpoint_loads_weights_only_and_rebuilds(world: str, tmp_path) -> Non
 def test_missing_checkpoint_names_the_file(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
         load_checkpoint(tmp_path / "nope.pt")
+
+
+def test_eval_writes_every_frame_once_in_dataset_order(world: str, tmp_path) -> None:
+    from gamead.data.store import FrameDataset
+    from gamead.evaluate import METRICS_JSON, RESULTS_NPZ, evaluate
+
+    train(_cfg(2), world, tmp_path / "run", progress=False)
+    result = evaluate(tmp_path / "run" / CHECKPOINT, world, tmp_path / "eval", batch_size=4, progress=False)
+    index = FrameDataset(world, cameras=False).index
+    rows = np.load(tmp_path / "eval" / RESULTS_NPZ)
+    assert [(str(s), int(f)) for s, f in zip(rows["scene"], rows["frame_index"], strict=True)] == index
+    assert result["num_samples_total"] == len(index) and (tmp_path / "eval" / METRICS_JSON).is_file()
+    assert np.isfinite(result["L2_avg"]) and result["step"] == 2

@@ -1,0 +1,110 @@
+"""Open-loop evaluation of a checkpoint: run the model over a store in sequence order, write the planning .npz
+(gamead.metrics.planning's results format) and the metric JSON.
+
+Each batch slot walks whole scenes in time order (the store's SequenceSampler without shuffling), carrying the
+planner memory as in training, so RCES and the temporal attention see the same history they would online. Every
+frame is recorded once (the sampler's end-of-epoch padding repeats are dropped). The GT command is used at test time
+(as the peers do; REFERENCE section 1).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gamead.model import GameAD
+from gamead.types import Batch
+
+RESULTS_NPZ = "planning.npz"
+METRICS_JSON = "metrics.json"
+
+
+def _pad_axis(arrays: list[np.ndarray], axis: int) -> np.ndarray:
+    """Concatenate per-batch arrays (S_i, T, F_i, ...) along samples, padding axis `axis` to the largest F."""
+    size = max(a.shape[axis] for a in arrays)
+    out = []
+    for a in arrays:
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (0, size - a.shape[axis])
+        out.append(np.pad(a, pad))
+    return np.concatenate(out, 0)
+
+
+def _rows(batch: Batch, plan: torch.Tensor, keep: list[int]) -> dict[str, np.ndarray]:
+    """The results-format rows of the kept batch slots."""
+    k = torch.as_tensor(keep, dtype=torch.long)
+    return {
+        "pred": plan.detach().float().cpu()[k].numpy().astype(np.float64),
+        "gt": batch.ego_future[k].numpy().astype(np.float64),
+        "gt_mask": batch.ego_future_mask[k].numpy(),
+        "boxes": batch.future_boxes[k].numpy().astype(np.float64),
+        "box_mask": batch.future_box_mask[k].numpy(),
+        "box_vel": batch.future_box_velocity[k].numpy().astype(np.float64),
+        "scene": np.asarray([batch.scene_id[i] for i in keep]),
+        "timestamp": batch.timestamp[k].numpy(),
+        "ego_pose": batch.ego_pose[k].numpy().astype(np.float64),
+        "frame_index": batch.frame_index[k].numpy(),
+    }
+
+
+@torch.no_grad()
+def run_model(
+    model: GameAD, data: str | os.PathLike, scenes: Sequence[str] | None = None, batch_size: int = 8,
+    device: str = "cpu", progress: bool = True,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order."""
+    from tqdm import tqdm
+
+    from gamead.data.store import FrameDataset, SequenceSampler, collate_indexed
+
+    dataset = FrameDataset(data, scenes=scenes, cameras=False)
+    sampler = SequenceSampler(dataset, min(batch_size, len(dataset.scenes)), shuffle=False)
+    model = model.to(device).eval()
+    memory, seen, parts, order = None, set(), [], []
+    for items in tqdm(sampler, desc="eval", unit="batch", disable=not progress):
+        batch = collate_indexed([(dataset[i], first) for i, first in items])
+        out, memory = model(batch.to(device), memory)
+        keep = [slot for slot, (i, _) in enumerate(items) if i not in seen]
+        seen.update(items[slot][0] for slot in keep)
+        if keep:
+            parts.append(_rows(batch, out.plan, keep))
+            order += [items[slot][0] for slot in keep]
+    rank = np.argsort(np.asarray(order), kind="stable")
+    merged = {}
+    for key in parts[0]:
+        values = [p[key] for p in parts]
+        merged[key] = (_pad_axis(values, 2) if key in ("boxes", "box_mask", "box_vel") else np.concatenate(values))[
+            rank
+        ]
+    return merged
+
+
+def evaluate(
+    ckpt: str | os.PathLike,
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    scenes: Sequence[str] | None = None,
+    convention: str = "cumulative",
+    batch_size: int = 8,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate checkpoint `ckpt` on the store `data`; write out/planning.npz and out/metrics.json; return metrics."""
+    from gamead.io import write_npz
+    from gamead.metrics import planning
+    from gamead.train import model_from_checkpoint
+
+    model, cfg, state = model_from_checkpoint(ckpt)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    rows = run_model(model, data, scenes, batch_size, device, progress)
+    out = Path(out)
+    write_npz(out / RESULTS_NPZ, **rows)
+    inputs = planning.load_results(out / RESULTS_NPZ)
+    result = planning.evaluate_planning(inputs, convention=convention)
+    result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data)})
+    planning.write_json(result, out / METRICS_JSON)
+    return result
