@@ -1,0 +1,997 @@
+"""Multi-camera pinhole renderer for the embedded world (issue 3, item 3).
+
+Draws synthetic camera images from a scene given in the canonical ego frame (x forward, y left, z up): a sky gradient,
+a flat ground plane, road surface polygons and painted lane markings on it, and vehicles as shaded cuboids with a
+darker window band. The rig is nuScenes-like, with the camera poses and fields of view of REFERENCE section 4 (which
+states them in CARLA's frame: y right, yaw clockwise) converted to the canonical frame.
+
+Conventions
+- Cameras are level (yaw only), with OpenCV camera axes: x right, y down, z forward (`CameraSpec.sensor2ego`).
+- Pixels: pixel (row i, column j) covers [j, j + 1) x [i, i + 1) in image coordinates, so its centre is (j + 0.5,
+  i + 0.5) and the principal point of a W x H camera is (W / 2, H / 2). A point that projects to (u, v) through
+  `CameraSet.lidar2img` is drawn at pixel (floor(v), floor(u)).
+- Occlusion: ground layers (road, markings) are painted first, in order; vehicles are drawn over them with a
+  per-pixel depth test (the depth of each face is exact at the pixel centre: 1/z is affine on a plane). Polygons are
+  clipped against the near plane, so geometry straddling or behind a camera is correct.
+- Depth: metric z along the camera axis, 0 for sky (the `CameraSet.depth` convention).
+
+Everything is vectorised with numpy and cv2.fillPoly; the Python loops run over polygons and visible boxes, never
+over pixels. `render_reference` is a deliberately naive version (every face of every box rasterised over the whole
+image, no culling) used as a correctness cross-check and as the benchmark baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import functools
+import itertools
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gamead import geometry
+from gamead.types import CAMERA_NAMES, EGO_LENGTH, EGO_WIDTH, BoxIndex, CameraSet
+
+# --- look -------------------------------------------------------------------------------------------------------------
+
+SKY_TOP = np.array([78, 128, 200], dtype=np.float32)
+"""RGB at the zenith."""
+SKY_HORIZON = np.array([196, 212, 228], dtype=np.float32)
+"""RGB at the horizon; also the fog colour, so the far ground fades into the sky."""
+GROUND_COLOR = (96, 112, 66)
+"""RGB of the ground outside the road (grass and earth)."""
+ROAD_COLOR = (78, 78, 82)
+"""RGB of the drivable road surface."""
+MARKING_COLOR = (232, 232, 222)
+"""RGB of painted lane markings."""
+GLASS_COLOR = np.array([34, 44, 58], dtype=np.float32)
+"""RGB of the window band on vehicle sides (before shading)."""
+VEHICLE_PALETTE = np.array(
+    [
+        [228, 228, 226],  # white
+        [172, 174, 178],  # silver
+        [38, 38, 42],  # black
+        [104, 106, 110],  # grey
+        [168, 32, 30],  # red
+        [36, 62, 142],  # blue
+        [24, 36, 82],  # dark blue
+        [42, 92, 54],  # green
+        [212, 172, 44],  # yellow
+        [112, 82, 52],  # brown
+        [204, 188, 152],  # beige
+        [220, 110, 30],  # orange
+    ],
+    dtype=np.float32,
+)
+"""Base vehicle colours; each vehicle picks one (with PALETTE_WEIGHTS) from its id and adds a small per-id jitter."""
+PALETTE_WEIGHTS = np.array([0.22, 0.14, 0.18, 0.14, 0.09, 0.09, 0.04, 0.03, 0.01, 0.02, 0.03, 0.01])
+"""How common each palette colour is (white, black, grey and silver dominate real traffic)."""
+COLOR_JITTER = 14.0
+"""Half-range of the per-vehicle colour jitter (RGB units)."""
+LIGHT_DIR = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
+"""Unit direction towards the light, in the ego frame (high, from the front-left-ish rear)."""
+AMBIENT = 0.42
+"""Shading = AMBIENT + DIFFUSE * max(0, normal . LIGHT_DIR)."""
+DIFFUSE = 0.58
+FOG_DISTANCE = 260.0
+"""Metres; a surface at depth z keeps exp(-z / FOG_DISTANCE) of its colour and takes the rest from SKY_HORIZON."""
+
+# --- geometry of the drawing --------------------------------------------------------------------------------------
+
+NEAR = 0.05
+"""Near clipping plane in metres (camera z)."""
+MARKING_WIDTH = 0.15
+"""Painted line width in metres."""
+DASH_LENGTH = 3.0
+"""Metres of paint per dash."""
+DASH_PERIOD = 9.0
+"""Metres from the start of one dash to the next (3 m dash, 6 m gap)."""
+WINDOW_BAND = (0.55, 0.88)
+"""Window band on vehicle side faces, as fractions of the box height from its bottom."""
+WINDOW_INSET = 0.12
+"""Window band inset from each end of a side face, as a fraction of the face width."""
+FIXED_SHIFT = 4
+"""Fractional bits of the fixed-point coordinates passed to cv2.fillPoly."""
+
+_FIXED = float(1 << FIXED_SHIFT)
+
+
+class BoxFace(enum.IntEnum):
+    """The six faces of a cuboid; FACE_VERTICES lists each face's corners as (bottom0, bottom1, top1, top0)."""
+
+    FRONT = 0
+    BACK = 1
+    LEFT = 2
+    RIGHT = 3
+    TOP = 4
+    BOTTOM = 5
+
+
+SIDE_FACES = (BoxFace.FRONT, BoxFace.BACK, BoxFace.LEFT, BoxFace.RIGHT)
+
+# Corner index: 0-3 bottom, 4-7 top (corner k + 4 above corner k); bottom corners in geometry.box_corners order
+# (front-left, rear-left, rear-right, front-right).
+FACE_VERTICES = np.array(
+    [
+        [0, 3, 7, 4],  # FRONT
+        [1, 2, 6, 5],  # BACK
+        [0, 1, 5, 4],  # LEFT
+        [3, 2, 6, 7],  # RIGHT
+        [4, 5, 6, 7],  # TOP
+        [0, 1, 2, 3],  # BOTTOM
+    ]
+)
+
+
+# --- cameras ------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    """A level pinhole camera on the ego vehicle.
+
+    Attributes:
+        name: camera name (CAMERA_NAMES for the nuScenes rig).
+        x: mounting position, metres, canonical ego frame (x forward).
+        y: metres, canonical ego frame (y left).
+        z: metres above the ground (z up); must be > 0.
+        yaw: viewing direction in radians, counter-clockwise about z; 0 looks forward, +pi/2 looks left.
+        fov: horizontal field of view in degrees, in (0, 180).
+        width: image width in pixels.
+        height: image height in pixels.
+    """
+
+    name: str
+    x: float
+    y: float
+    z: float
+    yaw: float
+    fov: float
+    width: int = 352
+    height: int = 128
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.fov < 180.0:
+            raise ValueError(f"CameraSpec {self.name}: fov must be in (0, 180) degrees, got {self.fov}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"CameraSpec {self.name}: width and height must be >= 1, got {self.width}x{self.height}")
+        if not self.z > 0.0:
+            raise ValueError(f"CameraSpec {self.name}: z (height above the ground) must be > 0, got {self.z}")
+
+    @property
+    def focal(self) -> float:
+        """Focal length in pixels (square pixels): (width / 2) / tan(fov / 2)."""
+        return 0.5 * self.width / math.tan(math.radians(self.fov) / 2)
+
+    def intrinsics(self) -> np.ndarray:
+        """(3, 3) pinhole matrix; principal point at the image centre (W / 2, H / 2), pixel-edge convention."""
+        f = self.focal
+        return np.array([[f, 0.0, self.width / 2], [0.0, f, self.height / 2], [0.0, 0.0, 1.0]])
+
+    def rotation(self) -> np.ndarray:
+        """(3, 3) camera-to-ego rotation; columns are the camera's x (right), y (down), z (forward) axes in ego."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
+
+    def sensor2ego(self) -> np.ndarray:
+        """(4, 4) camera-to-ego transform, camera axes OpenCV style (x right, y down, z forward)."""
+        out = np.eye(4)
+        out[:3, :3] = self.rotation()
+        out[:3, 3] = (self.x, self.y, self.z)
+        return out
+
+
+CAMERA_HEIGHT = 1.6
+"""Metres; every nuScenes-rig camera is mounted at this height (REFERENCE section 4)."""
+
+# REFERENCE section 4 gives (x, y_right, yaw_clockwise); canonical is (x, y_left, yaw_ccw): negate y and yaw.
+_RIG_CARLA: dict[str, tuple[float, float, float, float]] = {
+    "CAM_FRONT": (0.80, 0.0, 0.0, 70.0),
+    "CAM_FRONT_RIGHT": (0.27, 0.55, 55.0, 70.0),
+    "CAM_FRONT_LEFT": (0.27, -0.55, -55.0, 70.0),
+    "CAM_BACK": (-2.0, 0.0, 180.0, 110.0),
+    "CAM_BACK_LEFT": (-0.32, -0.55, -110.0, 70.0),
+    "CAM_BACK_RIGHT": (-0.32, 0.55, 110.0, 70.0),
+}
+
+
+def nuscenes_rig(width: int = 352, height: int = 128) -> tuple[CameraSpec, ...]:
+    """The 6-camera rig of REFERENCE section 4 in the canonical ego frame, in types.CAMERA_NAMES order."""
+    rig = []
+    for name in CAMERA_NAMES:
+        x, y_right, yaw_cw, fov = _RIG_CARLA[name]
+        yaw = geometry.wrap_angle(-math.radians(yaw_cw))
+        if name == "CAM_BACK":
+            yaw = math.pi  # keep the documented +180 deg rather than wrap_angle's -180
+        rig.append(CameraSpec(name, x, -y_right, CAMERA_HEIGHT, float(yaw), fov, width, height))
+    return tuple(rig)
+
+
+# --- scene --------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RenderScene:
+    """What the renderer draws; all geometry in the canonical ego frame of the keyframe (metres).
+
+    Attributes:
+        road_polygons: each (L, 2), L >= 3: a closed ground polygon of drivable road surface (may be concave).
+        markings: each (L, 2), L >= 2: a painted line on the road (lane line, edge line), as a polyline.
+        marking_dashed: one bool per marking; dashed lines paint DASH_LENGTH of every DASH_PERIOD metres.
+        boxes: (N, 7) types.BoxIndex layout (x, y, z = box centre, l, w, h, yaw).
+        box_colors: (N, 3) uint8 RGB; None -> deterministic colours from box_ids.
+        box_ids: (N,) int track ids (stable colour per vehicle); None -> the row index.
+        marking_offset: optional, one float per marking: the arc length (m) of the marking's first point along its
+            full line, so that dashes stay fixed in the world when lines are cropped differently per keyframe.
+    """
+
+    road_polygons: list[np.ndarray]
+    markings: list[np.ndarray]
+    marking_dashed: list[bool]
+    boxes: np.ndarray
+    box_colors: np.ndarray | None = None
+    box_ids: np.ndarray | None = None
+    marking_offset: list[float] | None = None
+
+    def validate(self) -> RenderScene:
+        """Check every field's shape and finiteness; raise ValueError naming the field. Returns self."""
+        for i, poly in enumerate(self.road_polygons):
+            _check_points(f"RenderScene.road_polygons[{i}]", poly, 3)
+        for i, line in enumerate(self.markings):
+            _check_points(f"RenderScene.markings[{i}]", line, 2)
+        if len(self.marking_dashed) != len(self.markings):
+            raise ValueError(
+                f"RenderScene.marking_dashed: expected one bool per marking ({len(self.markings)}), "
+                f"got {len(self.marking_dashed)}"
+            )
+        if self.marking_offset is not None and len(self.marking_offset) != len(self.markings):
+            raise ValueError(
+                f"RenderScene.marking_offset: expected one float per marking ({len(self.markings)}), "
+                f"got {len(self.marking_offset)}"
+            )
+        boxes = np.asarray(self.boxes)
+        if boxes.ndim != 2 or boxes.shape[1] != len(BoxIndex):
+            raise ValueError(f"RenderScene.boxes: expected shape (N, {len(BoxIndex)}), got {boxes.shape}")
+        if not np.isfinite(boxes).all():
+            raise ValueError("RenderScene.boxes: contains NaN or infinite values")
+        n = boxes.shape[0]
+        if self.box_colors is not None and np.shape(self.box_colors) != (n, 3):
+            raise ValueError(f"RenderScene.box_colors: expected shape ({n}, 3), got {np.shape(self.box_colors)}")
+        if self.box_ids is not None and np.shape(self.box_ids) != (n,):
+            raise ValueError(f"RenderScene.box_ids: expected shape ({n},), got {np.shape(self.box_ids)}")
+        return self
+
+
+def _check_points(name: str, points: np.ndarray, min_points: int) -> None:
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < min_points:
+        raise ValueError(f"{name}: expected shape (L, 2) with L >= {min_points}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: contains NaN or infinite values")
+
+
+def vehicle_colors(ids: np.ndarray) -> np.ndarray:
+    """(N,) int ids -> (N, 3) uint8 RGB: a palette colour plus a small jitter, both from a hash of the id."""
+    h = _mix64(np.asarray(ids, dtype=np.int64).astype(np.uint64))
+    u = (h >> np.uint64(40)).astype(np.float64) / float(1 << 24)  # (N,) uniform in [0, 1)
+    pick = np.searchsorted(np.cumsum(PALETTE_WEIGHTS) / PALETTE_WEIGHTS.sum(), u, side="right")
+    base = VEHICLE_PALETTE[np.minimum(pick, len(VEHICLE_PALETTE) - 1)]  # (N, 3)
+    jitter = np.stack([(h >> np.uint64(8 * (k + 1))) & np.uint64(255) for k in range(3)], -1).astype(np.float32)
+    out = base + (jitter / 255.0 * 2.0 - 1.0) * COLOR_JITTER
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser on uint64 arrays (wrapping arithmetic): a deterministic, well-spread hash."""
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+# --- per-scene preparation (shared by all cameras) ----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Prepared:
+    """Scene geometry in 3D, ego frame, computed once per render call.
+
+    Attributes:
+        road_vertices: (sum L, 3) every road polygon's vertices, concatenated; road_starts (K,) their start indices.
+        marking_quads: (Q, 4, 3) painted quads on the ground.
+        corners: (N, 8, 3) box corners; face_normals (N, 6, 3) outward; face_centres (N, 6, 3).
+        face_colors: (N, 6, 3) float32 shaded RGB; glass_colors (N, 4, 3) for the side faces' window bands.
+        glass_quads: (N, 4, 4, 3) window-band quads on the four side faces (SIDE_FACES order).
+    """
+
+    road_vertices: np.ndarray
+    road_starts: np.ndarray
+    marking_quads: np.ndarray
+    corners: np.ndarray
+    face_normals: np.ndarray
+    face_centres: np.ndarray
+    face_colors: np.ndarray
+    glass_quads: np.ndarray
+    glass_colors: np.ndarray
+
+
+def _prepare(scene: RenderScene) -> _Prepared:
+    polys = [np.asarray(p, dtype=np.float64) for p in scene.road_polygons]
+    lengths = np.array([len(p) for p in polys], dtype=np.int64)
+    flat = np.concatenate(polys) if polys else np.zeros((0, 2))
+    road_vertices = np.concatenate([flat, np.zeros((len(flat), 1))], 1)  # (sum L, 3)
+    road_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if polys else np.zeros(0, np.int64)
+    boxes = np.asarray(scene.boxes, dtype=np.float64)
+    corners, normals, centres = _box_geometry(boxes)
+    base = _base_colors(scene, boxes.shape[0])
+    shade = AMBIENT + DIFFUSE * np.clip(normals @ LIGHT_DIR, 0.0, None)  # (N, 6)
+    face_colors = base[:, None, :] * shade[..., None]  # (N, 6, 3)
+    side = np.asarray(SIDE_FACES)
+    glass_colors = GLASS_COLOR * (0.7 + 0.6 * shade[:, side, None])  # (N, 4, 3)
+    return _Prepared(
+        road_vertices=road_vertices,
+        road_starts=road_starts,
+        marking_quads=_marking_quads(scene),
+        corners=corners,
+        face_normals=normals,
+        face_centres=centres,
+        face_colors=face_colors.astype(np.float32),
+        glass_quads=_glass_quads(corners),
+        glass_colors=np.clip(glass_colors, 0, 255).astype(np.float32),
+    )
+
+
+def _base_colors(scene: RenderScene, n: int) -> np.ndarray:
+    if scene.box_colors is not None:
+        return np.asarray(scene.box_colors, dtype=np.float32).reshape(n, 3)
+    ids = np.arange(n) if scene.box_ids is None else np.asarray(scene.box_ids)
+    return vehicle_colors(ids).astype(np.float32)
+
+
+def _box_geometry(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 7) boxes -> corners (N, 8, 3), outward face normals (N, 6, 3), face centres (N, 6, 3)."""
+    n = boxes.shape[0]
+    bev = boxes[:, [BoxIndex.X, BoxIndex.Y, BoxIndex.LENGTH, BoxIndex.WIDTH, BoxIndex.YAW]]
+    foot = geometry.box_corners(bev)  # (N, 4, 2)
+    z0 = boxes[:, BoxIndex.Z] - boxes[:, BoxIndex.HEIGHT] / 2
+    z1 = boxes[:, BoxIndex.Z] + boxes[:, BoxIndex.HEIGHT] / 2
+    bottom = np.concatenate([foot, np.broadcast_to(z0[:, None, None], (n, 4, 1))], -1)
+    top = np.concatenate([foot, np.broadcast_to(z1[:, None, None], (n, 4, 1))], -1)
+    corners = np.concatenate([bottom, top], 1)  # (N, 8, 3)
+    c, s = np.cos(boxes[:, BoxIndex.YAW]), np.sin(boxes[:, BoxIndex.YAW])
+    zero, one = np.zeros(n), np.ones(n)
+    normals = np.stack(
+        [
+            np.stack([c, s, zero], -1),  # FRONT
+            np.stack([-c, -s, zero], -1),  # BACK
+            np.stack([-s, c, zero], -1),  # LEFT
+            np.stack([s, -c, zero], -1),  # RIGHT
+            np.stack([zero, zero, one], -1),  # TOP
+            np.stack([zero, zero, -one], -1),  # BOTTOM
+        ],
+        1,
+    )  # (N, 6, 3)
+    centres = corners[:, FACE_VERTICES].mean(2)  # (N, 6, 4, 3) -> (N, 6, 3)
+    return corners, normals, centres
+
+
+def _glass_quads(corners: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners -> (N, 4, 4, 3) window-band quads on the side faces (SIDE_FACES order)."""
+    face = corners[:, FACE_VERTICES[np.asarray(SIDE_FACES)]]  # (N, 4 faces, 4 corners, 3)
+    b0, b1, t0 = face[:, :, 0], face[:, :, 1], face[:, :, 3]  # (N, 4, 3)
+    along, up = b1 - b0, t0 - b0
+    lo, hi = WINDOW_BAND
+    s0, s1 = WINDOW_INSET, 1.0 - WINDOW_INSET
+    params = [(s0, lo), (s1, lo), (s1, hi), (s0, hi)]
+    return np.stack([b0 + s * along + t * up for s, t in params], 2)  # (N, 4, 4, 3)
+
+
+def _marking_quads(scene: RenderScene) -> np.ndarray:
+    """Painted pieces of every marking as ground quads (Q, 4, 3), MARKING_WIDTH wide, all markings at once."""
+    if not scene.markings:
+        return np.zeros((0, 4, 3))
+    a, b, line, s0, s1 = _marking_segments(scene)
+    dashed = np.asarray(scene.marking_dashed, dtype=bool)[line]
+    # Dash k covers arc length [k P, k P + D]; a segment meets dashes floor(s0 / P) ... floor(s1 / P).
+    k0 = np.floor(s0 / DASH_PERIOD).astype(np.int64)
+    count = np.where(dashed, np.floor(s1 / DASH_PERIOD).astype(np.int64) - k0 + 1, 1)
+    seg = np.repeat(np.arange(len(a)), count)  # (Q',) segment of each candidate piece
+    k = k0[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+    lo = np.where(dashed[seg], np.maximum(s0[seg], k * DASH_PERIOD), s0[seg])
+    hi = np.where(dashed[seg], np.minimum(s1[seg], k * DASH_PERIOD + DASH_LENGTH), s1[seg])
+    keep = hi - lo > 1e-6
+    seg, lo, hi = seg[keep], lo[keep], hi[keep]
+    frac = lambda t: ((t - s0[seg]) / (s1[seg] - s0[seg]))[:, None]  # noqa: E731
+    start = a[seg] + frac(lo) * (b[seg] - a[seg])
+    end = a[seg] + frac(hi) * (b[seg] - a[seg])
+    quads = _segment_quads(start, end)  # (Q, 4, 2)
+    return np.concatenate([quads, np.zeros((*quads.shape[:2], 1))], -1)
+
+
+def _marking_segments(scene: RenderScene) -> tuple[np.ndarray, ...]:
+    """Every non-degenerate segment of every marking: start a (S, 2), end b (S, 2), marking index (S,), and the
+    arc length of its start and end along the marking's full line (s0, s1: (S,), including marking_offset)."""
+    lines = [np.asarray(m, dtype=np.float64) for m in scene.markings]
+    points = np.concatenate(lines)  # (sum L, 2)
+    owner = np.repeat(np.arange(len(lines)), [len(m) for m in lines])
+    same = owner[:-1] == owner[1:]
+    a, b, line = points[:-1][same], points[1:][same], owner[:-1][same]
+    length = np.linalg.norm(b - a, axis=1)
+    end = np.cumsum(length)
+    start = end - length
+    first = np.flatnonzero(np.r_[True, line[1:] != line[:-1]])  # each marking's first segment
+    base = np.repeat(start[first], np.diff(np.r_[first, len(line)]))
+    offset = np.zeros(len(lines)) if scene.marking_offset is None else np.asarray(scene.marking_offset, float)
+    s0, s1 = start - base + offset[line], end - base + offset[line]
+    ok = length > 1e-9
+    return a[ok], b[ok], line[ok], s0[ok], s1[ok]
+
+
+def _segment_quads(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Segments a -> b (S, 2) -> quads (S, 4, 2) of MARKING_WIDTH, extended by half a width at both ends."""
+    d = b - a
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n = np.stack([-d[:, 1], d[:, 0]], -1) * (MARKING_WIDTH / 2)
+    a = a - d * (MARKING_WIDTH / 2)
+    b = b + d * (MARKING_WIDTH / 2)
+    return np.stack([a + n, b + n, b - n, a - n], 1)  # (S, 4, 2)
+
+
+# --- projection helpers -------------------------------------------------------------------------------------------
+
+
+def _to_camera(points: np.ndarray, cam: CameraSpec) -> np.ndarray:
+    """Ego points (..., 3) -> camera frame (..., 3): R^T (p - t), OpenCV axes."""
+    return (points - np.array([cam.x, cam.y, cam.z])) @ cam.rotation()
+
+
+def _project(points_cam: np.ndarray, cam: CameraSpec) -> np.ndarray:
+    """Camera points (..., 3) with z > 0 -> continuous pixel coordinates (..., 2) (pixel-edge convention)."""
+    f = cam.focal
+    z = np.maximum(points_cam[..., 2], NEAR)
+    u = f * points_cam[..., 0] / z + cam.width / 2
+    v = f * points_cam[..., 1] / z + cam.height / 2
+    return np.stack([u, v], -1)
+
+
+def _fixed(pixels: np.ndarray, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Continuous pixel coordinates (..., 2) -> cv2.fillPoly fixed-point int32 (OpenCV puts pixel centres at
+    integers, hence the half-pixel shift)."""
+    shifted = pixels - 0.5 - np.asarray(origin, dtype=np.float64)
+    return np.round(shifted * _FIXED).astype(np.int32)
+
+
+def clip_near(polygon: np.ndarray, near: float = NEAR) -> np.ndarray:
+    """Clip a planar polygon (L, 3) in camera coordinates against z >= near (one Sutherland-Hodgman pass).
+
+    Returns the clipped polygon (M, 3), M = 0 when it lies entirely behind the plane. Works for concave polygons
+    (the fill is then still correct, though the result may have edges along the clip line).
+    """
+    nxt = np.arange(1, len(polygon) + 1) % len(polygon)
+    z = polygon[:, 2]
+    inside = z >= near
+    cross = inside != inside[nxt]
+    t = (near - z) / np.where(cross, z[nxt] - z, 1.0)
+    inter = polygon + t[:, None] * (polygon[nxt] - polygon)
+    stacked = np.concatenate([polygon[:, None], inter[:, None]], 1)  # (L, 2, 3): vertex, then its edge's crossing
+    keep = np.concatenate([inside[:, None], cross[:, None]], 1)  # (L, 2)
+    return stacked[keep]
+
+
+def _frustum_outside(points_cam: np.ndarray, cam: CameraSpec) -> np.ndarray:
+    """(..., P, 3) camera points -> (...) True where all P points lie outside one frustum side plane or behind the
+    near plane (so the convex hull of the points cannot be visible)."""
+    f = cam.focal
+    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    half_w, half_h = cam.width / 2, cam.height / 2
+    outside = [z < NEAR, f * x > half_w * z, -f * x > half_w * z, f * y > half_h * z, -f * y > half_h * z]
+    return np.any(np.stack([o.all(-1) for o in outside]), 0)
+
+
+# --- per-camera background ----------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _background(width: int, height: int, focal: float, cam_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint8 sky gradient above the horizon and ground below; (H, W) float32 depth of the ground plane
+    (inf for sky). Read-only arrays, shared between calls."""
+    rows = np.arange(height) + 0.5 - height / 2  # (H,) pixel-centre offset below the horizon
+    elevation = np.arctan2(-rows, focal) / (math.pi / 2)  # (H,) in (-1, 1), > 0 above the horizon
+    t = np.clip(elevation, 0.0, 1.0) ** 0.6
+    sky = SKY_HORIZON + (SKY_TOP - SKY_HORIZON) * t[:, None]  # (H, 3)
+    colors = np.where((rows > 0)[:, None], np.asarray(GROUND_COLOR, dtype=np.float32), sky)
+    image = np.broadcast_to(colors[:, None, :], (height, width, 3)).round().astype(np.uint8)
+    with np.errstate(divide="ignore"):
+        depth = np.where(rows > 0, focal * cam_height / np.where(rows > 0, rows, 1.0), np.inf)
+    depth_image = np.broadcast_to(depth[:, None], (height, width)).astype(np.float32)
+    image.setflags(write=False)
+    depth_image.setflags(write=False)
+    return image, depth_image
+
+
+# --- drawing ------------------------------------------------------------------------------------------------------
+
+
+def _draw_road(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
+    """Fill every road polygon (clipped to the near plane) in ROAD_COLOR, one cv2.fillPoly call."""
+    if len(prep.road_starts) == 0:
+        return
+    pts = _to_camera(prep.road_vertices, cam)  # (sum L, 3)
+    z = pts[:, 2]
+    zmin = np.minimum.reduceat(z, prep.road_starts)
+    zmax = np.maximum.reduceat(z, prep.road_starts)
+    pix = _fixed(_project(pts, cam))
+    bounds = np.append(prep.road_starts, len(pts))
+    contours = []
+    for k in range(len(prep.road_starts)):
+        if zmax[k] < NEAR:
+            continue
+        lo, hi = bounds[k], bounds[k + 1]
+        if zmin[k] >= NEAR:
+            contours.append(pix[lo:hi])
+        else:
+            clipped = clip_near(pts[lo:hi])
+            if len(clipped) >= 3:
+                contours.append(_fixed(_project(clipped, cam)))
+    if contours:
+        cv2.fillPoly(image, contours, ROAD_COLOR, cv2.LINE_8, FIXED_SHIFT)
+
+
+def _draw_markings(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
+    """Fill the painted marking quads that can be seen, clipped to the near plane, in one cv2.fillPoly call."""
+    if len(prep.marking_quads) == 0:
+        return
+    pts = _to_camera(prep.marking_quads, cam)  # (Q, 4, 3)
+    pts = pts[~_frustum_outside(pts, cam)]
+    front = (pts[..., 2] >= NEAR).all(-1)
+    contours = list(_fixed(_project(pts[front], cam)))
+    for quad in pts[~front]:
+        clipped = clip_near(quad)
+        if len(clipped) >= 3:
+            contours.append(_fixed(_project(clipped, cam)))
+    if contours:
+        cv2.fillPoly(image, contours, MARKING_COLOR, cv2.LINE_8, FIXED_SHIFT)
+
+
+@dataclasses.dataclass
+class _CameraBoxes:
+    """Boxes of one camera that survive frustum culling, nearest first, in camera coordinates.
+
+    Attributes:
+        index: (M,) rows into the scene's boxes.
+        corners: (M, 8, 3); glass: (M, 4, 4, 3) window bands; pixels (M, 8, 2) and glass_pixels (M, 4, 4, 2) their
+            projections (valid where in_front).
+        in_front: (M,) every corner is in front of the near plane (no clipping needed).
+        normals: (M, 6, 3); offsets (M, 6): face planes n . p = d (d < 0: the face is turned towards the camera).
+        zrange: (M, 6, 2) each face's camera-z range (lower end at least NEAR).
+    """
+
+    index: np.ndarray
+    corners: np.ndarray
+    glass: np.ndarray
+    pixels: np.ndarray
+    glass_pixels: np.ndarray
+    in_front: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    zrange: np.ndarray
+
+
+def _camera_boxes(prep: _Prepared, cam: CameraSpec) -> _CameraBoxes:
+    """Frustum-cull the boxes and turn the rest into camera coordinates, with projections and face planes."""
+    corners = _to_camera(prep.corners, cam)  # (N, 8, 3)
+    keep = np.flatnonzero(~_frustum_outside(corners, cam))
+    order = keep[np.argsort(corners[keep, :, 2].min(1))]  # nearest first: fewer depth-test writes
+    corners = corners[order]
+    glass = _to_camera(prep.glass_quads[order], cam)  # (M, 4, 4, 3)
+    normals = prep.face_normals[order] @ cam.rotation()  # (M, 6, 3) in camera axes
+    centres = _to_camera(prep.face_centres[order], cam)  # (M, 6, 3)
+    face_z = corners[:, FACE_VERTICES, 2]  # (M, 6, 4)
+    return _CameraBoxes(
+        index=order,
+        corners=corners,
+        glass=glass,
+        pixels=_project(corners, cam),
+        glass_pixels=_project(glass, cam),
+        in_front=(corners[..., 2] >= NEAR).all(-1),
+        normals=normals,
+        offsets=(normals * centres).sum(-1),
+        zrange=np.stack([np.maximum(face_z.min(-1), NEAR), face_z.max(-1)], -1),
+    )
+
+
+def _face_polygons(boxes: _CameraBoxes, m: int, cam: CameraSpec) -> tuple[list[np.ndarray], list[int], list[bool]]:
+    """Visible polygons of box m in pixels (each (L, 2)), body before its window band, with face index and
+    is-glass flag. Near-clipped only when some corner of the box is behind the near plane."""
+    pixels, faces, glass = [], [], []
+    for face in np.flatnonzero(boxes.offsets[m] < 0):
+        if boxes.in_front[m]:
+            body = boxes.pixels[m, FACE_VERTICES[face]]
+            band = boxes.glass_pixels[m, face] if face < len(SIDE_FACES) else None
+        else:
+            clipped = clip_near(boxes.corners[m, FACE_VERTICES[face]])
+            body = _project(clipped, cam) if len(clipped) >= 3 else None
+            band = None
+            if body is not None and face < len(SIDE_FACES):
+                clipped = clip_near(boxes.glass[m, face])
+                band = _project(clipped, cam) if len(clipped) >= 3 else None
+        for poly, is_glass in ((body, False), (band, True)):
+            if poly is not None:
+                pixels.append(poly)
+                faces.append(int(face))
+                glass.append(is_glass)
+    return pixels, faces, glass
+
+
+def _draw_box(
+    image: np.ndarray, zbuf: np.ndarray, boxes: _CameraBoxes, m: int, prep: _Prepared, cam: CameraSpec
+) -> None:
+    """Rasterise box m's visible faces into a label mask over their bounding rectangle, then depth-test per pixel.
+
+    Label k + 1 marks polygon k; a face's depth at a pixel centre is d / (n . r) for the ray r = ((u - cx) / f,
+    (v - cy) / f, 1), clamped to the face's depth range against rasterisation overshoot at silhouettes.
+    """
+    pixels, faces, glass = _face_polygons(boxes, m, cam)
+    if not pixels:
+        return
+    allpix = np.concatenate(pixels)
+    x0, y0 = np.floor(allpix.min(0)).astype(int)
+    x1, y1 = np.ceil(allpix.max(0)).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)
+    if x0 >= x1 or y0 >= y1:
+        return
+    labels = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+    for k, pix in enumerate(pixels):
+        cv2.fillPoly(labels, [_fixed(pix, (x0, y0))], k + 1, cv2.LINE_8, FIXED_SHIFT)
+    faces = np.asarray(faces)
+    table = np.zeros((len(faces) + 1, len(_Plane)), dtype=np.float32)  # row 0: no polygon -> z = inf
+    table[0, _Plane.NZ], table[0, _Plane.ZLO], table[0, _Plane.ZHI] = -1.0, np.inf, np.inf
+    table[1:, _Plane.NX : _Plane.NZ + 1] = boxes.normals[m, faces]
+    table[1:, _Plane.D] = boxes.offsets[m, faces]
+    table[1:, _Plane.ZLO : _Plane.ZHI + 1] = boxes.zrange[m, faces]
+    t = table[labels]  # (h, w, 6)
+    f = cam.focal
+    ray_x = (np.arange(x0, x1, dtype=np.float32) + (0.5 - cam.width / 2)) / f  # (w,)
+    ray_y = (np.arange(y0, y1, dtype=np.float32) + (0.5 - cam.height / 2))[:, None] / f  # (h, 1)
+    denom = t[..., _Plane.NX] * ray_x + t[..., _Plane.NY] * ray_y + t[..., _Plane.NZ]
+    z = t[..., _Plane.D] / np.minimum(denom, -1e-9)
+    np.clip(z, t[..., _Plane.ZLO], t[..., _Plane.ZHI], out=z)
+    zrect = zbuf[y0:y1, x0:x1]
+    closer = z < zrect
+    np.copyto(zrect, z, where=closer)
+    b = boxes.index[m]
+    glass = np.asarray(glass)[:, None]
+    colors = np.where(glass, prep.glass_colors[b, np.minimum(faces, 3)], prep.face_colors[b, faces])  # (K, 3)
+    colors = np.concatenate([np.zeros((1, 3)), colors]).round().astype(np.uint8)
+    np.copyto(image[y0:y1, x0:x1], colors[labels], where=closer[..., None])
+
+
+class _Plane(enum.IntEnum):
+    """Columns of _draw_box's per-polygon table: plane normal and offset (camera axes), face depth range."""
+
+    NX = 0
+    NY = 1
+    NZ = 2
+    D = 3
+    ZLO = 4
+    ZHI = 5
+
+
+def _apply_fog(image: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Blend each pixel towards SKY_HORIZON by exp(-depth / FOG_DISTANCE); depth 0 (sky) stays unchanged."""
+    keep = cv2.exp(depth * np.float32(-1.0 / FOG_DISTANCE))  # (H, W) float32
+    return cv2.blendLinear(image, _fog_image(*depth.shape), keep, 1.0 - keep)
+
+
+@functools.lru_cache(maxsize=16)
+def _fog_image(height: int, width: int) -> np.ndarray:
+    """(H, W, 3) uint8 image of the fog colour (read-only, shared)."""
+    out = np.empty((height, width, 3), dtype=np.uint8)
+    out[:] = SKY_HORIZON.round().astype(np.uint8)
+    out.setflags(write=False)
+    return out
+
+
+def _render_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
+    """One camera: (H, W, 3) uint8 image and (H, W) float32 depth (0 for sky)."""
+    background, ground_depth = _background(cam.width, cam.height, cam.focal, cam.z)
+    image = background.copy()
+    zbuf = ground_depth.copy()
+    _draw_road(image, prep, cam)
+    _draw_markings(image, prep, cam)
+    boxes = _camera_boxes(prep, cam)
+    for m in range(len(boxes.index)):
+        _draw_box(image, zbuf, boxes, m, prep, cam)
+    zbuf[np.isinf(zbuf)] = 0.0  # sky
+    return _apply_fog(image, zbuf), zbuf
+
+
+def _check_rig(rig: Sequence[CameraSpec]) -> None:
+    if len(rig) == 0:
+        raise ValueError("render: rig must hold at least one CameraSpec")
+    sizes = {(c.width, c.height) for c in rig}
+    if len(sizes) != 1:
+        raise ValueError(f"render: every camera of the rig must have the same resolution, got {sorted(sizes)}")
+
+
+def _camera_set(rig: Sequence[CameraSpec], images: list[np.ndarray], depths: list[np.ndarray], depth: bool):
+    return CameraSet(
+        images=np.stack(images),  # (V, H, W, 3)
+        intrinsics=np.stack([c.intrinsics() for c in rig]),  # (V, 3, 3)
+        sensor2ego=np.stack([c.sensor2ego() for c in rig]),  # (V, 4, 4)
+        names=tuple(c.name for c in rig),
+        depth=np.stack(depths) if depth else None,  # (V, H, W)
+    )
+
+
+def render(scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False) -> CameraSet:
+    """Render every camera of `rig`; intrinsics and sensor2ego of the rig go into the CameraSet.
+
+    All cameras must share one resolution. With depth=True, CameraSet.depth holds metric z along each camera axis
+    (0 for sky).
+    """
+    scene.validate()
+    _check_rig(rig)
+    prep = _prepare(scene)
+    results = [_render_camera(prep, cam) for cam in rig]
+    return _camera_set(rig, [r[0] for r in results], [r[1] for r in results], depth)
+
+
+# --- naive reference (benchmark baseline and cross-check) ---------------------------------------------------------
+
+
+def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
+    """One camera, the simple way: no culling, one fillPoly per polygon, every face depth-tested over the image."""
+    background, ground_depth = _background(cam.width, cam.height, cam.focal, cam.z)
+    image, zbuf = background.copy(), ground_depth.copy()
+    road = np.split(_to_camera(prep.road_vertices, cam), prep.road_starts[1:]) if len(prep.road_starts) else []
+    marks = list(_to_camera(prep.marking_quads, cam))
+    for poly, color in [(p, ROAD_COLOR) for p in road] + [(q, MARKING_COLOR) for q in marks]:
+        clipped = clip_near(poly)
+        if len(clipped) >= 3:
+            cv2.fillPoly(image, [_fixed(_project(clipped, cam))], color, cv2.LINE_8, FIXED_SHIFT)
+    f = cam.focal
+    ray_x = (np.arange(cam.width) + 0.5 - cam.width / 2)[None, :] / f  # (1, W)
+    ray_y = (np.arange(cam.height) + 0.5 - cam.height / 2)[:, None] / f  # (H, 1)
+    corners = _to_camera(prep.corners, cam)  # (N, 8, 3)
+    normals = prep.face_normals @ cam.rotation()  # (N, 6, 3)
+    centres = _to_camera(prep.face_centres, cam)  # (N, 6, 3)
+    for b in range(len(corners)):
+        for face in BoxFace:
+            normal, offset = normals[b, face], float(normals[b, face] @ centres[b, face])
+            body = clip_near(corners[b, FACE_VERTICES[face]])
+            if len(body) < 3:
+                continue
+            denom = normal[0] * ray_x + normal[1] * ray_y + normal[2]  # (H, W)
+            safe = np.where(np.abs(denom) > 1e-9, denom, 1e-9)
+            z = np.clip(offset / safe, body[:, 2].min(), body[:, 2].max()).astype(np.float32)
+            _reference_fill(image, zbuf, z, body, prep.face_colors[b, face], cam, strict=True)
+            if face < len(SIDE_FACES):
+                glass = clip_near(_to_camera(prep.glass_quads[b, face], cam))
+                if len(glass) >= 3:
+                    _reference_fill(image, zbuf, z, glass, prep.glass_colors[b, face], cam, strict=False)
+    zbuf[np.isinf(zbuf)] = 0.0  # sky
+    return _apply_fog(image, zbuf), zbuf
+
+
+def _reference_fill(image, zbuf, z, poly, color, cam: CameraSpec, strict: bool) -> None:
+    """Full-image mask of one polygon, depth-tested (glass bands pass at equal depth: they share the body plane)."""
+    mask = np.zeros(zbuf.shape, dtype=np.uint8)
+    cv2.fillPoly(mask, [_fixed(_project(poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)
+    hit = (mask > 0) & ((z < zbuf) if strict else (z <= zbuf))
+    zbuf[hit] = z[hit]
+    image[hit] = np.round(color).astype(np.uint8)
+
+
+def render_reference(scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False) -> CameraSet:
+    """Same output contract as `render`, drawn naively (no frustum or back-face culling, one full-image depth test
+    per face). Slow on purpose: the benchmark's baseline and the tests' cross-check."""
+    scene.validate()
+    _check_rig(rig)
+    prep = _prepare(scene)
+    results = [_reference_camera(prep, cam) for cam in rig]
+    return _camera_set(rig, [r[0] for r in results], [r[1] for r in results], depth)
+
+
+# --- bird's-eye view ----------------------------------------------------------------------------------------------
+
+BEV_EGO_COLOR = (230, 60, 50)
+"""RGB of the ego box in render_bev."""
+BEV_OUTLINE = (20, 20, 20)
+"""RGB of box outlines and heading ticks in render_bev."""
+
+
+def _bev_pixels(points: np.ndarray, extent: float, size: int) -> np.ndarray:
+    """Ego points (..., 2) -> continuous BEV pixel coordinates (..., 2) = (column, row); x up, y left."""
+    scale = size / (2 * extent)
+    return np.stack([(extent - points[..., 1]) * scale, (extent - points[..., 0]) * scale], -1)
+
+
+def render_bev(
+    scene: RenderScene, extent: float = 40.0, size: int = 400, rig: Sequence[CameraSpec] | None = None
+) -> np.ndarray:
+    """(size, size, 3) uint8 RGB top view of |x|, |y| <= extent around the ego, x (forward) up, y (left) left.
+
+    Road, markings and boxes in their render colours (outlined, with a tick towards the front); the ego box in red
+    at the origin; with `rig`, each camera's field of view as a wedge of two 8 m rays.
+    """
+    scene.validate()
+    if extent <= 0 or size < 1:
+        raise ValueError(f"render_bev: extent must be > 0 and size >= 1, got extent={extent}, size={size}")
+    prep = _prepare(scene)
+    image = np.empty((size, size, 3), dtype=np.uint8)
+    image[:] = GROUND_COLOR
+    px = lambda pts: _fixed(_bev_pixels(pts, extent, size))  # noqa: E731
+    road = [px(np.asarray(p, dtype=np.float64)) for p in scene.road_polygons]
+    if road:
+        cv2.fillPoly(image, road, ROAD_COLOR, cv2.LINE_AA, FIXED_SHIFT)
+    if len(prep.marking_quads):
+        cv2.fillPoly(image, list(px(prep.marking_quads[..., :2])), MARKING_COLOR, cv2.LINE_AA, FIXED_SHIFT)
+    boxes = np.asarray(scene.boxes, dtype=np.float64)
+    colors = _base_colors(scene, len(boxes))
+    for corners, color in zip(prep.corners[:, :4, :2], colors):
+        _bev_box(image, px(corners), tuple(int(c) for c in color))
+    ego = geometry.box_corners(np.array([0.0, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0]))
+    _bev_box(image, px(ego), BEV_EGO_COLOR)
+    for cam in rig or ():
+        _bev_frustum(image, cam, px)
+    return image
+
+
+def _bev_box(image: np.ndarray, corners_px: np.ndarray, color: tuple[int, int, int]) -> None:
+    """Filled box with an outline and a tick from the centre to the middle of the front edge (corners 0 and 3)."""
+    cv2.fillPoly(image, [corners_px], color, cv2.LINE_AA, FIXED_SHIFT)
+    cv2.polylines(image, [corners_px], True, BEV_OUTLINE, 1, cv2.LINE_AA, FIXED_SHIFT)
+    centre = corners_px.mean(0).round().astype(np.int32)
+    front = ((corners_px[0] + corners_px[3]) / 2).round().astype(np.int32)
+    cv2.line(image, tuple(int(v) for v in centre), tuple(int(v) for v in front), BEV_OUTLINE, 1, cv2.LINE_AA, 4)
+
+
+def _bev_frustum(image: np.ndarray, cam: CameraSpec, px) -> None:
+    half = math.radians(cam.fov) / 2
+    origin = np.array([cam.x, cam.y])
+    rays = [origin + 8.0 * np.array([math.cos(cam.yaw + a), math.sin(cam.yaw + a)]) for a in (-half, half)]
+    o = tuple(int(v) for v in px(origin))
+    for ray in rays:
+        cv2.line(image, o, tuple(int(v) for v in px(ray)), (250, 250, 120), 1, cv2.LINE_AA, FIXED_SHIFT)
+
+
+# --- a hand-built scene (benchmark, tests, docs) ------------------------------------------------------------------
+
+LANE_WIDTH = 3.5
+"""Metres, lane width of example_scene's roads."""
+
+
+def example_scene(seed: int = 0, num_vehicles: int = 30, arm_length: float = 80.0) -> RenderScene:
+    """A hand-built four-way intersection 25 m ahead of the ego, two lanes each way on both roads.
+
+    About 21 road polygons (each arm in 4 pieces, the junction box, 4 corner fillets), about 44 markings (centre
+    lines, dashed lane dividers, edge lines, stop lines; long lines split in two with `marking_offset` so the dashes
+    run on) and `num_vehicles` cars, vans and a few trucks queued in the lanes and crossing the junction. The ego
+    sits at the origin driving +x in the inner lane of the right-hand carriageway.
+    """
+    rng = np.random.default_rng(seed)
+    centre = np.array([25.0, LANE_WIDTH / 2])  # the ego's lane is the inner inbound lane of the -x arm
+    half = 2 * LANE_WIDTH
+    polygons, markings, dashed, offsets = [], [], [], []
+    for k in range(4):
+        _add_arm(centre, k * math.pi / 2, half, arm_length, polygons, markings, dashed, offsets)
+    polygons.append(centre + np.array([[half, half], [-half, half], [-half, -half], [half, -half]]))
+    for k in range(4):
+        polygons.append(centre + geometry.rotate(_fillet(half), k * math.pi / 2))
+    boxes, ids = _example_vehicles(rng, centre, half, arm_length, num_vehicles)
+    return RenderScene(
+        road_polygons=polygons,
+        markings=markings,
+        marking_dashed=dashed,
+        boxes=boxes,
+        box_ids=ids,
+        marking_offset=offsets,
+    )
+
+
+def _add_arm(centre, angle, half, length, polygons, markings, dashed, offsets) -> None:
+    """One road arm leaving the junction along `angle`: 4 surface pieces and its painted lines."""
+    pieces = np.linspace(half, half + length, 5)
+    for a, b in itertools.pairwise(pieces):
+        quad = np.array([[a, half], [b, half], [b, -half], [a, -half]])
+        polygons.append(centre + geometry.rotate(quad, angle))
+    mid = (half + half + length) / 2
+    lines = [(0.0, False), (LANE_WIDTH, True), (-LANE_WIDTH, True), (half - 0.3, False), (-half + 0.3, False)]
+    for lateral, is_dashed in lines:
+        for a, b in ((half, mid), (mid, half + length)):
+            pts = np.stack([np.linspace(a, b, 6), np.full(6, lateral)], -1)
+            markings.append(centre + geometry.rotate(pts, angle))
+            dashed.append(is_dashed)
+            offsets.append(a - half)
+    stop = np.array([[half + 0.5, 0.0], [half + 0.5, half - 0.3]])  # across the inbound lanes (left of outbound)
+    markings.append(centre + geometry.rotate(stop, angle))
+    dashed.append(False)
+    offsets.append(0.0)
+
+
+def _fillet(half: float, radius: float = 5.0, points: int = 6) -> np.ndarray:
+    """Corner fillet between the +x and +y arms: the area between the two road edges and a quarter circle."""
+    theta = np.linspace(-math.pi / 2, -math.pi, points)
+    arc = np.stack([half + radius + radius * np.cos(theta), half + radius + radius * np.sin(theta)], -1)
+    return np.concatenate([[[half, half]], arc], 0)
+
+
+def _example_vehicles(rng, centre, half, length, count) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicles on lane slots 15 +- 1.5 m apart (no two overlap), two crossing the junction, none within 9 m of the
+    ego; returns (count, 7) boxes and (count,) ids."""
+    slots = [(centre + np.array([-lat, 0.0]), -math.pi / 2, False) for lat in (LANE_WIDTH / 2, 3 * LANE_WIDTH / 2)]
+    for k in range(4):
+        angle = k * math.pi / 2
+        for lateral in (LANE_WIDTH / 2, 3 * LANE_WIDTH / 2, -LANE_WIDTH / 2, -3 * LANE_WIDTH / 2):
+            heading = angle + (math.pi if lateral > 0 else 0.0)  # right-hand traffic: inbound left of outward
+            first = half + (9.0 if k == 3 and lateral < 0 else 3.0)  # clear of the two crossing cars
+            for s in np.arange(first, half + length - 5, 15.0):
+                pos = np.array([s + rng.uniform(-1.5, 1.5), lateral])
+                slots.append((centre + geometry.rotate(pos, angle), heading, True))
+    slots = [slot for slot in slots if np.hypot(*slot[0]) > 9.0]
+    chosen = np.concatenate([[0, 1], 2 + rng.choice(len(slots) - 2, size=max(count - 2, 0), replace=False)])
+    boxes = []
+    for i in chosen[:count]:
+        (x, y), yaw, may_be_big = slots[i]
+        if may_be_big and rng.uniform() < 0.15:
+            size = (rng.uniform(8.0, 11.0), 2.5, rng.uniform(3.0, 3.6))
+        else:
+            size = (rng.uniform(4.1, 5.0), rng.uniform(1.75, 2.0), rng.uniform(1.45, 1.9))
+        yaw = geometry.wrap_angle(yaw + rng.uniform(-0.03, 0.03))
+        boxes.append([x, y, size[2] / 2, *size, yaw])
+    ids = rng.permutation(1000)[: len(boxes)]
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 7), ids.astype(np.int64)
+
+
+# --- docs picture -------------------------------------------------------------------------------------------------
+
+_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+"""nuScenes viewer layout: front row, then back row."""
+
+
+def compose_frame(cameras: CameraSet, bev: np.ndarray, scale: int = 2) -> np.ndarray:
+    """One picture: the 6 cameras in the nuScenes layout (upscaled `scale` times) beside the BEV (resized to the
+    grid's height). Returns (H', W', 3) uint8 RGB."""
+    index = {name: i for i, name in enumerate(cameras.names)}
+    rows = []
+    for row in _LAYOUT:
+        tiles = []
+        for name in row:
+            tile = cv2.resize(cameras.images[index[name]], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+            cv2.putText(tile, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(cv2.copyMakeBorder(tile, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
+        rows.append(np.concatenate(tiles, 1))
+    grid = np.concatenate(rows, 0)
+    side = cv2.resize(bev, (grid.shape[0], grid.shape[0]), interpolation=cv2.INTER_AREA)
+    cv2.putText(side, "BEV (x up, y left)", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([grid, side], 1)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Write the docs picture of one frame: `python -m gamead.data.render --out docs/world_frame.png`."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--out", type=Path, default=Path("docs/world_frame.png"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--width", type=int, default=352)
+    parser.add_argument("--height", type=int, default=128)
+    args = parser.parse_args(argv)
+    scene = example_scene(args.seed)
+    rig = nuscenes_rig(args.width, args.height)
+    picture = compose_frame(render(scene, rig), render_bev(scene, extent=40.0, size=512, rig=rig))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError(f"could not encode {args.out} as PNG")
+    args.out.write_bytes(encoded.tobytes())
+    print(f"wrote {args.out} ({picture.shape[1]}x{picture.shape[0]})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
