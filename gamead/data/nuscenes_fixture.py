@@ -548,7 +548,7 @@ def _add_lanes(m: MapBuilder, named: dict[str, str], x_w: float, x_e: float, y_s
                 "end_pose": [b[0], b[1], math.pi / 2],
                 "shape": "LSL",
                 "radius": radius,
-                "segment_length": [radius * math.pi / 2, 0.0, 0.0],
+                "segment_length": [radius * math.pi / 2, b[1] - a[1] - radius, 0.0],  # arc, then straight north
             }
             centre = left_turn_path(a[0], a[1], b[0], b[1], radius).points
             corners = [tuple(p) for p in _offset(centre, -LANE_WIDTH / 2)] + [
@@ -738,7 +738,7 @@ def make_nuscenes_fixture(
     scenes = tuple(default_scenes() if scenes is None else scenes)
     rng = np.random.default_rng(config.seed)
     tables = _Tables()
-    _static_tables(tables, scenes)
+    _static_tables(tables, scenes, config)
     map_json, named = build_map()
     log_tokens = [token("log", s.name) for s in scenes]
     for scene, log_tok in zip(scenes, log_tokens, strict=True):
@@ -767,7 +767,7 @@ def make_nuscenes_fixture(
     return FixtureInfo(root, config.version, tuple(s.name for s in scenes), LOCATION, named)
 
 
-def _static_tables(tables: _Tables, scenes: Sequence[SceneScript]) -> None:
+def _static_tables(tables: _Tables, scenes: Sequence[SceneScript], config: FixtureConfig) -> None:
     """category, attribute, visibility, sensor and calibrated_sensor."""
     categories = sorted({a.category for s in scenes for a in s.agents})
     for i, name in enumerate(categories):
@@ -784,7 +784,7 @@ def _static_tables(tables: _Tables, scenes: Sequence[SceneScript]) -> None:
             sensor_token=sensor,
             translation=list(position),
             rotation=matrix_quaternion(camera_rotation(yaw)),
-            camera_intrinsic=camera_intrinsic(fov, FixtureConfig.image_size).tolist(),
+            camera_intrinsic=camera_intrinsic(fov, config.image_size).tolist(),
         )
     sensor = tables.add("sensor", token=token("sensor", "LIDAR_TOP"), channel="LIDAR_TOP", modality="lidar")
     tables.add(
