@@ -69,8 +69,11 @@ def run_model(
     for items in tqdm(sampler, desc="eval", unit="batch", disable=not progress):
         batch = collate_indexed([(dataset[i], first) for i, first in items])
         out, memory = model(batch.to(device), memory)
-        keep = [slot for slot, (i, _) in enumerate(items) if i not in seen]
-        seen.update(items[slot][0] for slot in keep)
+        keep = []
+        for slot, (i, _) in enumerate(items):
+            if i not in seen:  # two slots may repeat a frame within one batch (end-of-epoch padding)
+                seen.add(i)
+                keep.append(slot)
         if keep:
             parts.append(_rows(batch, out.plan, keep))
             order += [items[slot][0] for slot in keep]
