@@ -39,7 +39,7 @@ def plan_templates(batch: int) -> torch.Tensor:
     speed = torch.linspace(4.0, 10.0, PLAN_MODES)[:, None]  # (P, 1)
     bend = torch.linspace(-0.1, 0.1, PLAN_MODES)[:, None]  # (P, 1) lateral acceleration-like term
     plan = torch.stack([speed * t, bend * (speed * t) ** 2 / 10], -1)  # (P, T, 2)
-    return plan[None].expand(batch, -1, -1, -1).contiguous()
+    return plan[None].expand(batch, -1, -1, -1).contiguous()  # (B, P, T, 2)
 
 
 def synthetic_scenes(batch: int, agents: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:

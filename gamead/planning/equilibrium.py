@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from gamead import geometry
+from gamead.planning.sparse_attention import masked_softmax
 
 Distance = Literal["hausdorff", "euclidean"]
 
@@ -177,11 +178,6 @@ def plan_distance(
     return geometry.hausdorff(current, past[:, None])  # (B, P, H)
 
 
-def _masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    weights = logits.masked_fill(~valid, torch.finfo(logits.dtype).min).softmax(-1)
-    return torch.where(valid, weights, torch.zeros_like(weights))
-
-
 class RiskConsistentEquilibrium(nn.Module):
     """Fuses the history of chosen plans into the current candidates and adds the consistency term to their scores."""
 
@@ -237,7 +233,7 @@ class RiskConsistentEquilibrium(nn.Module):
         usable = usable[:, None, :].expand_as(dist)  # (B, P, H)
         has = usable.any(-1)  # (B, P)
         closest = dist.masked_fill(~usable, torch.inf).amin(-1)  # (B, P), inf where no history
-        weights = _masked_softmax(-dist / self.cfg.temperature, usable)  # (B, P, H)
+        weights = masked_softmax(-dist / self.cfg.temperature, usable)  # (B, P, H)
         past = torch.einsum("bph,bhc->bpc", weights, memory.queries.to(plan_query.dtype))  # (B, P, C)
         past = self.history_proj(past)
         gate = torch.sigmoid(self.gate(torch.cat([plan_query, past], -1)))  # (B, P, C)

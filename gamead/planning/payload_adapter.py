@@ -68,7 +68,7 @@ def top_k_tokens(
     ranked = score.detach().masked_fill(~mask, -torch.inf)  # (B, N)
     idx = ranked.topk(k, dim=-1).indices  # (B, K)
     picked = feat.gather(1, idx[..., None].expand(-1, -1, feat.shape[-1]))  # (B, K, C)
-    return picked, mask.gather(1, idx)
+    return picked, mask.gather(1, idx)  # (B, K, C), (B, K)
 
 
 class _Block(nn.Module):

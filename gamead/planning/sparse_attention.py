@@ -68,7 +68,7 @@ def _check_inputs(
         raise ValueError(f"attention: risk must be (B, P, N) = ({b}, {p}, {n}), got {tuple(risk.shape)}")
 
 
-def _masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def masked_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Softmax over the last axis restricted to `valid`; exactly 0 outside it, an all-zero row when none is valid.
 
     A finite fill value (not -inf) keeps rows without any valid entry free of NaN in values and gradients.
@@ -141,7 +141,7 @@ class PlainCrossAttention(_AttentionBlock):
         k = self._heads(self.k_proj(key)).transpose(1, 2)  # (B, G, N, C/G)
         v = self._heads(self.v_proj(value)).transpose(1, 2)  # (B, G, N, C/G)
         logits = torch.einsum("bgpd,bgnd->bgpn", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, N)
-        weights = _masked_softmax(logits, key_mask[:, None, None, :])  # (B, G, P, N)
+        weights = masked_softmax(logits, key_mask[:, None, None, :])  # (B, G, P, N)
         alpha = torch.einsum("bgpn,bgnd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
         return self._finish(query, alpha), weights.mean(1)
 
@@ -203,7 +203,7 @@ class MinimaxRiskSparseAttention(_AttentionBlock):
         k = self._gather_projected(key, idx, self.k_proj)  # (B, G, P, M, C/G)
         v = self._gather_projected(value, idx, self.v_proj)  # (B, G, P, M, C/G)
         logits = torch.einsum("bgpd,bgpmd->bgpm", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, M)
-        weights = _masked_softmax(logits + bias[:, None], valid[:, None])  # (B, G, P, M)
+        weights = masked_softmax(logits + bias[:, None], valid[:, None])  # (B, G, P, M)
         alpha = torch.einsum("bgpm,bgpmd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
         return alpha, weights
 
@@ -226,7 +226,7 @@ class MinimaxRiskSparseAttention(_AttentionBlock):
         k = self._heads(self.k_proj(key)).transpose(1, 2)  # (B, G, N, C/G)
         v = self._heads(self.v_proj(value)).transpose(1, 2)  # (B, G, N, C/G)
         logits = torch.einsum("bgpd,bgnd->bgpn", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, N)
-        weights = _masked_softmax(logits + bias_full[:, None], keep[:, None])  # (B, G, P, N)
+        weights = masked_softmax(logits + bias_full[:, None], keep[:, None])  # (B, G, P, N)
         alpha = torch.einsum("bgpn,bgnd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
         return alpha, weights
 
