@@ -17,6 +17,7 @@ beside the devkit's number (`mean_ap_present`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -216,9 +217,15 @@ def evaluate_detection(
     config_name: str = "detection_cvpr_2019",
     verbose: bool = False,
 ) -> DetectionSummary:
-    """Run the devkit's DetectionEval on a results JSON (predefined or custom split) and summarise it."""
+    """Run the devkit's DetectionEval on a results JSON (predefined or custom split) and summarise it.
+
+    A results file without a single box is refused with a ValueError (the devkit fails on it with an obscure
+    "Invalid box type: None").
+    """
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
+
+    _require_boxes(results_path)
 
     evaluator = DetectionEval(
         nusc, config_factory(config_name), str(results_path), eval_set, str(output_dir), verbose=verbose
@@ -235,6 +242,12 @@ def evaluate_detection(
         mean_ap_present=float(np.mean([label_aps[c] for c in present])) if present else 0.0,
         raw=raw,
     )
+
+
+def _require_boxes(results_path: str | os.PathLike) -> None:
+    results = json.loads(Path(results_path).read_text()).get("results", {})
+    if not any(results.values()):
+        raise ValueError(f"{results_path}: results: expected at least one box in some sample, got none")
 
 
 def evaluate_tracking(
@@ -255,6 +268,8 @@ def evaluate_tracking(
     except ImportError as err:
         raise ImportError(f"evaluate_tracking: nuscenes-devkit's TrackingEval needs motmetrics ({err})") from err
     from nuscenes.eval.common.config import config_factory
+
+    _require_boxes(results_path)
 
     evaluator = TrackingEval(
         config_factory(config_name),
