@@ -9,6 +9,8 @@ import warnings
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from nuscenes.eval.detection.utils import category_to_detection_name
 
 from gamead.data import nuscenes as nu
@@ -22,6 +24,7 @@ from gamead.types import (
     BoxIndex,
     Command,
     EgoStatusIndex,
+    collate,
     empty_frame,
 )
 
@@ -158,6 +161,26 @@ def test_box_conversion_hand_computed():
     np.testing.assert_allclose(nu.rotate_velocity(np.array([-3.0, 0.0]), math.pi / 2), [0.0, 3.0], atol=1e-12)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    ego=st.tuples(st.floats(-500, 500), st.floats(-500, 500), st.floats(-math.pi, math.pi)),
+    box=st.tuples(st.floats(-80, 80), st.floats(-80, 80), st.floats(-2, 4), st.floats(-math.pi, math.pi)),
+)
+def test_box_conversion_round_trip(ego, box):
+    """global -> canonical -> global is the identity, and distances to the canonical origin are preserved."""
+    ego_pose = {"translation": [ego[0], ego[1], 0.3], "rotation": fx.yaw_quaternion(ego[2])}
+    c2g = nu.canonical_from_lidar(ego_pose, {"translation": list(fx.LIDAR_TRANSLATION), "rotation": [1, 0, 0, 0]})
+    translation = [ego[0] + box[0], ego[1] + box[1], box[2]]
+    local = nu.global_box_to_canonical(translation, [2.0, 4.0, 1.5], fx.yaw_quaternion(box[3]), c2g)
+    back, size, rotation = nu.canonical_box_to_global(local, c2g)
+    np.testing.assert_allclose(back, translation, atol=1e-6)
+    np.testing.assert_allclose(size, [2.0, 4.0, 1.5])
+    assert math.cos(nu.quaternion_yaw(rotation) - box[3]) == pytest.approx(1.0)
+    origin = nu.pose2d(c2g)
+    assert np.hypot(*local[:2]) == pytest.approx(math.dist(translation[:2], origin[:2]), abs=1e-6)
+    assert local[BoxIndex.Z] == pytest.approx(box[2] - 0.3)
+
+
 def test_canonical_is_lidar_top_turned_90_degrees(dataset, scenes):
     """The devkit's LIDAR_TOP boxes (x right, y forward) are our boxes turned: x = lidar y, y = -lidar x."""
     _info, nusc = dataset
@@ -208,6 +231,16 @@ def test_non_detection_categories_are_dropped_and_track_ids_stable(scenes):
     # 9 scripted agents, one of them a dog (category "animal", not a detection class)
     assert frames[5].num_agents == 8
     assert (frames[0].agent_num_points == 0).any()
+
+
+def test_single_annotation_instance_gets_zero_velocity(scenes, dataset):
+    _, nusc = dataset
+    frame = scenes["scene-0002"][4]
+    track = nusc.getind("instance", fx.token("instance", "scene-0002", "glimpse"))
+    i = int(np.flatnonzero(frame.agent_track_id == track)[0])
+    np.testing.assert_array_equal(frame.agent_velocity[i], [0.0, 0.0])  # the devkit says NaN
+    assert not frame.agent_future_mask[i].any()
+    assert track not in scenes["scene-0002"][5].agent_track_id
 
 
 # --- masks, command, ego status ---------------------------------------------------------------------------------------
@@ -342,6 +375,8 @@ def test_convert_nuscenes_writes_valid_store_and_resumes(dataset, tmp_path):
     for frame in frames:
         frame.validate()
         assert frame.cameras.images.shape == (6, 128, 352, 3) and frame.source == "nuscenes"
+    batch = collate(frames[:4]).validate()
+    assert batch.images.shape == (4, 6, 3, 128, 352)
     stamp = (out / "scene-0001" / "frames.npz").stat().st_mtime_ns
     assert nu.convert_nuscenes(info.root, info.version, out, config, progress=False) == []
     assert (out / "scene-0001" / "frames.npz").stat().st_mtime_ns == stamp

@@ -329,6 +329,18 @@ def default_scenes() -> tuple[SceneScript, ...]:
                 11,
                 "pedestrian.standing",
             ),
+            AgentScript(
+                "glimpse",
+                "human.pedestrian.adult",
+                (0.6, 0.6, 1.7),
+                static(160.0, 140.0, 1.0),
+                0.0,
+                0.0,
+                4,
+                4,
+                "pedestrian.standing",
+                "2",
+            ),  # annotated in one keyframe only: the devkit's velocity is NaN
         ),
     )
     return straight, turn
