@@ -22,14 +22,12 @@ image, no culling) used as a correctness cross-check and as the benchmark baseli
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import enum
 import functools
 import itertools
 import math
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -539,7 +537,7 @@ def _draw_road(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
             if len(clipped) >= 3:
                 contours.append(_fixed(_project(clipped, cam)))
     if contours:
-        cv2.fillPoly(image, contours, ROAD_COLOR, cv2.LINE_8, FIXED_SHIFT)
+        cv2.fillPoly(image, contours, ROAD_COLOR, cv2.LINE_AA, FIXED_SHIFT)
 
 
 def _draw_markings(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
@@ -555,7 +553,7 @@ def _draw_markings(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
         if len(clipped) >= 3:
             contours.append(_fixed(_project(clipped, cam)))
     if contours:
-        cv2.fillPoly(image, contours, MARKING_COLOR, cv2.LINE_8, FIXED_SHIFT)
+        cv2.fillPoly(image, contours, MARKING_COLOR, cv2.LINE_AA, FIXED_SHIFT)
 
 
 @dataclasses.dataclass
@@ -754,7 +752,7 @@ def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.
     for poly, color in [(p, ROAD_COLOR) for p in road] + [(q, MARKING_COLOR) for q in marks]:
         clipped = clip_near(poly)
         if len(clipped) >= 3:
-            cv2.fillPoly(image, [_fixed(_project(clipped, cam))], color, cv2.LINE_8, FIXED_SHIFT)
+            cv2.fillPoly(image, [_fixed(_project(clipped, cam))], color, cv2.LINE_AA, FIXED_SHIFT)
     f = cam.focal
     ray_x = (np.arange(cam.width) + 0.5 - cam.width / 2)[None, :] / f  # (1, W)
     ray_y = (np.arange(cam.height) + 0.5 - cam.height / 2)[:, None] / f  # (H, 1)
@@ -947,51 +945,3 @@ def _example_vehicles(rng, centre, half, length, count) -> tuple[np.ndarray, np.
         boxes.append([x, y, size[2] / 2, *size, yaw])
     ids = rng.permutation(1000)[: len(boxes)]
     return np.asarray(boxes, dtype=np.float64).reshape(-1, 7), ids.astype(np.int64)
-
-
-# --- docs picture -------------------------------------------------------------------------------------------------
-
-_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
-"""nuScenes viewer layout: front row, then back row."""
-
-
-def compose_frame(cameras: CameraSet, bev: np.ndarray, scale: int = 2) -> np.ndarray:
-    """One picture: the 6 cameras in the nuScenes layout (upscaled `scale` times) beside the BEV (resized to the
-    grid's height). Returns (H', W', 3) uint8 RGB."""
-    index = {name: i for i, name in enumerate(cameras.names)}
-    rows = []
-    for row in _LAYOUT:
-        tiles = []
-        for name in row:
-            tile = cv2.resize(cameras.images[index[name]], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-            cv2.putText(tile, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-            tiles.append(cv2.copyMakeBorder(tile, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(255, 255, 255)))
-        rows.append(np.concatenate(tiles, 1))
-    grid = np.concatenate(rows, 0)
-    side = cv2.resize(bev, (grid.shape[0], grid.shape[0]), interpolation=cv2.INTER_AREA)
-    cv2.putText(side, "BEV (x up, y left)", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    return np.concatenate([grid, side], 1)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Write the docs picture of one frame: `python -m gamead.data.render --out docs/world_frame.png`."""
-    parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--out", type=Path, default=Path("docs/world_frame.png"))
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--width", type=int, default=352)
-    parser.add_argument("--height", type=int, default=128)
-    args = parser.parse_args(argv)
-    scene = example_scene(args.seed)
-    rig = nuscenes_rig(args.width, args.height)
-    picture = compose_frame(render(scene, rig), render_bev(scene, extent=40.0, size=512, rig=rig))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    ok, encoded = cv2.imencode(".png", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"could not encode {args.out} as PNG")
-    args.out.write_bytes(encoded.tobytes())
-    print(f"wrote {args.out} ({picture.shape[1]}x{picture.shape[0]})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
