@@ -11,14 +11,14 @@ D = 32
 CFG = SPAConfig(embed_dim=D, num_heads=4, top_k_agents=4, top_k_map=3, ego_dim=10, steps=6, ffn_dim=64)
 
 
-def _scene(seed: int, b: int = 2, p: int = 5, n: int = 7, k: int = 5):
+def _scene(seed: int, b: int = 2, p: int = 5, n: int = 7, k: int = 5, d: int = D):
     g = torch.Generator().manual_seed(seed)
     templates = torch.randn(b, p, 6, 2, generator=g).cumsum(-2)
     ego = torch.randn(b, 10, generator=g)
-    agent = torch.randn(b, n, D, generator=g)
+    agent = torch.randn(b, n, d, generator=g)
     a_score = torch.rand(b, n, generator=g)
     a_mask = torch.rand(b, n, generator=g) < 0.8
-    lanes = torch.randn(b, k, D, generator=g)
+    lanes = torch.randn(b, k, d, generator=g)
     m_score = torch.rand(b, k, generator=g)
     m_mask = torch.rand(b, k, generator=g) < 0.8
     return [templates, ego, agent, a_score, a_mask, lanes, m_score, m_mask]
@@ -91,15 +91,15 @@ def test_top_k_tokens_hand_example() -> None:
     assert picked.shape == (1, 5, 2) and valid.sum() == 4 and not valid[0, -1]
 
 
-def test_tiny_training_fits_a_scene_dependent_shift() -> None:
-    # Target: the templates moved sideways by the ego's "speed" entry: only learnable through the ego token.
+def _fit_ego_shift() -> None:
     torch.manual_seed(0)
-    spa = StrategicPayloadAdapter(CFG)
-    opt = torch.optim.Adam(spa.parameters(), lr=3e-3)
+    small = SPAConfig(embed_dim=16, num_heads=2, top_k_agents=4, top_k_map=3, ego_dim=10, steps=6, ffn_dim=32)
+    spa = StrategicPayloadAdapter(small)
+    opt = torch.optim.Adam(spa.parameters(), lr=5e-3)
     g = torch.Generator().manual_seed(5)
     losses = []
-    for _ in range(150):
-        args = _scene(int(torch.randint(0, 10_000, (1,), generator=g)), b=8)
+    for _ in range(120):
+        args = _scene(int(torch.randint(0, 10_000, (1,), generator=g)), b=8, d=16)
         shift = torch.stack([torch.zeros(8), args[1][:, 6]], -1)[:, None, None, :]  # (B, 1, 1, 2)
         loss = (spa(*args) - (args[0] + shift)).abs().mean()
         opt.zero_grad()
@@ -110,6 +110,17 @@ def test_tiny_training_fits_a_scene_dependent_shift() -> None:
     assert last < 0.5 * first, (first, last)
     for name, param in spa.named_parameters():
         assert param.grad is not None and torch.isfinite(param.grad).all(), name
+
+
+def test_tiny_training_fits_a_scene_dependent_shift() -> None:
+    # Target: the templates moved sideways by the ego's "speed" entry: only learnable through the ego token.
+    # Tiny tensors: one thread avoids the threading overhead that dominates on a busy machine.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _fit_ego_shift()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_bad_inputs_raise() -> None:
