@@ -159,12 +159,41 @@ def _run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval_nuscenes_detection(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval-nuscenes-detection", help="nuscenes-devkit detection (or tracking) eval of a results JSON")
+    p.add_argument("results", help="results JSON written by gamead.metrics.detection.write_results")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", default="v1.0-trainval")
+    p.add_argument("--split", default="val", help="predefined split or a name in <version>/splits.json")
+    p.add_argument("--out", required=True, help="directory for the devkit's metrics files")
+    p.add_argument("--tracking", action="store_true", help="run TrackingEval instead (needs motmetrics)")
+    p.set_defaults(func=_run_eval_nuscenes_detection)
+
+
+def _run_eval_nuscenes_detection(args: argparse.Namespace) -> int:
+    from gamead.metrics import detection
+
+    if args.tracking:
+        metrics = detection.evaluate_tracking(args.dataroot, args.version, args.results, args.split, args.out)
+        print(f"AMOTA {metrics['amota']:.4f}  AMOTP {metrics['amotp']:.4f}")
+        return 0
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes(version=args.version, dataroot=args.dataroot, verbose=False)
+    summary = detection.evaluate_detection(nusc, args.results, args.split, args.out)
+    print(f"mAP {summary.mean_ap:.4f}  NDS {summary.nd_score:.4f}")
+    print(f"classes with GT: {', '.join(summary.present_classes)}; their mean AP {summary.mean_ap_present:.4f}")
+    print("(the devkit's mAP averages all 10 classes: a class without GT counts as AP 0)")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
     _add_anchors,
     _add_convert_nuscenes,
     _add_make_nuscenes_fixture,
+    _add_eval_nuscenes_detection,
     _add_train,
     _add_eval,
     # -- verbs end --

@@ -46,6 +46,12 @@ def test_perfect_predictions_give_ap_one_on_present_classes(setup, tmp_path):
     assert summary.mean_ap_present == pytest.approx(1.0)
     assert summary.tp_errors["trans_err"] == pytest.approx(2 / 10, abs=1e-6)
     assert summary.nd_score < 1.0
+    from gamead import cli
+
+    args = ["eval-nuscenes-detection", str(tmp_path / "results.json"), "--dataroot", str(info.root)]
+    args += ["--version", info.version, "--split", info.split, "--out", str(tmp_path / "cli")]
+    assert cli.main(args) == 0
+    assert (tmp_path / "cli" / "metrics_summary.json").is_file()
 
 
 def test_jittered_predictions_score_lower(setup, tmp_path):

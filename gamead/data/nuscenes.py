@@ -82,6 +82,14 @@ class ConvertConfig:
     min_future_points: int = 1
     workers: int = 1
 
+    def __post_init__(self) -> None:
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
+            raise ValueError(f"ConvertConfig.image_size: expected (width, height) >= 1 or None, got {self.image_size}")
+        if len(self.map_patch) != 2 or min(self.map_patch) <= 0:
+            raise ValueError(f"ConvertConfig.map_patch: expected (length, width) > 0 metres, got {self.map_patch}")
+        if self.workers < 1:
+            raise ValueError(f"ConvertConfig.workers: expected >= 1, got {self.workers}")
+
     def meta(self) -> dict[str, Any]:
         """The settings that define the records (stored in dataset.json, checked on resume)."""
         return {
@@ -219,20 +227,29 @@ class MapGeometry:
         from shapely import STRtree
 
         explorer = nusc_map.explorer
-        self.dividers = [
-            explorer.extract_line(r["line_token"]) for r in (*nusc_map.road_divider, *nusc_map.lane_divider)
-        ]
-        self.crossings = [explorer.extract_polygon(r["polygon_token"]) for r in nusc_map.ped_crossing]
-        self.drivable = [explorer.extract_polygon(r["polygon_token"]) for r in (*nusc_map.road_segment, *nusc_map.lane)]
-        self.dividers = [g for g in self.dividers if not g.is_empty]
-        self.crossings = [g.buffer(0) if not g.is_valid else g for g in self.crossings if not g.is_empty]
-        self.drivable = [g.buffer(0) if not g.is_valid else g for g in self.drivable if not g.is_empty]
+        lines = [nusc_map.get("line", r["line_token"]) for r in (*nusc_map.road_divider, *nusc_map.lane_divider)]
+        self.dividers = [explorer.extract_line(r["token"]) for r in lines if len(r["node_tokens"]) >= 2]
+        self.crossings = _polygons(nusc_map, nusc_map.ped_crossing)
+        self.drivable = _polygons(nusc_map, (*nusc_map.road_segment, *nusc_map.lane))
         self.trees = {name: STRtree(getattr(self, name)) for name in ("dividers", "crossings", "drivable")}
 
     def query(self, name: str, patch: Any) -> list[Any]:
         """Geometries of layer `name` whose bounding box meets the (global) patch polygon."""
         geoms = getattr(self, name)
         return [geoms[i] for i in sorted(self.trees[name].query(patch))]
+
+
+def _polygons(nusc_map: Any, records: Sequence[dict]) -> list[Any]:
+    """Valid shapely polygons of records with a polygon_token (degenerate ones skipped, invalid ones repaired)."""
+    out = []
+    for r in records:
+        if len(nusc_map.get("polygon", r["polygon_token"])["exterior_node_tokens"]) < 3:
+            continue
+        poly = nusc_map.explorer.extract_polygon(r["polygon_token"])
+        poly = poly if poly.is_valid else poly.buffer(0)
+        if not poly.is_empty:
+            out.append(poly)
+    return out
 
 
 def _patch(pose: np.ndarray, size: tuple[float, float]) -> tuple[Any, Any, list[float]]:

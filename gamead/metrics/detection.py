@@ -108,8 +108,8 @@ def sample_token_index(nusc: Any, scene_names: Iterable[str]) -> dict[tuple[str,
     return {(name, k): s["token"] for name in set(scene_names) for k, s in enumerate(scene_samples(nusc, name))}
 
 
-def _global_box(nusc: Any, token: str, box: np.ndarray, velocity: np.ndarray) -> dict[str, Any]:
-    c2g = canonical_pose(nusc, token)
+def _global_box(c2g: np.ndarray, token: str, box: np.ndarray, velocity: np.ndarray) -> dict[str, Any]:
+    """One results row (geometry part) of a canonical box of sample `token` with canonical -> global `c2g`."""
     translation, size, rotation = canonical_box_to_global(box, c2g)
     yaw = math.atan2(c2g[1, 0], c2g[0, 0])
     c, s = math.cos(yaw), math.sin(yaw)
@@ -128,9 +128,10 @@ def detection_results(
         det.validate()
         token = _lookup(index, det)
         rows = results.setdefault(token, [])
+        c2g = canonical_pose(nusc, token)
         for i in np.argsort(-np.asarray(det.scores), kind="stable")[:max_boxes]:
             name = AGENT_CLASSES[int(det.labels[i])]
-            row = _global_box(nusc, token, det.boxes[i], det.velocity[i])
+            row = _global_box(c2g, token, det.boxes[i], det.velocity[i])
             row.update(
                 detection_name=name,
                 detection_score=float(det.scores[i]),
@@ -152,11 +153,12 @@ def tracking_results(
             raise ValueError(f"detections {det.scene_id}/{det.frame_index}: track_ids: required for tracking results")
         token = _lookup(index, det)
         rows = results.setdefault(token, [])
+        c2g = canonical_pose(nusc, token)
         for i in range(len(det.boxes)):
             name = AGENT_CLASSES[int(det.labels[i])]
             if name not in TRACKING_CLASSES:
                 continue
-            row = _global_box(nusc, token, det.boxes[i], det.velocity[i])
+            row = _global_box(c2g, token, det.boxes[i], det.velocity[i])
             row.update(tracking_name=name, tracking_score=float(det.scores[i]), tracking_id=str(int(det.track_ids[i])))
             rows.append(row)
     return {"meta": _meta(), "results": results}
