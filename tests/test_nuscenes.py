@@ -404,3 +404,19 @@ def test_scene_without_agents_converts(tmp_path):
         frames = nu.convert_scene(nusc, "scene-0007", None, nu.open_can_bus(tmp_path), nu.ConvertConfig())
     assert len(frames) == 8 and all(f.num_agents == 0 and f.future_boxes.shape == (6, 0, 5) for f in frames)
     assert frames[0].cameras.images.shape == (6, 128, 352, 3)
+
+
+def test_missing_camera_image_names_the_file(tmp_path):
+    from nuscenes.nuscenes import NuScenes
+
+    scene = fx.SceneScript(
+        "scene-0008", fx.Path2D([(20.0, 20.0), (20.0, 60.0)]), 0.0, 3.0, 2, (), 1_533_000_000_000_000
+    )
+    info = fx.make_nuscenes_fixture(tmp_path, fx.FixtureConfig(image_size=(352, 198)), scenes=[scene])
+    nusc = NuScenes(info.version, str(tmp_path), verbose=False)
+    sd = nusc.get("sample_data", nusc.sample[1]["data"]["CAM_BACK"])
+    (tmp_path / sd["filename"]).unlink()
+    with pytest.raises(FileNotFoundError, match="CAM_BACK"):
+        nu.convert_scene(nusc, "scene-0008", None, None, nu.ConvertConfig())
+    with pytest.raises(ValueError, match="workers"):
+        nu.ConvertConfig(workers=0)
