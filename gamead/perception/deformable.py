@@ -127,7 +127,7 @@ class PolylineKeyPointsConfig:
     num_points: int = 20
     num_learned: int = 3
     max_offset: float = 2.0
-    heights: tuple[float, ...] = (-2.0, -1.0, 0.0, 1.0, 2.0)
+    heights: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
     @property
     def num_keypoints(self) -> int:

@@ -66,7 +66,8 @@ class SparseDecoderConfig:
         num_cameras: cameras V (used only without the camera embedding).
         camera_embed: embed each camera's projection for the aggregation weights.
         temporal: use the temporal attention and the instance bank's memory.
-        max_elements: chunking bound of the deformable gather (see DeformableConfig).
+        max_elements: chunking bound of the deformable gather (see DeformableConfig); 2**24 entries keep one
+            chunk's gather near 200 MB.
     """
 
     embed_dims: int = 256
@@ -79,7 +80,7 @@ class SparseDecoderConfig:
     num_cameras: int = 6
     camera_embed: bool = True
     temporal: bool = True
-    max_elements: int = 2**31 - 1
+    max_elements: int = 2**24
 
     def deformable(self, num_points: int) -> DeformableConfig:
         return DeformableConfig(
