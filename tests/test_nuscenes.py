@@ -420,3 +420,14 @@ def test_missing_camera_image_names_the_file(tmp_path):
         nu.convert_scene(nusc, "scene-0008", None, None, nu.ConvertConfig())
     with pytest.raises(ValueError, match="workers"):
         nu.ConvertConfig(workers=0)
+
+
+def test_cli_make_fixture_and_convert(tmp_path, capsys):
+    from gamead import cli
+
+    assert cli.main(["make-nuscenes-fixture", str(tmp_path / "nusc")]) == 0
+    args = ["convert-nuscenes", "--dataroot", str(tmp_path / "nusc"), "--version", "v1.0-mini"]
+    assert cli.main([*args, "--out", str(tmp_path / "store"), "--no-cameras", "--split", "fixture_first"]) == 0
+    assert list_scenes(tmp_path / "store") == ["scene-0001"]
+    assert "converted 1 scenes" in capsys.readouterr().out
+    assert cli.main([*args, "--out", str(tmp_path / "bad"), "--split", "no_such_split"]) == 2
