@@ -19,10 +19,12 @@ import dataclasses
 import math
 import os
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gamead import io
 from gamead.geometry import resample_polyline, to_frame
@@ -30,6 +32,8 @@ from gamead.types import AGENT_CLASSES, KEYFRAME_DT, MAP_POINTS, MOTION_STEPS, P
 
 DETECTION_RANGE = 55.0
 """Box centres farther than this (metres, in x-y) from the ego are left out of the detection anchors."""
+PP_SAMPLES_PER_CLUSTER = 20
+"""k-means++ seeds on at most this many samples per cluster (a random subset); Lloyd's uses all samples."""
 DUPLICATE_NOISE = 1e-3
 """Standard deviation (in the data's units) of the noise on duplicated centres when samples are fewer than clusters."""
 
@@ -75,15 +79,17 @@ class Anchors:
 # --- k-means ------------------------------------------------------------------------------------------------------
 
 
-def _sq_dist(x: torch.Tensor, c: torch.Tensor, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
-    """Nearest centre of each sample: (min squared distance (S,), index (S,)); x (S, D), c (K, D), chunked over S."""
+def _nearest(x: torch.Tensor, c: torch.Tensor, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest centre of each sample: (squared distance (S,), index (S,)); x (S, D), c (K, D), chunked over S.
+
+    Uses |x - c|^2 = |x|^2 - 2 x.c + |c|^2 with one fused addmm per chunk; |x|^2 does not change the argmin.
+    """
     c2 = (c * c).sum(-1)  # (K,)
     dists, idx = [], []
     for start in range(0, x.shape[0], chunk):
         xs = x[start : start + chunk]
-        d = (xs * xs).sum(-1, keepdim=True) - 2 * xs @ c.T + c2  # (S, K)
-        m, i = d.min(-1)
-        dists.append(m.clamp_min(0))
+        m, i = torch.addmm(c2, xs, c.T, alpha=-2.0).min(-1)  # (S, K) -> (S,)
+        dists.append((m + (xs * xs).sum(-1)).clamp_min(0))
         idx.append(i)
     return torch.cat(dists), torch.cat(idx)
 
@@ -91,59 +97,81 @@ def _sq_dist(x: torch.Tensor, c: torch.Tensor, chunk: int = 16384) -> tuple[torc
 def _kmeans_pp(x: torch.Tensor, k: int, gen: torch.Generator) -> torch.Tensor:
     """k-means++ seeding: each next centre drawn with probability proportional to squared distance. (K, D)."""
     s = x.shape[0]
-    centres = [x[torch.randint(s, (1,), generator=gen)][0]]
-    best = ((x - centres[0]) ** 2).sum(-1)  # (S,)
+    cols = x.T.contiguous()  # (D, S): one contiguous row per coordinate keeps the per-centre update cheap
+    chosen = [int(torch.randint(s, (1,), generator=gen))]
+    best = ((cols - cols[:, chosen[0], None]) ** 2).sum(0)  # (S,)
     for _ in range(1, k):
         total = best.sum()
         if total <= 0:  # every sample already sits on a centre (many duplicates): pick uniformly
-            i = torch.randint(s, (1,), generator=gen)
+            i = int(torch.randint(s, (1,), generator=gen))
         else:
-            i = torch.multinomial(best / total, 1, generator=gen)
-        centres.append(x[i][0])
-        best = torch.minimum(best, ((x - centres[-1]) ** 2).sum(-1))
-    return torch.stack(centres)  # (K, D)
+            i = int(torch.multinomial(best / total, 1, generator=gen))
+        chosen.append(i)
+        torch.minimum(best, ((cols - cols[:, i, None]) ** 2).sum(0), out=best)
+    return x[chosen].clone()  # (K, D)
 
 
 def kmeans(
-    samples: np.ndarray, k: int, seed: int = 0, iterations: int = 100, tol: float = 1e-6, name: str = "samples"
+    samples: np.ndarray,
+    k: int,
+    seed: int = 0,
+    iterations: int = 50,
+    tol: float = 1e-5,
+    name: str = "samples",
+    progress: bool = False,
 ) -> np.ndarray:
     """Cluster samples (S, D) into k centres (k, D) with seeded k-means++ and Lloyd's iterations.
 
-    Empty clusters are re-seeded at the samples farthest from their centre. With S < k all samples are kept and the
-    remaining k - S centres are duplicates plus noise of DUPLICATE_NOISE (a warning says so). S = 0 is an error.
+    Distances are computed in float32, centre means in float64. Stops when the assignment no longer changes or no
+    centre moves more than `tol` times the samples' standard deviation. Empty clusters are re-seeded at the samples
+    farthest from their centre. With S < k all samples are kept and the remaining k - S centres are duplicates plus
+    noise of DUPLICATE_NOISE (a warning says so). S = 0 is an error.
     """
-    x = torch.as_tensor(np.asarray(samples, dtype=np.float64))
-    if x.ndim != 2:
-        raise ValueError(f"kmeans({name}): expected samples of shape (S, D), got {tuple(x.shape)}")
+    x64 = np.asarray(samples, dtype=np.float64)
+    if x64.ndim != 2:
+        raise ValueError(f"kmeans({name}): expected samples of shape (S, D), got {tuple(x64.shape)}")
     if k < 1:
         raise ValueError(f"kmeans({name}): expected k >= 1, got {k}")
-    if x.shape[0] == 0:
+    s = x64.shape[0]
+    if s == 0:
         raise ValueError(f"kmeans({name}): no samples to cluster")
     gen = torch.Generator().manual_seed(seed)
-    s = x.shape[0]
     if s < k:
         warnings.warn(
             f"kmeans({name}): {s} samples for {k} clusters; keeping every sample and duplicating with noise",
             stacklevel=2,
         )
-        extra = x[torch.randint(s, (k - s,), generator=gen)]
-        noise = DUPLICATE_NOISE * torch.randn(extra.shape, generator=gen, dtype=x.dtype)
-        return torch.cat([x, extra + noise]).numpy()
-    centres = _kmeans_pp(x, k, gen)
-    for _ in range(iterations):
-        dist, assign = _sq_dist(x, centres)
+        extra = x64[torch.randint(s, (k - s,), generator=gen).numpy()]
+        noise = DUPLICATE_NOISE * torch.randn(extra.shape, generator=gen, dtype=torch.float64).numpy()
+        return np.concatenate([x64, extra + noise])
+    x = torch.as_tensor(x64, dtype=torch.float32)
+    # Seed on a subset (k-means++ costs k passes over the samples); Lloyd's then runs on every sample.
+    pp_set = x if s <= PP_SAMPLES_PER_CLUSTER * k else x[torch.randperm(s, generator=gen)[: PP_SAMPLES_PER_CLUSTER * k]]
+    centres = _kmeans_pp(pp_set, k, gen).double()
+    steps = tqdm(range(iterations), desc=f"k-means {name}", unit="it", leave=False, disable=not progress)
+    return _lloyd(torch.as_tensor(x64), x, centres, steps, tol * (float(x.std()) if s > 1 else 1.0)).numpy()
+
+
+def _lloyd(x64: torch.Tensor, x: torch.Tensor, centres: torch.Tensor, steps: Iterable, tol: float) -> torch.Tensor:
+    """Lloyd's iterations: distances in float32 (x), centre means in float64 (x64). Returns centres (K, D) float64."""
+    k = centres.shape[0]
+    assign = None
+    for _ in steps:
+        dist, new_assign = _nearest(x, centres.float())
+        if assign is not None and torch.equal(assign, new_assign):
+            break
+        assign = new_assign
         counts = torch.bincount(assign, minlength=k)  # (K,)
-        sums = torch.zeros_like(centres).index_add_(0, assign, x)  # (K, D)
+        sums = torch.zeros_like(centres).index_add_(0, assign, x64)  # (K, D)
         new = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1)[:, None], centres)
         empty = torch.nonzero(counts == 0).flatten()
-        if empty.numel():
-            far = torch.argsort(dist, descending=True)[: empty.numel()]
-            new[empty] = x[far]
-        shift = (new - centres).norm(dim=-1).max()
+        if empty.numel():  # re-seed empty clusters at the samples farthest from their centres
+            new[empty] = x64[torch.argsort(dist, descending=True)[: empty.numel()]]
+        shift = float((new - centres).norm(dim=-1).max())
         centres = new
         if shift <= tol and not empty.numel():
             break
-    return centres.numpy()
+    return centres
 
 
 # --- samples from frames ------------------------------------------------------------------------------------------
@@ -179,17 +207,28 @@ def _cat(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
     return np.concatenate(arrays) if arrays else np.zeros((0, *tail))
 
 
-def _subsample(x: np.ndarray, max_samples: int, rng: np.random.Generator) -> np.ndarray:
-    if x.shape[0] <= max_samples:
-        return x
-    return x[np.sort(rng.choice(x.shape[0], max_samples, replace=False))]
+@dataclasses.dataclass(frozen=True)
+class _Clusterer:
+    """k-means settings shared by every anchor group.
 
+    Attributes:
+        seed: seeds the subsampling and k-means.
+        max_samples: each k-means runs on at most this many samples (a seeded random subset).
+        progress: show a tqdm bar per k-means.
+    """
 
-def _cluster(x: np.ndarray, k: int, seed: int, max_samples: int, name: str) -> np.ndarray:
-    """k-means of samples (S, ...) flattened to vectors; returns (k, ...)."""
-    x = _subsample(x, max_samples, np.random.default_rng(seed))
-    flat = x.reshape(x.shape[0], -1)  # (S, D)
-    return kmeans(flat, k, seed=seed, name=name).reshape(k, *x.shape[1:])  # (k, ...)
+    seed: int
+    max_samples: int
+    progress: bool
+
+    def __call__(self, x: np.ndarray, k: int, name: str) -> np.ndarray:
+        """k-means of samples (S, ...) flattened to vectors; returns (k, ...)."""
+        if x.shape[0] > self.max_samples:
+            rng = np.random.default_rng(self.seed)
+            x = x[np.sort(rng.choice(x.shape[0], self.max_samples, replace=False))]
+        flat = x.reshape(x.shape[0], -1)  # (S, D)
+        centres = kmeans(flat, k, seed=self.seed, name=name, progress=self.progress)
+        return centres.reshape(k, *x.shape[1:])  # (k, ...)
 
 
 def compute_anchors(
@@ -200,7 +239,7 @@ def compute_anchors(
     num_planning: int = 6,
     seed: int = 0,
     max_frames: int | None = None,
-    max_samples: int = 200_000,
+    max_samples: int = 100_000,
     min_class_samples: int | None = None,
     progress: bool = True,
 ) -> Anchors:
@@ -210,8 +249,6 @@ def compute_anchors(
     random subset). Motion classes with fewer than `min_class_samples` (default: 10 * num_motion) fully valid futures
     use the all-class clusters; a group with no samples at all falls back to `default_anchors` (with a warning).
     """
-    from tqdm import tqdm
-
     from gamead.data.store import FrameDataset
 
     dataset = FrameDataset(root, cameras=False)
@@ -223,60 +260,45 @@ def compute_anchors(
     samples = _Samples()
     for i in tqdm(picks, desc="anchors: reading frames", unit="frame", disable=not progress):
         samples.add(dataset[i])
-    return _anchors_from_samples(
-        samples,
-        num_detection,
-        num_map,
-        num_motion,
-        num_planning,
-        seed,
-        max_samples,
-        10 * num_motion if min_class_samples is None else min_class_samples,
-    )
+    cluster = _Clusterer(seed, max_samples, progress)
+    fallback = default_anchors(num_detection, num_map, num_motion, num_planning)
+    min_class = 10 * num_motion if min_class_samples is None else min_class_samples
+    return Anchors(
+        detection=_group(cluster, _cat(samples.detection, (3,)), num_detection, "detection", fallback.detection),
+        map=_group(cluster, _cat(samples.map, (MAP_POINTS, 2)), num_map, "map", fallback.map),
+        motion=_motion_anchors(cluster, samples, num_motion, min_class, fallback.motion),
+        planning=np.stack(
+            [
+                _group(
+                    cluster, _cat(p, (PLAN_STEPS, 2)), num_planning, f"planning {Command(c).name}", fallback.planning[c]
+                )
+                for c, p in enumerate(samples.planning)
+            ]
+        ),  # (commands, P, T, 2)
+    ).validate()
 
 
-def _anchors_from_samples(
-    samples: _Samples, nd: int, nm: int, na: int, np_: int, seed: int, max_samples: int, min_class: int
-) -> Anchors:
-    fallback = default_anchors(nd, nm, na, np_)
-    det = _cat(samples.detection, (3,))
-    polylines = _cat(samples.map, (MAP_POINTS, 2))
-    detection = _cluster(det, nd, seed, max_samples, "detection") if len(det) else _fallback("detection", fallback)
-    map_anchors = _cluster(polylines, nm, seed, max_samples, "map") if len(polylines) else _fallback("map", fallback)
-
-    motion = _motion_anchors(samples, na, seed, max_samples, min_class, fallback)
-    planning = np.stack(
-        [
-            _cluster(_cat(p, (PLAN_STEPS, 2)), np_, seed, max_samples, f"planning ({Command(c).name})")
-            if p
-            else _fallback(f"planning ({Command(c).name})", fallback)[c]
-            for c, p in enumerate(samples.planning)
-        ]
-    )  # (commands, P, T, 2)
-    return Anchors(detection=detection, map=map_anchors, motion=motion, planning=planning).validate()
+def _group(cluster: _Clusterer, x: np.ndarray, k: int, name: str, fallback: np.ndarray) -> np.ndarray:
+    """Cluster one anchor group, or warn and return `fallback` when it has no samples."""
+    if len(x):
+        return cluster(x, k, name)
+    warnings.warn(f"compute_anchors: no samples for the {name} anchors; using default_anchors()", stacklevel=3)
+    return fallback
 
 
-def _motion_anchors(
-    samples: _Samples, na: int, seed: int, max_samples: int, min_class: int, fallback: Anchors
-) -> np.ndarray:
+def _motion_anchors(cluster: _Clusterer, samples: _Samples, k: int, min_class: int, fallback: np.ndarray) -> np.ndarray:
     """Per-class motion clusters (classes, A, T, 2); rare classes share the all-class clusters, no data: defaults."""
     per_class = [_cat(m, (MOTION_STEPS, 2)) for m in samples.motion]
     everything = np.concatenate(per_class)
     if not len(everything):
-        return _fallback("motion", fallback)
-    shared = _cluster(everything, na, seed, max_samples, "motion (all classes)")
+        return _group(cluster, everything, k, "motion", fallback)
+    shared = cluster(everything, k, "motion all classes")
     return np.stack(
         [
-            _cluster(x, na, seed, max_samples, f"motion ({AGENT_CLASSES[c]})") if len(x) >= min_class else shared
+            cluster(x, k, f"motion {AGENT_CLASSES[c]}") if len(x) >= min_class else shared
             for c, x in enumerate(per_class)
         ]
     )  # (classes, A, T, 2)
-
-
-def _fallback(name: str, fallback: Anchors) -> np.ndarray:
-    warnings.warn(f"compute_anchors: no samples for the {name} anchors; using default_anchors()", stacklevel=3)
-    field = name.split(" ")[0]
-    return getattr(fallback, field)
 
 
 # --- data-free defaults -------------------------------------------------------------------------------------------
