@@ -8,7 +8,8 @@ are measured AT INITIALISATION, so this shows what the risk prior and top-M sele
 learning. The trained-model study (the same measure, `attention_mass_on_top_risk`, on real world scenes) belongs to
 the evidence script that runs after training.
 
-Both modules share the same weights (the state dict is copied), so the only differences are top-M and beta * R_bar.
+All variants share the same weights (the state dict is copied), so the only differences are top-M and beta * R_bar:
+"top-M only" is MRSA with beta = 0, "beta only" is MRSA with M = N (every agent kept).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/attention_dilution.py --agents 8 16 32 64 --scenes 200
 """
@@ -70,9 +71,16 @@ def dilution_row(agents: int, scenes: int, dim: int, top_m: int, beta: float, se
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     agent_enc, plan_enc = _mlp(4, dim), _mlp(PLAN_STEPS * 2, dim)
-    mrsa = MinimaxRiskSparseAttention(MRSAConfig(embed_dim=dim, top_m=top_m, beta=beta)).eval()
-    plain = PlainCrossAttention(MRSAConfig(embed_dim=dim, top_m=top_m, beta=beta)).eval()
-    plain.load_state_dict(mrsa.state_dict())
+    mrsa = MinimaxRiskSparseAttention(MRSAConfig(embed_dim=dim, top_m=top_m, beta=beta))
+    variants = {
+        "plain": PlainCrossAttention(MRSAConfig(embed_dim=dim)),
+        "mrsa": mrsa,
+        "top_m_only": MinimaxRiskSparseAttention(MRSAConfig(embed_dim=dim, top_m=top_m, beta=0.0)),
+        "beta_only": MinimaxRiskSparseAttention(MRSAConfig(embed_dim=dim, top_m=agents, beta=beta)),
+    }
+    for module in variants.values():
+        module.load_state_dict(mrsa.state_dict())
+        module.eval()
     plan = plan_templates(scenes)
     pos, vel, motion = synthetic_scenes(scenes, agents, gen)
     mask = torch.ones(scenes, agents, dtype=torch.bool)
@@ -81,7 +89,7 @@ def dilution_row(agents: int, scenes: int, dim: int, top_m: int, beta: float, se
     query = plan_enc(plan.flatten(2) / 30.0)  # (B, P, C)
     row = {"agents": agents, "uniform": 1.0 / agents}
     row["threat_is_top_risk"] = (risk.argmax(-1) == 0).float().mean().item()
-    for name, module in (("plain", plain), ("mrsa", mrsa)):
+    for name, module in variants.items():
         _, attn = module(query, tokens, tokens, risk, mask)
         row[name] = attention_mass_on_top_risk(attn, risk, mask).mean().item()
     row["ratio"] = row["mrsa"] / row["plain"]
@@ -103,12 +111,12 @@ def main(argv: list[str] | None = None) -> int:
         f"attention mass on the highest-risk agent at init; {args.scenes} scenes, C={args.dim}, "
         f"top_m={args.top_m}, beta={args.beta}, tau={RiskConfig().tau} s, sigma={RiskConfig().sigma} m"
     )
-    print("| N | 1/N | plain | MRSA | MRSA / plain | threat is top-risk |")
-    print("|---|---|---|---|---|---|")
+    print("| N | 1/N | plain | MRSA | MRSA / plain | top-M only (beta 0) | beta only (M = N) | threat is top-risk |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['agents']} | {r['uniform']:.3f} | {r['plain']:.3f} | {r['mrsa']:.3f} | {r['ratio']:.2f} | "
-            f"{r['threat_is_top_risk']:.2f} |"
+            f"{r['top_m_only']:.3f} | {r['beta_only']:.3f} | {r['threat_is_top_risk']:.2f} |"
         )
     if args.out:
         from gamead.io import write_json
