@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gamead import geometry
 from gamead.planning.equilibrium import (
@@ -234,3 +236,23 @@ def test_rotation_matters_on_the_arc() -> None:
     # Sanity of the fixture: the arc turns enough that skipping the rotation would be visible.
     pose, _, _ = _drive(8)
     assert pose[2].item() > math.radians(25)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-math.pi, math.pi))
+def test_distances_do_not_depend_on_the_global_frame(dx: float, dy: float, dyaw: float) -> None:
+    # Moving the whole world (every ego pose) by one rigid transform leaves ego-frame plans and distances unchanged.
+    module = _module()
+    memory = _memory_after(module, [0, 1, 2])
+    pose, ts, plan = _drive(3)
+    shift = torch.tensor([dx, dy, dyaw])
+
+    def move(p: torch.Tensor) -> torch.Tensor:
+        xy = geometry.from_frame(p[..., :2], shift)
+        return torch.cat([xy, geometry.wrap_angle(p[..., 2:] + dyaw)], -1)
+
+    moved = PlanMemory(**{**vars(memory), "ego_pose": move(memory.ego_pose)})
+    args = (_candidates(plan), torch.tensor([Command.STRAIGHT]))
+    dist, _ = module.history_distance(memory, args[0], args[1], pose[None], ts[None], torch.tensor([False]))
+    dist_m, _ = module.history_distance(moved, args[0], args[1], move(pose)[None], ts[None], torch.tensor([False]))
+    torch.testing.assert_close(dist_m, dist, atol=2e-4, rtol=0)

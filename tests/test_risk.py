@@ -199,3 +199,19 @@ def test_max_agents_keeps_the_most_confident() -> None:
     kept = torch.zeros(2, 10, dtype=torch.bool).scatter(1, top, True)
     torch.testing.assert_close(part[kept[:, None].expand_as(part)], full[kept[:, None].expand_as(full)])
     assert torch.all(part[~kept[:, None].expand_as(part)] == 0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(-math.pi, math.pi))
+def test_invariant_to_rotating_the_scene_about_the_ego(seed: int, yaw: float) -> None:
+    # Rotating every position about the ego origin preserves distances and closing speeds, hence the risk.
+    from gamead.geometry import rotate
+
+    g = torch.Generator().manual_seed(seed)
+    plan = torch.randn(1, 3, 6, 2, generator=g, dtype=torch.float64).cumsum(-2)
+    motion = torch.randn(1, 4, 2, 6, 2, generator=g, dtype=torch.float64).cumsum(-2) * 2
+    pos = torch.randn(1, 4, 2, generator=g, dtype=torch.float64) * 5
+    conf, mask = torch.ones(1, 4, dtype=torch.float64), torch.ones(1, 4, dtype=torch.bool)
+    base = risk_matrix(plan, motion, pos, conf, mask)
+    turned = risk_matrix(rotate(plan, yaw), rotate(motion, yaw), rotate(pos, yaw), conf, mask)
+    torch.testing.assert_close(turned, base, rtol=1e-9, atol=1e-12)

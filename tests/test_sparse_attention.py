@@ -202,3 +202,17 @@ def test_synthetic_dilution_bench_runs_and_mrsa_beats_plain() -> None:
     assert row["threat_is_top_risk"] > 0.9
     assert row["plain"] == pytest.approx(1 / 24, rel=0.3)  # random init: close to uniform
     assert row["mrsa"] > 3 * row["plain"]
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([2, 8]))
+def test_agent_permutation_permutes_attention_and_keeps_output(seed: int, top_m: int) -> None:
+    mrsa, _ = _pair(top_m, beta=2.0)
+    q, k, v, _, mask = _inputs(seed, p=3, n=12)
+    gen = torch.Generator().manual_seed(seed)
+    r = torch.randperm(2 * 3 * 12, generator=gen).float().reshape(2, 3, 12) / 72  # distinct: a unique top-M
+    perm = torch.randperm(12, generator=gen)
+    out, attn = mrsa(q, k, v, r, mask)
+    out_p, attn_p = mrsa(q, k[:, perm], v[:, perm], r[..., perm], mask[:, perm])
+    torch.testing.assert_close(out_p, out, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(attn_p, attn[..., perm], atol=1e-6, rtol=1e-5)
