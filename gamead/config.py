@@ -63,6 +63,8 @@ class ModulesConfig:
         beta: MRSA, weight of the normalised risk prior in the attention logits.
         risk_tau: risk kernel TTC decay (s).
         risk_sigma: risk kernel distance decay (m).
+        risk_max_agents: the risk matrix is evaluated for at most this many most confident agents (the others get
+            0; SparseDrive's ego-agent attention keeps the top 50 detections); 0 = every agent.
         spa_top_k_agents: SPA, agent tokens in the scene sequence.
         spa_top_k_map: SPA, map tokens in the scene sequence.
         spa_layers: SPA decoder layers.
@@ -80,6 +82,7 @@ class ModulesConfig:
     beta: float = 2.0
     risk_tau: float = 2.0
     risk_sigma: float = 5.0
+    risk_max_agents: int = 64
     spa_top_k_agents: int = 16
     spa_top_k_map: int = 8
     spa_layers: int = 1

@@ -310,10 +310,15 @@ class Refine(nn.Module):
         b, n, a, _ = agent_mode_q.shape
         local = self.motion_reg(agent_mode_q).view(b, n, a, self.cfg.motion_steps, 2).cumsum(-2)  # (B, N, A, T, 2)
         motion = geometry.from_frame(local, _pose(agent_pos, agent_yaw)[:, :, None, None])  # (B, N, A, T, 2)
-        offsets = self.plan_reg(plan_q).view(b, plan_q.shape[1], self.cfg.plan_steps, 2)  # (B, P, T, 2)
+        score = self.motion_cls(agent_mode_q).squeeze(-1)  # (B, N, A)
+        return self.plan(plan_q, motion, score)
+
+    def plan(self, plan_q: torch.Tensor, motion: torch.Tensor, motion_score: torch.Tensor) -> LayerPrediction:
+        """The plan half only (plan_q (B, P, C)), with motion predictions passed through."""
+        offsets = self.plan_reg(plan_q).view(plan_q.shape[0], plan_q.shape[1], self.cfg.plan_steps, 2)  # (B, P, T, 2)
         return LayerPrediction(
             motion=motion,
-            motion_score=self.motion_cls(agent_mode_q).squeeze(-1),  # (B, N, A)
+            motion_score=motion_score,
             plan=offsets.cumsum(-2),
             plan_offsets=offsets,
             plan_score=self.plan_cls(plan_q).squeeze(-1),  # (B, P)
@@ -412,9 +417,7 @@ class MotionPlanner(nn.Module):
             plan_est, motion_est = pred.plan.detach(), pred.motion.detach()
         consistency = torch.zeros_like(layers[-1].plan_score)  # (B, P)
         if self.rces is not None:
-            plan_q, layers[-1], consistency = self._stabilise(
-                plan_q, agent_q[:, :, None] + mode_q, layers[-1], tokens, batch, memory
-            )
+            plan_q, layers[-1], consistency = self._stabilise(plan_q, layers[-1], batch, memory)
         out = self._post_process(layers, plan_q, templates, attn, risk, consistency, tokens, batch)
         return out, self._next_memory(memory, agent_q, tokens, plan_q, out, batch)
 
@@ -480,14 +483,15 @@ class MotionPlanner(nn.Module):
             return plan.new_zeros(plan.shape[0], plan.shape[1], motion.shape[1])
         from gamead.planning.risk import risk_matrix
 
-        return risk_matrix(plan, motion, tokens.agent_pos, tokens.agent_confidence, tokens.agent_mask, self.risk_cfg)
+        return risk_matrix(
+            plan, motion, tokens.agent_pos, tokens.agent_confidence, tokens.agent_mask, self.risk_cfg,
+            max_agents=self.modules_cfg.risk_max_agents or None,
+        )  # fmt: skip
 
     def _stabilise(
         self,
         plan_q: torch.Tensor,
-        agent_mode_q: torch.Tensor,
         last: LayerPrediction,
-        tokens: ObjectTokens,
         batch: Batch,
         memory: PlannerMemory,
     ) -> tuple[torch.Tensor, LayerPrediction, torch.Tensor]:
@@ -501,8 +505,7 @@ class MotionPlanner(nn.Module):
             plan_q, last.plan, last.plan_score, batch.command, batch.ego_pose, batch.timestamp, memory.plan,
             batch.is_first,
         )  # fmt: skip
-        pred = self.refines[-1](agent_mode_q, fused, tokens.agent_pos, tokens.agent_yaw)
-        pred.motion, pred.motion_score = last.motion, last.motion_score
+        pred = self.refines[-1].plan(fused, last.motion, last.motion_score)
         return fused, pred, (score - last.plan_score).detach()
 
     def _post_process(
