@@ -14,6 +14,7 @@ from gamead.perception.topology_anchoring import (
     TopologyAnchoring,
     TopologyAnchoringConfig,
     masked_mean,
+    run_anchored_heads,
 )
 
 C = 16
@@ -139,3 +140,70 @@ def test_masked_mean_and_errors() -> None:
         rta(det, map_[:1])
     with pytest.raises(ValueError, match="divisible"):
         TopologyAnchoringConfig(embed_dims=10, num_heads=4)
+
+
+# --- RTA inside the two heads ---------------------------------------------------------------------------------
+
+
+CFG32 = dataclasses.replace(CFG, embed_dims=32)
+
+
+def _heads(seed: int = 0):
+    from gamead.perception.detection import DetectionHead, tiny_detection_config
+    from gamead.perception.online_map import MapHead, tiny_map_config
+
+    torch.manual_seed(seed)
+    return DetectionHead(tiny_detection_config(embed_dims=32)), MapHead(tiny_map_config(embed_dims=32))
+
+
+def _det_loss(out) -> torch.Tensor:
+    return out.last.anchor.square().mean() + out.last.cls_logits.sigmoid().mean()
+
+
+def test_run_anchored_heads_parallel_and_zero_init_match_the_plain_heads() -> None:
+    from tests.test_detection import make_ctx
+
+    det, mp = _heads()
+    ctx = make_ctx()
+    with torch.no_grad():
+        plain_det, _ = det(ctx)
+        plain_map, _ = mp(ctx)
+        parallel = run_anchored_heads(det, mp, None, ctx)
+        gated = run_anchored_heads(det, mp, TopologyAnchoring(CFG32), ctx)
+    torch.testing.assert_close(parallel.detection.last.anchor, plain_det.last.anchor)
+    torch.testing.assert_close(parallel.map.last.anchor, plain_map.last.anchor)
+    zero_init = TopologyAnchoring(dataclasses.replace(CFG32, zero_init_delta=True))
+    with torch.no_grad():
+        zero = run_anchored_heads(det, mp, zero_init, ctx)
+    torch.testing.assert_close(zero.detection.last.anchor, plain_det.last.anchor)
+    assert not torch.allclose(gated.detection.last.anchor, plain_det.last.anchor)
+    torch.testing.assert_close(gated.map.last.anchor, plain_map.last.anchor)  # map -> det only
+
+
+def test_run_anchored_heads_gradient_direction() -> None:
+    from tests.test_detection import make_ctx
+
+    ctx = make_ctx()
+    for stop, bidirectional in [(True, False), (False, False), (True, True)]:
+        det, mp = _heads()
+        cfg = dataclasses.replace(CFG32, stop_map_gradient=stop)
+        rta = BidirectionalTopologyAnchoring(cfg) if bidirectional else TopologyAnchoring(cfg)
+        out = run_anchored_heads(det, mp, rta, ctx)
+        _det_loss(out.detection).backward()
+        map_grads = [p.grad for p in mp.parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+        if stop and not bidirectional:
+            assert not map_grads  # unidirectional: the detection loss does not train the map head
+        else:
+            assert map_grads
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in rta.parameters())
+
+
+def test_run_anchored_heads_rejects_mismatched_layers() -> None:
+    from gamead.perception.online_map import MapHead, tiny_map_config
+    from tests.test_detection import make_ctx
+
+    det, _ = _heads()
+    cfg = tiny_map_config(embed_dims=32)
+    mp = MapHead(dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, num_layers=3)))
+    with pytest.raises(ValueError, match="same number of layers"):
+        run_anchored_heads(det, mp, None, make_ctx())

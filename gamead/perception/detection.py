@@ -274,8 +274,18 @@ class SparseDecoder(nn.Module):
             layers=[],
         )
 
-    def step(self, state: DecoderState, ctx: FrameContext) -> DecoderState:
-        """Run layer `state.layer`: attention, aggregation, FFN, refine (and the bank merge after layer 0)."""
+    def step(
+        self,
+        state: DecoderState,
+        ctx: FrameContext,
+        modulate: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> DecoderState:
+        """Run layer `state.layer`: attention, aggregation, FFN, refine (and the bank merge after layer 0).
+
+        `modulate` maps the layer's instance features (B, Q, C) to new ones right before the refinement: RTA's
+        entry point (topology_anchoring.run_anchored_heads), so the gated features make this layer's predictions
+        and feed the next layer.
+        """
         i = state.layer
         x, embed = state.feature, state.anchor_embed
         if self.config.temporal:
@@ -286,8 +296,10 @@ class SparseDecoder(nn.Module):
         points = self.keypoints[i](state.anchor, x + embed)
         sampled = self.aggregate[i](x, embed, points, ctx.features, ctx.lidar2img, ctx.image_size)
         x = self.norm_ffn[i](self.ffn[i](torch.cat([sampled, x], -1)))
+        if modulate is not None:
+            x = modulate(x)
         pred = self.refine[i](x, state.anchor, embed, state.queries.dt)
-        state = dataclasses.replace(state, feature=x, layers=[*state.layers, pred], layer=i + 1)
+        state = dataclasses.replace(state, layers=[*state.layers, pred], layer=i + 1)
         anchor, track_id, prior = pred.anchor.detach(), state.track_id, state.prior_confidence
         if i == 0 and self.config.temporal:
             merged = self.bank.merge(x, anchor, pred.cls_logits.sigmoid().amax(-1), state.queries)

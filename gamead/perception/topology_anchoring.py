@@ -14,6 +14,9 @@ detection instances are an unordered set: a wider kernel would mix whichever que
 Unidirectional by default (map -> detection, REFERENCE section 6): the map embeddings are detached, so the detection
 losses do not train the map branch through RTA; `stop_map_gradient=False` lets the gradient flow. The bidirectional
 variant (the paper's ablation, which it reports as worse) adds the mirror path detection -> map.
+
+`run_anchored_heads` places RTA inside perception (REFERENCE section 6): map layer i runs, then detection layer i,
+whose instance features are gated by map layer i's instances right before its refinement.
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ import dataclasses
 
 import torch
 from torch import nn
+
+from gamead.perception.detection import FrameContext, HeadOutput, SparseDecoder
+from gamead.perception.instance_bank import InstanceMemory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,3 +181,62 @@ def _check(det_embed: torch.Tensor, map_embed: torch.Tensor, map_mask: torch.Ten
         raise ValueError(
             f"TopologyAnchoring: map_mask expected {tuple(map_embed.shape[:2])}, got {tuple(map_mask.shape)}"
         )
+
+
+@dataclasses.dataclass
+class AnchoredPerception:
+    """Both heads' outputs and next memories for one frame.
+
+    Attributes:
+        detection: the detection head's output.  map: the map head's output.
+        detection_memory / map_memory: temporal state for the next frame.
+    """
+
+    detection: HeadOutput
+    map: HeadOutput
+    detection_memory: InstanceMemory
+    map_memory: InstanceMemory
+
+
+def run_anchored_heads(
+    detection: nn.Module,
+    online_map: nn.Module,
+    rta: TopologyAnchoring | BidirectionalTopologyAnchoring | None,
+    ctx: FrameContext,
+    detection_memory: InstanceMemory | None = None,
+    map_memory: InstanceMemory | None = None,
+) -> AnchoredPerception:
+    """Run the detection and map heads (each with a `.decoder: SparseDecoder`) layer by layer with RTA between them.
+
+    rta None gives SparseDrive's parallel heads. A TopologyAnchoring gates detection layer i by map layer i. The
+    bidirectional variant also gates map layer i by detection layer i - 1 (nothing at layer 0), so that each
+    direction reads features that already exist.
+    """
+    det, mp = _decoder(detection, "detection"), _decoder(online_map, "online_map")
+    if det.config.num_layers != mp.config.num_layers:
+        raise ValueError(
+            f"run_anchored_heads: the heads need the same number of layers, got {det.config.num_layers} (detection) "
+            f"and {mp.config.num_layers} (map)"
+        )
+    d, m = det.begin(ctx, detection_memory), mp.begin(ctx, map_memory)
+    for i in range(det.config.num_layers):
+        map_gate = None
+        if isinstance(rta, BidirectionalTopologyAnchoring) and i > 0:
+            det_feature = d.feature
+            map_gate = lambda x, f=det_feature: rta.det_to_map(x, f)  # noqa: E731
+        m = mp.step(m, ctx, map_gate)
+        det_gate = None
+        if rta is not None:
+            anchor = rta.map_to_det if isinstance(rta, BidirectionalTopologyAnchoring) else rta
+            det_gate = lambda x, f=m.feature, a=anchor: a(x, f)  # noqa: E731
+        d = det.step(d, ctx, det_gate)
+    det_out, det_mem = det.finish(d, ctx)
+    map_out, map_mem = mp.finish(m, ctx)
+    return AnchoredPerception(det_out, map_out, det_mem, map_mem)
+
+
+def _decoder(head: nn.Module, name: str) -> SparseDecoder:
+    decoder = getattr(head, "decoder", head)
+    if not isinstance(decoder, SparseDecoder):
+        raise TypeError(f"run_anchored_heads: {name} must be a head with a SparseDecoder `.decoder`")
+    return decoder
