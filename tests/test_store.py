@@ -344,6 +344,29 @@ def test_sampler_ranks_disjoint_equal_length(lengths: list[int], batch_size: int
         for q in range(r + 1, world_size):
             assert not scenes[r] & scenes[q], "ranks never share a scene"
     assert set().union(*scenes) == {s for s, _ in ds.index}, "every scene on some rank"
+    frames = [len({i for batch in b for i, _ in batch}) for b in per_rank]
+    assert max(frames) - min(frames) <= max(lengths), "ranks balanced by frame count within one scene"
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    length=st.integers(1, 6),
+    per_slot=st.integers(1, 4),
+    batch_size=st.integers(1, 4),
+    world_size=st.integers(1, 3),
+    seed=st.integers(0, 9),
+)
+def test_sampler_exactly_once_when_divisible(
+    length: int, per_slot: int, batch_size: int, world_size: int, seed: int
+) -> None:
+    ds = fake_dataset([length] * (per_slot * batch_size * world_size))
+    visits: Counter = Counter()
+    for rank in range(world_size):
+        sampler = SequenceSampler(ds, batch_size, seed=seed, rank=rank, world_size=world_size)
+        batches = list(sampler)
+        assert len(batches) == length * per_slot
+        visits += check_epoch(ds, batches, batch_size)
+    assert set(visits.values()) == {1} and len(visits) == len(ds.index), "every frame exactly once, no padding"
 
 
 def test_sampler_exact_once_when_balanced() -> None:
@@ -397,7 +420,6 @@ def test_make_loader_batches(tmp_path: Path) -> None:
     assert batches[0].is_first.all()
 
 
-@pytest.mark.slow
 def test_make_loader_workers(tmp_path: Path) -> None:
     rng = np.random.default_rng(11)
     for k in range(3):
