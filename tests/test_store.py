@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from collections import Counter
 from pathlib import Path
 
@@ -151,6 +152,17 @@ def test_leftover_temp_dir_is_not_listed(tmp_path: Path) -> None:
     assert scene_complete(tmp_path, "ok") and not scene_complete(tmp_path, "half")
 
 
+def test_remove_stale_temporaries(tmp_path: Path) -> None:
+    write_scene(tmp_path, "ok", random_scene(np.random.default_rng(13), "ok", 1))
+    old, fresh = tmp_path / ".tmp-old-1", tmp_path / ".tmp-new-2"
+    old.mkdir()
+    fresh.mkdir()
+    os.utime(old, (0, 0))
+    assert store.remove_stale_temporaries(tmp_path, older_than_s=60) == [old]
+    assert fresh.is_dir() and not old.exists() and list_scenes(tmp_path) == ["ok"]
+    assert store.remove_stale_temporaries(tmp_path / "missing") == []
+
+
 # --- errors -------------------------------------------------------------------------------------------------------
 
 
@@ -254,6 +266,10 @@ def test_frame_dataset_index_and_items(tmp_path: Path) -> None:
     assert len(ds) == 5
     assert_frames_equal(ds[4], scenes["y"][1])
     assert_frames_equal(ds[1], scenes["x"][1])
+    edited = ds[0]
+    edited.agent_boxes += 1.0  # an in-place edit (augmentation) must not leak into the dataset's cache
+    edited.ego_future[:] = 0.0
+    assert_frames_equal(ds[0], scenes["x"][0])
     ds2 = FrameDataset(tmp_path, scenes=["y"])
     assert ds2.index == [("y", 0), ("y", 1)]
     with pytest.raises(IndexError):

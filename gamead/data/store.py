@@ -25,6 +25,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -305,6 +306,24 @@ def list_scenes(root: str | os.PathLike) -> list[str]:
     return sorted(p.name for p in root.iterdir() if not p.name.startswith(".") and (p / SCENE_META).is_file())
 
 
+def remove_stale_temporaries(root: str | os.PathLike, older_than_s: float = 3600.0) -> list[Path]:
+    """Delete temporary scene directories (left by a killed writer) not modified for `older_than_s` seconds.
+
+    A recorder may call this when it (re)starts; the age threshold keeps directories that live writers still fill.
+    Returns the removed paths.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    now = time.time()
+    removed = []
+    for path in root.iterdir():
+        if path.is_dir() and path.name.startswith((".tmp-", ".old-")) and now - path.stat().st_mtime >= older_than_s:
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return sorted(removed)
+
+
 # --- reading ------------------------------------------------------------------------------------------------------
 
 
@@ -354,11 +373,11 @@ class _SceneArrays:
     def frame(self, t: int, cameras: bool) -> Frame:
         """The t-th stored frame (position within the scene), validated."""
         a = self.arrays
-        fields: dict[str, Any] = {name: a[name][t] for name in _FIXED}
+        fields: dict[str, Any] = {name: a[name][t].copy() for name in _FIXED}  # copies: callers may edit
         for group, group_fields in _GROUPS.items():
             start, stop = a[f"{group}__offsets"][t : t + 2]
             for name, axis in group_fields.items():
-                fields[name] = np.moveaxis(a[name][start:stop], 0, axis)  # back to the Frame's axis order
+                fields[name] = np.moveaxis(a[name][start:stop], 0, axis).copy()  # back to the Frame's axis order
         for name, dtypes in self.meta.get("frame_dtypes", {}).items():
             if name in fields:
                 fields[name] = fields[name].astype(np.dtype(dtypes[t]))
@@ -386,8 +405,8 @@ class _SceneArrays:
             depth = _read_depth(self.dir / DEPTH_DIR / f"{t:06d}.npz", (cam["num"], cam["height"], cam["width"]))
         return CameraSet(
             images=images,
-            intrinsics=self.arrays["camera_intrinsics"][t],
-            sensor2ego=self.arrays["camera_sensor2ego"][t],
+            intrinsics=self.arrays["camera_intrinsics"][t].copy(),
+            sensor2ego=self.arrays["camera_sensor2ego"][t].copy(),
             names=tuple(cam["names"]),
             depth=depth,
         )
