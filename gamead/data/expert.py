@@ -1,0 +1,536 @@
+"""The privileged look-ahead expert that drives the world's ego; its drive is the imitation label (issue 3, item 2).
+
+At every keyframe the expert builds candidate ego trajectories: for each lane path it may follow (its route, and on
+multi-lane roads the neighbouring lanes, reached by a smooth lane change) and each target speed, a speed profile that
+respects comfort limits, curvature (lateral acceleration) and the path's end. Each candidate is rolled forward on a
+copy of the nearby traffic in which the ego is a scripted ghost, so the other vehicles react to it through their own
+IDM/MOBIL models (privileged: it reads their routes, targets and timers). A candidate's cost adds
+
+    collision (box overlap, earliest first), clearance-margin violation, the maximum ego-agent risk
+    exp(-TTC / tau) exp(-d / sigma) (geometry.pairwise_risk, the kernel of the paper's PRE), minus progress,
+    plus comfort (acceleration and its change) and a lane-change cost.
+
+The cheapest candidate's first 3 s become the plan (PLAN_STEPS waypoints in the ego frame) that `World.step` executes.
+
+Run `python -m gamead.data.expert --episodes 30` to measure collision and route-completion rates per family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from gamead import geometry
+from gamead.data import world as world_lib
+from gamead.data.world import Path, ScriptedVehicle, World
+from gamead.types import KEYFRAME_DT, PLAN_STEPS, BevBoxIndex
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    """The expert's candidates, roll-outs and cost weights.
+
+    Attributes:
+        horizon: roll-out length in seconds (>= 3 s so that the plan is covered).
+        rollout_dt: roll-out integration step in seconds (a divisor of KEYFRAME_DT).
+        speed_fractions: target speeds as fractions of the family's ego speed limit (plus "keep current speed").
+        max_acc: largest acceleration in m/s^2.
+        comfort_dec: deceleration of ordinary speed changes in m/s^2.
+        max_dec: deceleration of the emergency-stop candidate in m/s^2.
+        lateral_acc: largest lateral acceleration in curves in m/s^2 (caps speed by curvature).
+        lane_change_time: seconds over which a lane change blends into the target lane.
+        radius: vehicles within this many metres of the ego are copied into the roll-outs.
+        margin_long: extra length (m, each end) of the ego's clearance box.
+        margin_lat: extra width (m, each side) of the ego's clearance box.
+        w_collision: cost of a collision (scaled up the earlier it happens).
+        w_margin: cost of a clearance-box violation (scaled up the earlier it happens).
+        w_risk: weight of the maximum risk kernel over the horizon.
+        w_progress: reward per metre of progress.
+        w_acc: weight of the squared first acceleration.
+        w_jerk: weight of the squared change of acceleration from the previous decision.
+        w_lane_change: cost of switching the target lane.
+    """
+
+    horizon: float = 4.0
+    rollout_dt: float = 0.25
+    speed_fractions: tuple[float, ...] = (0.0, 0.3, 0.55, 0.8, 1.0)
+    max_acc: float = 2.5
+    comfort_dec: float = 3.5
+    max_dec: float = 7.0
+    lateral_acc: float = 3.0
+    lane_change_time: float = 3.0
+    radius: float = 60.0
+    margin_long: float = 1.5
+    margin_lat: float = 0.4
+    w_collision: float = 1e4
+    w_margin: float = 60.0
+    w_risk: float = 40.0
+    w_progress: float = 1.0
+    w_acc: float = 0.5
+    w_jerk: float = 0.3
+    w_lane_change: float = 6.0
+
+    @property
+    def steps(self) -> int:
+        return round(self.horizon / self.rollout_dt)
+
+    @property
+    def per_keyframe(self) -> int:
+        return round(KEYFRAME_DT / self.rollout_dt)
+
+
+@dataclasses.dataclass
+class Candidate:
+    """One candidate ego trajectory at roll-out resolution (highway-env frame).
+
+    Attributes:
+        path: index into world.paths of the lane it ends on.
+        states: (T+1, 4) x, y, heading, speed at t = 0, dt, ..., horizon.
+        progress: metres driven along the path.
+        first_acc: acceleration over the first roll-out step, m/s^2.
+        cost: total cost, filled in by scoring.
+    """
+
+    path: int
+    states: np.ndarray
+    progress: float
+    first_acc: float
+    cost: float = 0.0
+
+
+class Expert:
+    """Drives a World with look-ahead roll-outs. Keeps only the lane it aims for and its last acceleration."""
+
+    def __init__(self, config: ExpertConfig | None = None):
+        self.config = config or ExpertConfig()
+        self.target_path = 0
+        self.prev_acc = 0.0
+        self.decisions = 0
+        self.seconds = 0.0
+        self._caps: dict[int, np.ndarray] = {}
+
+    def reset(self, world: World) -> None:
+        """Start an episode: aim for the lane path the ego starts on."""
+        self.target_path = 0
+        self.prev_acc = 0.0
+        self._caps = {}
+
+    def plan(self, world: World) -> np.ndarray:
+        """The plan (PLAN_STEPS, 2) in the current ego frame: the cheapest candidate's positions at 0.5 ... 3 s."""
+        start = time.perf_counter()
+        best = self.choose(world, self.candidates(world))
+        self.target_path = best.path
+        self.prev_acc = best.first_acc
+        self.decisions += 1
+        self.seconds += time.perf_counter() - start
+        return plan_from_states(best.states, world.ego_pose(), self.config.per_keyframe)
+
+    def choose(self, world: World, candidates: list[Candidate]) -> Candidate:
+        """The cheapest candidate, by branch and bound: roll-outs only add cost (collision, margin, risk >= 0), so
+        candidates are rolled out from the best optimistic cost up, and stop once no optimistic cost can win."""
+        bounds = [self.optimistic_cost(c) for c in candidates]
+        best, best_cost = None, math.inf
+        for i in np.argsort(bounds, kind="stable"):
+            if bounds[i] >= best_cost:
+                break
+            cand = candidates[i]
+            cand.cost = self.score(world, cand)
+            if cand.cost < best_cost:
+                best, best_cost = cand, cand.cost
+        return best
+
+    # - candidates -
+
+    def candidates(self, world: World) -> list[Candidate]:
+        """Every (lane path, target speed) candidate, plus an emergency stop on the current target lane."""
+        cfg = self.config
+        ego = world.ego
+        v0 = max(float(ego.speed), 0.0)
+        limit = world.config.ego_speed_limit
+        targets = sorted({f * limit for f in cfg.speed_fractions} | {min(v0, limit)})
+        current = self._current_path(world)
+        leader_now = self._leader(world, current)
+        out = []
+        for index in self._reachable_paths(world):
+            leader = self._leader(world, index)
+            if index != current and leader_now is not None and (leader is None or leader_now[0] < leader[0]):
+                leader = leader_now  # while changing lane, also keep behind the current lane's leader
+            for v_target in targets:
+                out.append(self._candidate(world, index, v0, v_target, cfg.comfort_dec, leader))
+        out.append(self._candidate(world, current, v0, 0.0, cfg.max_dec, None))
+        return out
+
+    def _leader(self, world: World, index: int) -> tuple[float, float] | None:
+        """(bumper gap in m, speed along the path) of the nearest road user ahead on a lane path, if any."""
+        path = world.paths[index]
+        s0, _, i0 = path.project(world.ego.position)
+        window = path.points[i0 : i0 + int(self.config.radius) + 1]
+        if len(window) < 2:
+            return None
+        best = None
+        for v in world.road.vehicles + world.road.objects:
+            if v is world.ego or np.linalg.norm(v.position - world.ego.position) > self.config.radius:
+                continue
+            d = np.linalg.norm(window - v.position, axis=1)
+            j = int(np.argmin(d))
+            if d[j] > 2.2 or j == 0:
+                continue
+            gap = path.s[i0 + j] - s0 - 0.5 * (v.LENGTH + ScriptedVehicle.LENGTH)
+            tangent = path.tangent(np.array(path.s[i0 + j]))
+            speed = float(np.dot(v.velocity, tangent)) if hasattr(v, "velocity") else 0.0
+            if best is None or gap < best[0]:
+                best = (float(gap), speed)
+        return best
+
+    def _current_path(self, world: World) -> int:
+        if self.target_path < len(world.paths) and self._on_path(world, world.paths[self.target_path], 3.0):
+            return self.target_path
+        offsets = [abs(p.project(world.ego.position)[1]) for p in world.paths]
+        return int(np.argmin(offsets))
+
+    def _on_path(self, world: World, path: Path, max_lateral: float) -> bool:
+        s, lateral, _ = path.project(world.ego.position)
+        heading = np.array([math.cos(world.ego.heading), math.sin(world.ego.heading)])
+        aligned = float(np.dot(path.tangent(np.array(s)), heading)) > 0.8
+        return abs(lateral) <= max_lateral and 1.0 < s < path.length - 10.0 and aligned
+
+    def _reachable_paths(self, world: World) -> list[int]:
+        current = self._current_path(world)
+        out = [current]
+        for i, path in enumerate(world.paths):
+            if i != current and self._on_path(world, path, 6.0):
+                out.append(i)
+        return out
+
+    def _cap(self, world: World, index: int) -> np.ndarray:
+        """Speed cap (S,) along a path: curvature, the family's limit, and a stop 4 m before the path's end."""
+        if index not in self._caps:
+            path = world.paths[index]
+            cfg = self.config
+            cap = np.sqrt(cfg.lateral_acc / np.maximum(path.curvature(), 1e-6))
+            cap = np.minimum(cap, world.config.ego_speed_limit)
+            cap[path.s > path.length - 4.0] = 0.0
+            ds = np.diff(path.s)
+            for i in range(len(cap) - 2, -1, -1):  # decelerate into curves and the end in time
+                cap[i] = min(cap[i], math.sqrt(cap[i + 1] ** 2 + 2.0 * cfg.comfort_dec * ds[i]))
+            self._caps[index] = cap
+        return self._caps[index]
+
+    def _candidate(
+        self, world: World, index: int, v0: float, v_target: float, dec: float, leader: tuple[float, float] | None
+    ) -> Candidate:
+        """Drive along path `index` towards v_target, keeping an IDM gap to `leader` (assumed at constant speed)."""
+        cfg = self.config
+        path = world.paths[index]
+        cap = self._cap(world, index)
+        s0, lateral0, _ = path.project(world.ego.position)
+        dt = cfg.rollout_dt
+        s = np.zeros(cfg.steps + 1)
+        v = np.zeros(cfg.steps + 1)
+        s[0], v[0] = s0, v0
+        for t in range(cfg.steps):
+            acc = float(np.clip(v_target - v[t], -dec, cfg.max_acc))
+            if leader is not None:
+                gap = leader[0] + leader[1] * t * dt - (s[t] - s0)
+                acc = max(acc + _idm_gap_acc(v[t], leader[1], gap, cfg), -cfg.max_dec)
+            ahead = float(np.interp(s[t] + v[t] * dt, path.s, cap))
+            v[t + 1] = float(np.clip(v[t] + acc * dt, max(v[t] - cfg.max_dec * dt, 0.0), max(ahead, 0.0)))
+            v[t + 1] = min(v[t + 1], max(v[t] + cfg.max_acc * dt, 0.0))
+            s[t + 1] = s[t] + 0.5 * (v[t] + v[t + 1]) * dt
+        lateral = _lateral_profile(s - s0, lateral0, self._lateral_slope(world, path, s0), v0, cfg)
+        centre = path.interpolate(s)
+        tangent = path.tangent(s)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], -1)
+        xy = centre + lateral[:, None] * normal
+        heading = _headings(xy, float(world.ego.heading))
+        states = np.concatenate([xy, heading[:, None], v[:, None]], 1)
+        return Candidate(path=index, states=states, progress=float(s[-1] - s0), first_acc=(v[1] - v[0]) / dt)
+
+    def _lateral_slope(self, world: World, path: Path, s0: float) -> float:
+        """d(lateral offset)/d(arc length) of the ego relative to a path now (highway-env sign: + is right)."""
+        tangent = path.tangent(np.array(s0))
+        relative = world.ego.heading - math.atan2(tangent[1], tangent[0])
+        return float(np.clip(math.sin(relative), -0.5, 0.5))
+
+    # - roll-out and cost -
+
+    def rollout(self, world: World, cand: Candidate) -> tuple[np.ndarray, np.ndarray]:
+        """Others' BEV boxes (T+1, N, 5) and velocities (T+1, N, 2), highway-env frame, with the ego as a ghost."""
+        cfg = self.config
+        road = world.road
+        near = [
+            v
+            for v in road.vehicles
+            if v is not world.ego and np.linalg.norm(v.position - world.ego.position) < cfg.radius
+        ]
+        clone, _ = world_lib.deep_copy_road(road, near)
+        ghost = ScriptedVehicle(clone, world.ego.position.copy(), float(world.ego.heading), float(world.ego.speed))
+        ghost.set_script(cand.states[1:])
+        clone.vehicles.append(ghost)
+        others = clone.vehicles[:-1] + [o for o in clone.objects]
+        boxes = np.zeros((cfg.steps + 1, len(others), 5))
+        vels = np.zeros((cfg.steps + 1, len(others), 2))
+        _record(others, boxes[0], vels[0])
+        _release_yielding(clone.vehicles)
+        for t in range(cfg.steps):
+            for v in clone.vehicles:
+                v.act()
+            for v in clone.vehicles:
+                v.step(cfg.rollout_dt)
+            _record(others, boxes[t + 1], vels[t + 1])
+        return boxes, vels
+
+    def optimistic_cost(self, cand: Candidate) -> float:
+        """The part of the cost known without a roll-out: -progress, comfort, lane change (a lower bound)."""
+        cfg = self.config
+        cost = -cfg.w_progress * cand.progress
+        cost += cfg.w_acc * cand.first_acc**2 + cfg.w_jerk * (cand.first_acc - self.prev_acc) ** 2
+        if cand.path != self.target_path:
+            cost += cfg.w_lane_change
+        return cost
+
+    def score(self, world: World, cand: Candidate) -> float:
+        """The candidate's cost (lower is better); see the module docstring."""
+        cfg = self.config
+        boxes, vels = self.rollout(world, cand)
+        cost = self.optimistic_cost(cand)
+        if boxes.shape[1] == 0:
+            return cost
+        hit, clear, risk = _interaction(cand.states, boxes, vels, cfg)
+        steps = cfg.steps
+        if hit is not None:
+            cost += cfg.w_collision * (2.0 - hit / steps)
+        if clear is not None:
+            cost += cfg.w_margin * (2.0 - clear / steps)
+        return cost + cfg.w_risk * risk
+
+
+def _lateral_profile(ds: np.ndarray, offset: float, slope: float, speed: float, cfg: ExpertConfig) -> np.ndarray:
+    """Lateral offset along arc length ds (from 0): a cubic Hermite from (offset, slope) to (0, 0).
+
+    The blend distance scales with the remaining offset (a full 4 m lane change takes lane_change_time at the current
+    speed, at least 15 m), so re-planning every keyframe keeps the lateral speed instead of restarting a slow start.
+    """
+    blend = max(15.0, speed * cfg.lane_change_time) * float(np.clip(abs(offset) / 4.0, 0.25, 1.0))
+    u = np.clip(ds / blend, 0.0, 1.0)
+    h00 = 2 * u**3 - 3 * u**2 + 1
+    h10 = u**3 - 2 * u**2 + u
+    return h00 * offset + h10 * slope * blend * (u < 1.0)
+
+
+def _idm_gap_acc(v: float, v_leader: float, gap: float, cfg: ExpertConfig) -> float:
+    """The interaction term of the IDM: -a (s* / gap)^2 with s* = 2 m + 1.2 s * v + v dv / (2 sqrt(a b))."""
+    desired = 2.0 + 1.2 * v + v * (v - v_leader) / (2.0 * math.sqrt(cfg.max_acc * cfg.comfort_dec))
+    desired = max(desired, 2.0)
+    return -cfg.max_acc * (desired / max(gap, 0.1)) ** 2
+
+
+def _headings(xy: np.ndarray, initial: float) -> np.ndarray:
+    """Headings along positions (T+1, 2): direction of travel, held where the ego barely moves."""
+    d = np.diff(xy, axis=0)
+    out = np.zeros(len(xy))
+    last = initial
+    out[0] = initial
+    for i, step in enumerate(d):
+        if np.hypot(*step) > 0.02:
+            last = math.atan2(step[1], step[0])
+        out[i + 1] = last
+    return out
+
+
+def _record(vehicles: Sequence, boxes: np.ndarray, vels: np.ndarray) -> None:
+    for i, v in enumerate(vehicles):
+        boxes[i] = (v.position[0], v.position[1], v.LENGTH, v.WIDTH, v.heading)
+        vels[i] = v.velocity if hasattr(v, "velocity") else 0.0
+
+
+def _release_yielding(vehicles: Sequence) -> None:
+    """Traffic that yields now resumes within 0.5 s (highway-env's YIELD_DURATION = 0): assume it does at once."""
+    for v in vehicles:
+        if getattr(v, "is_yielding", False):
+            v.is_yielding = False
+            v.target_speed = v.lane.speed_limit
+
+
+def _interaction(
+    states: np.ndarray, boxes: np.ndarray, vels: np.ndarray, cfg: ExpertConfig
+) -> tuple[int | None, int | None, float]:
+    """(first colliding step, first clearance-violating step, max risk) of an ego trajectory against the others.
+
+    Boxes are also checked half-way between roll-out steps (linear interpolation) so fast crossings cannot tunnel.
+    """
+    ego = np.zeros((len(states), 5))
+    ego[:, [BevBoxIndex.X, BevBoxIndex.Y]] = states[:, :2]
+    ego[:, BevBoxIndex.LENGTH], ego[:, BevBoxIndex.WIDTH] = ScriptedVehicle.LENGTH, ScriptedVehicle.WIDTH
+    ego[:, BevBoxIndex.YAW] = states[:, 2]
+    mid_ego = _midpoints(ego)
+    mid_boxes = _midpoints(boxes)
+    all_ego = np.concatenate([ego, mid_ego])  # (2T+1, 5): steps then midpoints
+    all_boxes = np.concatenate([boxes, mid_boxes])  # (2T+1, N, 5)
+    order = np.concatenate([np.arange(len(ego)), np.arange(len(mid_ego)) + 0.5])
+    e = torch.as_tensor(all_ego)[:, None]  # (T', 1, 5)
+    o = torch.as_tensor(all_boxes)  # (T', N, 5)
+    hit_mask = geometry.boxes_intersect(e, o).any(-1).numpy()
+    grown = e.clone()
+    grown[..., BevBoxIndex.LENGTH] += 2 * cfg.margin_long
+    grown[..., BevBoxIndex.WIDTH] += 2 * cfg.margin_lat
+    clear_mask = geometry.boxes_intersect(grown, o).any(-1).numpy()
+    ego_vel = torch.as_tensor(states[:, 3:4] * np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1))
+    risk = geometry.pairwise_risk(
+        torch.as_tensor(states[:, None, :2]), ego_vel[:, None], torch.as_tensor(boxes[..., :2]), torch.as_tensor(vels)
+    )
+    first = lambda m: float(order[m].min()) if m.any() else None  # noqa: E731
+    return first(hit_mask), first(clear_mask), float(risk.max())
+
+
+def _midpoints(boxes: np.ndarray) -> np.ndarray:
+    """Boxes (T+1, ..., 5) half-way between consecutive steps -> (T, ..., 5), yaw interpolated the short way."""
+    mid = 0.5 * (boxes[1:] + boxes[:-1])
+    dyaw = geometry.wrap_angle(boxes[1:, ..., BevBoxIndex.YAW] - boxes[:-1, ..., BevBoxIndex.YAW])
+    mid[..., BevBoxIndex.YAW] = boxes[:-1, ..., BevBoxIndex.YAW] + 0.5 * dyaw
+    return mid
+
+
+def plan_from_states(states: np.ndarray, pose: np.ndarray, per_keyframe: int) -> np.ndarray:
+    """Candidate states (T+1, 4) (highway-env frame) -> plan (PLAN_STEPS, 2) in the canonical ego frame of `pose`."""
+    idx = np.arange(1, PLAN_STEPS + 1) * per_keyframe
+    xy = world_lib.he_to_global(states[np.minimum(idx, len(states) - 1), :2])
+    return geometry.to_frame(xy, pose)
+
+
+# --- episodes and statistics ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """What one expert episode did.
+
+    Attributes:
+        family: scenario family.
+        seed: the world seed.
+        collided: the ego touched another road user.
+        off_road: the ego left the lanes at some keyframe.
+        completion: fraction of the route goal driven, [0, 1].
+        keyframes: keyframes driven.
+        decisions: expert decisions made.
+        seconds: wall seconds the expert spent deciding.
+    """
+
+    family: str
+    seed: int
+    collided: bool
+    off_road: bool
+    completion: float
+    keyframes: int
+    decisions: int
+    seconds: float
+
+
+def run_episode(world: World, expert: Expert, seed: int) -> EpisodeResult:
+    """Reset the world with `seed` and let the expert drive until the episode is done."""
+    world.reset(seed)
+    expert.reset(world)
+    decisions, seconds = expert.decisions, expert.seconds
+    off_road = False
+    while not world.done:
+        world.step(expert.plan(world))
+        off_road = off_road or world.off_road
+    return EpisodeResult(
+        family=world.config.family,
+        seed=seed,
+        collided=world.collided,
+        off_road=off_road,
+        completion=world.route_completion,
+        keyframes=world.keyframe,
+        decisions=expert.decisions - decisions,
+        seconds=expert.seconds - seconds,
+    )
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict:
+    """Per-family statistics: episodes, collision %, mean route completion %, completed %, decisions/s."""
+    out = {}
+    for family in dict.fromkeys(r.family for r in results):
+        rs = [r for r in results if r.family == family]
+        seconds = sum(r.seconds for r in rs)
+        out[family] = {
+            "episodes": len(rs),
+            "collision_pct": 100.0 * float(np.mean([r.collided for r in rs])),
+            "completion_pct": 100.0 * float(np.mean([r.completion for r in rs])),
+            "completed_pct": 100.0 * float(np.mean([r.completion >= 0.999 for r in rs])),
+            "off_road_pct": 100.0 * float(np.mean([r.off_road for r in rs])),
+            "mean_keyframes": float(np.mean([r.keyframes for r in rs])),
+            "decisions_per_s": float(sum(r.decisions for r in rs) / seconds) if seconds > 0 else float("nan"),
+            "collided_seeds": [r.seed for r in rs if r.collided],
+        }
+    return out
+
+
+def format_stats(stats: dict) -> str:
+    """A markdown table of summarize()'s output."""
+    lines = [
+        "| family | episodes | collision % | route completion % | completed % | off-road % | decisions/s |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for family, s in stats.items():
+        lines.append(
+            f"| {family} | {s['episodes']} | {s['collision_pct']:.1f} | {s['completion_pct']:.1f} | "
+            f"{s['completed_pct']:.1f} | {s['off_road_pct']:.1f} | {s['decisions_per_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def episode_seed(seed: int, family: str, index: int) -> int:
+    """The world seed of episode `index` of a family (recording and evaluation share it)."""
+    family_id = world_lib.FAMILIES.index(family)
+    return int(np.random.SeedSequence([seed, family_id, index]).generate_state(1)[0])
+
+
+def evaluate(families: Sequence[str], episodes: int, seed: int = 1000, progress: bool = True) -> list[EpisodeResult]:
+    """Run `episodes` seeded expert episodes per family (seeds distinct from recording's default seed 0)."""
+    from tqdm import tqdm
+
+    results = []
+    for family in families:
+        world = World(world_lib.family_config(family))
+        expert = Expert()
+        for i in tqdm(range(episodes), desc=f"expert {family}", disable=not progress):
+            results.append(run_episode(world, expert, episode_seed(seed, family, i)))
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="measure the expert: collision and route completion per family")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--families", nargs="+", default=list(world_lib.FAMILIES), choices=world_lib.FAMILIES)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--out", default="results/expert_stats.json")
+    args = parser.parse_args(argv)
+    from gamead import io
+
+    results = evaluate(args.families, args.episodes, args.seed)
+    stats = summarize(results)
+    table = format_stats(stats)
+    print(table)
+    payload = {
+        "seed": args.seed,
+        "episodes_per_family": args.episodes,
+        "families": stats,
+        "episodes": [dataclasses.asdict(r) for r in results],
+    }
+    io.write_json(payload, args.out)
+    md = args.out[: -len(".json")] + ".md" if args.out.endswith(".json") else args.out + ".md"
+    with io.atomic_open(md, "w") as handle:
+        handle.write(f"# Expert statistics ({args.episodes} episodes per family, seed {args.seed})\n\n{table}\n")
+    print(f"wrote {args.out} and {md}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
