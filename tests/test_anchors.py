@@ -185,6 +185,8 @@ def test_default_anchors() -> None:
     assert a.planning.shape == (3, 6, PLAN_STEPS, 2)
     assert np.all(np.hypot(a.detection[:, 0], a.detection[:, 1]) <= DETECTION_RANGE)
     assert len(np.unique(a.detection.round(3), axis=0)) == 900
+    assert np.all(np.abs(a.map[..., 0]) <= 30.0) and np.all(np.abs(a.map[..., 1]) <= 15.0)  # inside the map patch
+    assert len(np.unique(a.map.round(3), axis=0)) == 100
     for c in Command:
         assert [command_from_future(m) for m in a.planning[c]] == [c] * 6
     # Straight planning anchors at 2 m/s: 1 m per 0.5 s step.

@@ -34,6 +34,10 @@ DETECTION_RANGE = 55.0
 """Box centres farther than this (metres, in x-y) from the ego are left out of the detection anchors."""
 PP_SAMPLES_PER_CLUSTER = 20
 """k-means++ seeds on at most this many samples per cluster (a random subset); Lloyd's uses all samples."""
+MAP_HALF_X = 30.0
+"""Half the map patch along x (60 m longitudinal, REFERENCE section 1), for the default map anchors."""
+MAP_HALF_Y = 15.0
+"""Half the map patch along y (30 m lateral)."""
 DUPLICATE_NOISE = 1e-3
 """Standard deviation (in the data's units) of the noise on duplicated centres when samples are fewer than clusters."""
 
@@ -320,9 +324,11 @@ _CLASS_SPEED = {"pedestrian": 1.4, "bicycle": 4.0, "barrier": 0.2, "traffic_cone
 def default_anchors(
     num_detection: int = 900, num_map: int = 100, num_motion: int = 6, num_planning: int = 6
 ) -> Anchors:
-    """Deterministic anchors without data: a sunflower disc of detection points within 55 m at z = 0.8 m, straight
-    20 m map segments on a grid, per-class motion arcs (standing, slow to fast straight, left and right turns) and
-    per-command planning arcs at several speeds (turns sweep 90 degrees over 3 s, well past the 2 m command threshold).
+    """Deterministic anchors without data.
+
+    A sunflower disc of detection points within 55 m at z = 0.8 m; straight map segments tiling the 60 x 30 m map
+    patch; per-class motion arcs (standing, slow to fast straight, left and right turns); per-command planning arcs at
+    several speeds (turns sweep 90 degrees over 3 s, well past the 2 m command threshold).
     """
     k = np.arange(num_detection) + 0.5
     radius = DETECTION_RANGE * np.sqrt(k / num_detection)
@@ -330,11 +336,12 @@ def default_anchors(
     detection = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full_like(k, 0.8)], axis=-1)
 
     cols = math.ceil(math.sqrt(num_map))
+    rows = math.ceil(num_map / cols)
     centres = [
-        (-30 + 60 * (i % cols + 0.5) / cols, -15 + 30 * (i // cols + 0.5) / math.ceil(num_map / cols))
+        (MAP_HALF_X * (2 * (i % cols + 0.5) / cols - 1), MAP_HALF_Y * (2 * (i // cols + 0.5) / rows - 1))
         for i in range(num_map)
     ]
-    along = np.linspace(-10.0, 10.0, MAP_POINTS)
+    along = np.linspace(-MAP_HALF_X / cols, MAP_HALF_X / cols, MAP_POINTS)  # each segment spans its grid cell
     map_anchors = np.array([[(cx + a, cy) for a in along] for cx, cy in centres]).reshape(num_map, MAP_POINTS, 2)
 
     motion = np.stack([_mode_fan(_CLASS_SPEED.get(name, 8.0), num_motion, MOTION_STEPS) for name in AGENT_CLASSES])
