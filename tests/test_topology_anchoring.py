@@ -207,3 +207,43 @@ def test_run_anchored_heads_rejects_mismatched_layers() -> None:
     mp = MapHead(dataclasses.replace(cfg, decoder=dataclasses.replace(cfg.decoder, num_layers=3)))
     with pytest.raises(ValueError, match="same number of layers"):
         run_anchored_heads(det, mp, None, make_ctx())
+
+
+def test_camera_perception_from_a_batch_every_parameter_learns() -> None:
+    """Batch -> ResNet-18 + FPN -> both heads with RTA -> both losses: every parameter gets a finite gradient.
+
+    Two frames of the same sequences: the second uses the first's memories, so the temporal attention trains too.
+    """
+    import numpy as np
+
+    from gamead.perception.backbone import BackboneConfig, ImageEncoder
+    from gamead.perception.deformable import FeatureTable
+    from gamead.perception.detection import DetectionTargets, FrameContext, detection_loss
+    from gamead.perception.online_map import MapTargets, map_loss
+    from gamead.types import collate
+    from tests.fakes import random_frame
+
+    rng = np.random.default_rng(0)
+    size = (64, 176)
+    first = collate([random_frame(rng, f"s{i}", 0, cameras=True, image_size=size) for i in range(2)])
+    later = [
+        random_frame(rng, f"s{i}", 1, num_agents=4 * i, num_map=2, cameras=True, image_size=size) for i in range(2)
+    ]
+    batch = collate(later, is_first=[False, False])
+    batch.images[1] = 0.0  # an all-black frame (slot 1 also has zero agents)
+    det, mp = _heads()
+    encoder = ImageEncoder(BackboneConfig(depth=18, fpn_channels=32))
+    rta = TopologyAnchoring(CFG32)
+    with torch.no_grad():
+        ctx = FrameContext.from_batch(first, FeatureTable.from_levels(encoder(first.images).levels))
+        start = run_anchored_heads(det, mp, rta, ctx)
+    ctx = FrameContext.from_batch(batch, FeatureTable.from_levels(encoder(batch.images).levels))
+    out = run_anchored_heads(det, mp, rta, ctx, start.detection_memory, start.map_memory)
+    det_losses, _ = detection_loss(out.detection, DetectionTargets.from_batch(batch), det.config.loss)
+    map_losses, _ = map_loss(out.map, MapTargets.from_batch(batch), mp.config)
+    (det_losses.total + map_losses.total).backward()
+    for module in (encoder, det, mp, rta):
+        for name, p in module.named_parameters():
+            assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+    with pytest.raises(ValueError, match="no cameras"):
+        FrameContext.from_batch(collate([random_frame(rng)]), ctx.features)

@@ -16,6 +16,7 @@ and the top-k decoder (score = sigmoid(cls) x sigmoid(centerness)).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from collections.abc import Callable, Sequence
 
@@ -43,7 +44,7 @@ from gamead.perception.instance_bank import (
     boxes_to_anchor,
     warp_box_anchors,
 )
-from gamead.types import AGENT_CLASSES
+from gamead.types import AGENT_CLASSES, Batch
 
 _PRIOR_BIAS = -math.log((1 - 0.01) / 0.01)  # classification bias for a 1 % prior (focal-loss practice)
 
@@ -185,6 +186,20 @@ class FrameContext:
     timestamp: torch.Tensor
     ego_pose: torch.Tensor
     is_first: torch.Tensor
+
+    @classmethod
+    def from_batch(cls, batch: Batch, features: FeatureTable) -> FrameContext:
+        """Context of a camera Batch (images, lidar2img required) with its FPN features as a FeatureTable."""
+        if batch.images is None or batch.lidar2img is None:
+            raise ValueError("FrameContext.from_batch: the batch has no cameras (batch.images / batch.lidar2img)")
+        return cls(
+            features=features,
+            lidar2img=batch.lidar2img.float(),
+            image_size=(int(batch.images.shape[-2]), int(batch.images.shape[-1])),
+            timestamp=batch.timestamp,
+            ego_pose=batch.ego_pose.float(),
+            is_first=batch.is_first.bool(),
+        )
 
 
 @dataclasses.dataclass
@@ -354,7 +369,7 @@ class BoxAnchorEncoder(nn.Module):
         )
 
 
-class QualityIndex:
+class QualityIndex(enum.IntEnum):
     """Columns of the quality head (B, Q, 2)."""
 
     CENTERNESS = 0
@@ -500,9 +515,10 @@ class DetectionTargets:
     mask: torch.Tensor
 
     @classmethod
-    def from_batch(cls, agent_boxes: torch.Tensor, agent_velocity: torch.Tensor, agent_class, agent_mask):
-        """From Batch fields agent_boxes (B, N, 7), agent_velocity (B, N, 2), agent_class (B, N), agent_mask."""
-        return cls(boxes_to_anchor(agent_boxes, agent_velocity), agent_class.long(), agent_mask.bool())
+    def from_batch(cls, batch: Batch) -> DetectionTargets:
+        """From a Batch's agent_boxes (B, N, 7), agent_velocity (B, N, 2), agent_class and agent_mask (B, N)."""
+        anchor = boxes_to_anchor(batch.agent_boxes.float(), batch.agent_velocity.float())
+        return cls(anchor, batch.agent_class.long(), batch.agent_mask.bool())
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -525,7 +541,9 @@ def hungarian(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.as_tensor(rows, device=cost.device), torch.as_tensor(cols, device=cost.device)
 
 
-def match_boxes(pred: LayerPrediction, targets: DetectionTargets, cfg: DetectionLossConfig):
+def match_boxes(
+    pred: LayerPrediction, targets: DetectionTargets, cfg: DetectionLossConfig
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Hungarian matching per batch element: focal class cost + weighted L1 box cost. Returns [(q_idx, gt_idx)]."""
     weights = pred.anchor.new_tensor(cfg.code_weights)
     out = []
@@ -562,7 +580,7 @@ class DetectionLosses:
 
 def detection_loss(
     output: HeadOutput, targets: DetectionTargets, cfg: DetectionLossConfig
-) -> tuple[DetectionLosses, list]:
+) -> tuple[DetectionLosses, list[tuple[torch.Tensor, torch.Tensor]]]:
     """Losses of every layer (each matched separately). Returns the losses and the last layer's matching."""
     num_gt = targets.mask.sum().clamp_min(1).to(output.feature.dtype)
     terms = {k: output.feature.new_zeros(()) for k in ("cls", "box", "centerness", "yawness")}
@@ -574,7 +592,12 @@ def detection_loss(
     return DetectionLosses(**terms), matching
 
 
-def _layer_losses(pred: LayerPrediction, targets: DetectionTargets, matching, cfg: DetectionLossConfig):
+def _layer_losses(
+    pred: LayerPrediction,
+    targets: DetectionTargets,
+    matching: list[tuple[torch.Tensor, torch.Tensor]],
+    cfg: DetectionLossConfig,
+) -> dict[str, torch.Tensor]:
     cls_target = torch.zeros_like(pred.cls_logits)
     batch_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(matching)])
     q_idx = torch.cat([q for q, _ in matching])

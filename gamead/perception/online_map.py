@@ -31,7 +31,7 @@ from gamead.perception.detection import (
     sigmoid_focal_loss,
 )
 from gamead.perception.instance_bank import InstanceBank, InstanceBankConfig, InstanceMemory, warp_polyline_anchors
-from gamead.types import MAP_CLASSES, MAP_POINTS
+from gamead.types import MAP_CLASSES, MAP_POINTS, Batch
 
 _PRIOR_BIAS = -math.log((1 - 0.01) / 0.01)
 
@@ -204,8 +204,9 @@ class MapTargets:
     mask: torch.Tensor
 
     @classmethod
-    def from_batch(cls, map_polylines: torch.Tensor, map_class: torch.Tensor, map_mask: torch.Tensor) -> MapTargets:
-        return cls(map_polylines.float(), map_class.long(), map_mask.bool())
+    def from_batch(cls, batch: Batch) -> MapTargets:
+        """From a Batch's map_polylines (B, K, L, 2), map_class and map_mask (B, K)."""
+        return cls(batch.map_polylines.float(), batch.map_class.long(), batch.map_mask.bool())
 
 
 def polyline_orderings(points: torch.Tensor, closed_tol: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
@@ -240,7 +241,7 @@ def polyline_orderings(points: torch.Tensor, closed_tol: float = 0.05) -> tuple[
     return orderings, mask
 
 
-def normalise_points(points: torch.Tensor, x_range: tuple[float, float], y_range: tuple[float, float]):
+def normalise_points(points: torch.Tensor, x_range: tuple[float, float], y_range: tuple[float, float]) -> torch.Tensor:
     """Metres (..., 2) -> [0, 1] over the perception range (outside points fall outside [0, 1])."""
     lo = points.new_tensor([x_range[0], y_range[0]])
     span = points.new_tensor([x_range[1] - x_range[0], y_range[1] - y_range[0]])
@@ -253,7 +254,10 @@ def _ordering_distance(pred: torch.Tensor, orderings: torch.Tensor, mask: torch.
     return d.masked_fill(~mask[None], float("inf"))
 
 
-def match_polylines(pred: LayerPrediction, targets: MapTargets, cfg: MapHeadConfig):
+Matching = list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def match_polylines(pred: LayerPrediction, targets: MapTargets, cfg: MapHeadConfig) -> Matching:
     """Hungarian per batch element over focal class cost + min over orderings of the mean normalised L1.
 
     Returns per batch element (query idx, GT idx, best ordering of that GT), int64 tensors.
@@ -293,7 +297,7 @@ class MapLosses:
         return self.cls + self.reg
 
 
-def map_loss(output: HeadOutput, targets: MapTargets, cfg: MapHeadConfig) -> tuple[MapLosses, list]:
+def map_loss(output: HeadOutput, targets: MapTargets, cfg: MapHeadConfig) -> tuple[MapLosses, Matching]:
     """Losses of every layer (each matched separately). Returns the losses and the last layer's matching."""
     num_gt = targets.mask.sum().clamp_min(1).to(output.feature.dtype)
     cls_total = reg_total = output.feature.new_zeros(())
@@ -305,7 +309,9 @@ def map_loss(output: HeadOutput, targets: MapTargets, cfg: MapHeadConfig) -> tup
     return MapLosses(cls_total, reg_total), matching
 
 
-def _layer_losses(pred: LayerPrediction, targets: MapTargets, matching, cfg: MapHeadConfig):
+def _layer_losses(
+    pred: LayerPrediction, targets: MapTargets, matching: Matching, cfg: MapHeadConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     loss = cfg.loss
     batch_idx = torch.cat([torch.full_like(q, b) for b, (q, _, _) in enumerate(matching)])
     q_idx = torch.cat([q for q, _, _ in matching])
