@@ -56,13 +56,13 @@ def _random_agents(rng: np.random.Generator, frame: Frame, num_agents: int) -> N
 
     # Future boxes: every agent at each plan step (0.5 s apart, as the agent futures), masked where it has left.
     fb = np.zeros((PLAN_STEPS, n, len(BevBoxIndex)))
-    fb[..., BevBoxIndex.X] = future[:, :PLAN_STEPS, 0].T
-    fb[..., BevBoxIndex.Y] = future[:, :PLAN_STEPS, 1].T
+    fb[..., BevBoxIndex.X] = future[:, :PLAN_STEPS, 0].T  # (N, T) -> (T, N)
+    fb[..., BevBoxIndex.Y] = future[:, :PLAN_STEPS, 1].T  # (N, T) -> (T, N)
     fb[..., BevBoxIndex.LENGTH] = boxes[None, :, BoxIndex.LENGTH]
     fb[..., BevBoxIndex.WIDTH] = boxes[None, :, BoxIndex.WIDTH]
     fb[..., BevBoxIndex.YAW] = boxes[None, :, BoxIndex.YAW]
     frame.future_boxes = fb
-    frame.future_box_mask = future_mask[:, :PLAN_STEPS].T.copy()
+    frame.future_box_mask = future_mask[:, :PLAN_STEPS].T.copy()  # (T, N)
     frame.future_box_velocity = np.broadcast_to(velocity[None], (PLAN_STEPS, n, 2)).copy()
 
 

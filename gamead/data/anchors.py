@@ -342,7 +342,9 @@ def default_anchors(
         for i in range(num_map)
     ]
     along = np.linspace(-MAP_HALF_X / cols, MAP_HALF_X / cols, MAP_POINTS)  # each segment spans its grid cell
-    map_anchors = np.array([[(cx + a, cy) for a in along] for cx, cy in centres]).reshape(num_map, MAP_POINTS, 2)
+    map_anchors = np.array([[(cx + a, cy) for a in along] for cx, cy in centres]).reshape(
+        num_map, MAP_POINTS, 2
+    )  # (K, L, 2)
 
     motion = np.stack([_mode_fan(_CLASS_SPEED.get(name, 8.0), num_motion, MOTION_STEPS) for name in AGENT_CLASSES])
     turn_rate = (math.pi / 2) / (PLAN_STEPS * KEYFRAME_DT)  # 90 degrees over the plan horizon

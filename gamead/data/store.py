@@ -130,8 +130,8 @@ def _pack_arrays(frames: Sequence[Frame]) -> dict[str, np.ndarray]:
         sizes = [getattr(f, first_field).shape[first_axis] for f in frames]
         arrays[f"{group}__offsets"] = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)  # (T + 1,)
         for name, axis in fields.items():
-            # Variable axis first, then concatenate: (sum of sizes, ...rest).
-            arrays[name] = np.concatenate([np.moveaxis(getattr(f, name), axis, 0) for f in frames], axis=0)
+            parts = [np.moveaxis(getattr(f, name), axis, 0) for f in frames]  # variable axis first: (N|F|K, ...)
+            arrays[name] = np.concatenate(parts, axis=0)  # (sum of sizes, ...)
     if frames[0].cameras is not None:
         for key, attr in _CAMERA_ARRAYS.items():
             arrays[key] = np.stack([getattr(f.cameras, attr) for f in frames])  # (T, V, ...)
