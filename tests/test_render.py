@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -200,35 +201,62 @@ def test_depth_of_a_frontal_wall_is_its_distance():
     assert cams.depth[0, 0].min() == pytest.approx(20.0, abs=1e-3)  # the wall covers the sky too
 
 
+def _coverage_centroid(depth: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(~np.isclose(depth, ground, rtol=1e-5))
+    return np.array([rows.mean(), cols.mean()])
+
+
 @pytest.mark.parametrize("name", ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK"])
 def test_depth_matches_independent_ray_caster(name):
+    """Depth agrees with ray casting except on silhouette pixels."""
     cam = _camera(name)
     rng = np.random.default_rng(3)
     for _ in range(4):
         a = rng.uniform(-math.pi, math.pi)
-        box = np.array(
-            _box(
-                *(cam.x, cam.y)
-                + rng.uniform(3, 15) * np.array([math.cos(cam.yaw + 0.3 * a), math.sin(cam.yaw + 0.3 * a)]),
-                length=rng.uniform(1, 8),
-                width=rng.uniform(1, 3),
-                height=rng.uniform(1, 4),
-                yaw=a,
-            )
+        centre = np.array([cam.x, cam.y]) + rng.uniform(3, 15) * np.array(
+            [math.cos(cam.yaw + 0.3 * a), math.sin(cam.yaw + 0.3 * a)]
         )
+        size = rng.uniform([1, 1, 1], [8, 3, 4])
+        box = np.array(_box(*centre, length=size[0], width=size[1], height=size[2], yaw=a))
         got = R.render(_scene([box]), [cam], depth=True).depth[0]
         want = _ray_cast_depth(cam, box)
         close = np.isclose(got, want, rtol=1e-4, atol=1e-4)
         assert close.mean() > 0.99, close.mean()  # only silhouette pixels may differ
 
 
-def test_box_straddling_the_camera_plane():
-    """A truck alongside the ego, from behind the side camera to far ahead: clipped at the near plane, its depth
-    agrees with the ray caster (no wrap-around of geometry behind the camera)."""
-    cam = _camera("CAM_FRONT_LEFT")
-    truck = np.array(_box(3.0, 2.6, length=16.0, width=2.5, height=3.5, yaw=0.0))
-    got = R.render(_scene([truck]), [cam], depth=True).depth[0]
-    want = _ray_cast_depth(cam, truck)
+def test_silhouettes_are_not_shifted():
+    """cv2 rounds polygon vertices to whole pixels, so one box's outline may be off by up to a pixel; over many
+    boxes the centroid of the drawn pixels must match the ray caster's on average (no half-pixel convention slip)."""
+    cam = _camera("CAM_FRONT")
+    ground = _ray_cast_depth(cam, None)
+    rng = np.random.default_rng(5)
+    shifts = []
+    for _ in range(30):
+        size = rng.uniform([0.5, 0.5, 0.5], [3, 3, 2])
+        box = np.array(_box(rng.uniform(6, 20), rng.uniform(-3, 3), rng.uniform(1.0, 2.5), *size, rng.uniform(-3, 3)))
+        got = R.render(_scene([box]), [cam], depth=True).depth[0]
+        want = _ray_cast_depth(cam, box)
+        shifts.append(_coverage_centroid(got, ground) - _coverage_centroid(want, ground))
+    shifts = np.array(shifts)
+    assert np.abs(shifts).max() < 1.0
+    assert np.abs(shifts.mean(0)).max() < 0.15, shifts.mean(0)
+
+
+@pytest.mark.parametrize(
+    ("name", "box"),
+    [
+        # a truck alongside the ego, from behind the side camera to far ahead
+        ("CAM_FRONT_LEFT", _box(3.0, 2.6, length=16.0, width=2.5, height=3.5)),
+        # a thin wall from behind-right of the camera to ahead-left: its edges cross the camera plane, so points
+        # behind the camera must be clipped, not projected (they would land on the wrong side)
+        ("CAM_FRONT", _box(0.9, 1.0, length=10.58, width=0.3, height=3.0, yaw=math.atan2(4.0, 9.8))),
+    ],
+)
+def test_box_straddling_the_camera_plane(name, box):
+    """Clipped at the near plane, the depth of a box that reaches behind the camera agrees with the ray caster."""
+    cam = _camera(name)
+    got = R.render(_scene([box]), [cam], depth=True).depth[0]
+    want = _ray_cast_depth(cam, np.array(box))
     assert np.isclose(got, want, rtol=1e-4, atol=1e-4).mean() > 0.99
     assert (got[got > 0] >= R.NEAR).all()
 
@@ -323,6 +351,42 @@ def test_dash_pattern_and_offset():
     np.testing.assert_allclose(starts, [-half, 8 - half, 17 - half, 26 - half], atol=1e-9)
     solid = R._marking_quads(_scene(markings=[line], dashed=[False]))
     assert len(solid) == 2  # one quad per segment
+
+
+def _ground_points(cam: R.CameraSpec) -> np.ndarray:
+    """(H, W, 2) ego x, y where each pixel-centre ray meets the ground; NaN for sky."""
+    uu, vv = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    k = cam.intrinsics()
+    rays = np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu)], -1) @ cam.rotation().T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(rays[..., 2] < 0, -cam.z / rays[..., 2], np.nan)
+    return np.array([cam.x, cam.y]) + t[..., None] * rays[..., :2]
+
+
+def _within_a_pixel(drawn: np.ndarray, want: np.ndarray, region: np.ndarray) -> float:
+    """Share of `region` pixels where `drawn` agrees with `want` up to a one-pixel outline (rasterisation rounds
+    vertices to whole pixels and anti-aliases edges)."""
+    kernel = np.ones((3, 3), np.uint8)
+    inner = cv2.erode(want.astype(np.uint8), kernel).astype(bool)
+    outer = cv2.dilate(want.astype(np.uint8), kernel).astype(bool)
+    ok = (drawn | ~inner) & (~drawn | outer)
+    return float(ok[region].mean())
+
+
+@pytest.mark.parametrize("name", ["CAM_FRONT", "CAM_FRONT_LEFT", "CAM_BACK_RIGHT"])
+def test_road_polygon_reaching_behind_the_camera(name):
+    """A 12 m wide road from 50 m behind to 60 m ahead (so it is clipped at the near plane) covers exactly the
+    pixels whose ground point lies on it."""
+    cam = _camera(name)
+    road = [[-50.0, -6.0], [60.0, -6.0], [60.0, 6.0], [-50.0, 6.0]]
+    with_road = R.render(_scene(roads=[road]), [cam]).images[0].astype(int)
+    drawn = np.abs(with_road - R.render(_scene(), [cam]).images[0]).max(-1) > 8  # anti-aliased: >= ~30 % covered
+    xy = _ground_points(cam)
+    with np.errstate(invalid="ignore"):
+        want = (np.abs(xy[..., 1]) < 6.0) & (xy[..., 0] > -50.0) & (xy[..., 0] < 60.0)
+    near = np.hypot(*(xy - [cam.x, cam.y]).transpose(2, 0, 1)) < 80.0  # haze hides the far road colour
+    assert want[near].sum() > 200
+    assert _within_a_pixel(drawn, want, near) > 0.999
 
 
 def test_road_and_marking_are_painted_where_expected():
