@@ -43,8 +43,9 @@ def assert_frames_equal(a, b, image_atol: float | None = 0.0) -> None:
         elif field.name == "cameras":
             assert (x is None) == (y is None)
             if x is not None:
-                np.testing.assert_array_equal(x.intrinsics, y.intrinsics)
-                np.testing.assert_array_equal(x.sensor2ego, y.sensor2ego)
+                for name in ("intrinsics", "sensor2ego"):
+                    assert getattr(x, name).dtype == getattr(y, name).dtype, name
+                    np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
                 assert tuple(x.names) == tuple(y.names)
                 assert x.images.shape == y.images.shape and y.images.dtype == np.uint8
                 if image_atol == 0.0:
@@ -81,6 +82,7 @@ def test_round_trip_png_exact_with_depth(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     frames = random_scene(rng, "cams", 3, cameras=True, depth=True)
     frames[1].cameras.images[:] = 0  # a frame with every camera black
+    frames[2].cameras.intrinsics = frames[2].cameras.intrinsics.astype(np.float32)  # mixed dtypes round-trip
     write_scene(tmp_path, "cams", frames, image_format="png")
     for a, b in zip(frames, read_scene(tmp_path, "cams"), strict=True):
         assert_frames_equal(a, b, image_atol=0.0)

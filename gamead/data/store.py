@@ -184,9 +184,13 @@ def _scene_meta(scene_id: str, frames: Sequence[Frame], arrays: dict[str, np.nda
 
 def _mixed_dtypes(frames: Sequence[Frame]) -> dict[str, list[str]]:
     """Per-frame dtypes of the array fields whose dtype varies within the scene (restored on read, so lossless)."""
+    columns = {name: [getattr(f, name) for f in frames] for name in _FIXED}
+    columns |= {name: [getattr(f, name) for f in frames] for fields in _GROUPS.values() for name in fields}
+    if frames[0].cameras is not None:
+        columns |= {key: [getattr(f.cameras, attr) for f in frames] for key, attr in _CAMERA_ARRAYS.items()}
     out = {}
-    for name in (*_FIXED, *(n for fields in _GROUPS.values() for n in fields)):
-        dtypes = [getattr(f, name).dtype.str for f in frames]
+    for name, values in columns.items():
+        dtypes = [v.dtype.str for v in values]
         if len(set(dtypes)) > 1:
             out[name] = dtypes
     return out
@@ -395,6 +399,12 @@ class _SceneArrays:
         except ValidationError as err:
             raise StoreError(f"{self.dir / FRAMES_FILE}: frame {t}: {err}") from err
 
+    def _column(self, name: str, t: int) -> np.ndarray:
+        """A copy of frame t's row of a stacked array, in that frame's original dtype."""
+        dtypes = self.meta.get("frame_dtypes", {}).get(name)
+        row = self.arrays[name][t]
+        return row.astype(np.dtype(dtypes[t])) if dtypes else row.copy()
+
     def _cameras(self, t: int) -> CameraSet:
         cam = self.meta["cameras"]
         images = np.stack(
@@ -405,8 +415,8 @@ class _SceneArrays:
             depth = _read_depth(self.dir / DEPTH_DIR / f"{t:06d}.npz", (cam["num"], cam["height"], cam["width"]))
         return CameraSet(
             images=images,
-            intrinsics=self.arrays["camera_intrinsics"][t].copy(),
-            sensor2ego=self.arrays["camera_sensor2ego"][t].copy(),
+            intrinsics=self._column("camera_intrinsics", t),
+            sensor2ego=self._column("camera_sensor2ego", t),
             names=tuple(cam["names"]),
             depth=depth,
         )
