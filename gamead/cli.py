@@ -187,6 +187,65 @@ def _run_eval_nuscenes_detection(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_record(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record expert-driven highway-env episodes into a dataset (resumable)")
+    p.add_argument("--family", required=True, help="intersection, roundabout, merge, highway or all")
+    p.add_argument("--scenes", type=int, required=True, help="scenes per family")
+    p.add_argument("--out", required=True, help="dataset root directory")
+    p.add_argument("--cameras", action="store_true", help="render the 6-camera nuScenes rig into every frame")
+    p.add_argument("--resolution", type=int, nargs=2, default=[352, 128], metavar=("W", "H"))
+    p.add_argument("--workers", type=int, default=1, help="processes recording scenes in parallel")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--keyframes", type=int, default=None, help="episode length in keyframes (default 40 = 20 s)")
+    p.set_defaults(func=_run_record)
+
+
+def _run_record(args: argparse.Namespace) -> int:
+    from gamead.data import expert, record
+
+    overrides = {} if args.keyframes is None else {"episode_keyframes": args.keyframes}
+    result = record.record_dataset(
+        args.family,
+        args.scenes,
+        args.out,
+        cameras=args.cameras,
+        workers=args.workers,
+        seed=args.seed,
+        resolution=tuple(args.resolution),
+        world_overrides=overrides,
+    )
+    print(f"recorded {len(result['recorded'])} scenes, {len(result['skipped'])} already complete, in {args.out}")
+    print(expert.format_stats(result["stats"]))
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the main job: record, train GameAD and the baseline, evaluate open/closed loop")
+    p.add_argument("--out", default="runs/demo", help="output folder (data, runs, report); re-runs resume")
+    p.add_argument("--retrain", action="store_true", help="discard the trained models and train again (keeps data)")
+    p.add_argument("--family", default="intersection")
+    p.add_argument("--train-scenes", type=int, default=None)
+    p.add_argument("--val-scenes", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None, help="training steps per variant")
+    p.add_argument("--episodes", type=int, default=None, help="closed-loop episodes per planner")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--preset", default=None)
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from gamead.demo import DemoConfig, run_demo
+
+    given = {"family": args.family, "train_scenes": args.train_scenes, "val_scenes": args.val_scenes,
+             "steps": args.steps, "closed_loop_episodes": args.episodes, "workers": args.workers,
+             "preset": args.preset}  # fmt: skip
+    cfg = dataclasses.replace(DemoConfig(), **{k: v for k, v in given.items() if v is not None})
+    run_demo(args.out, cfg, retrain=args.retrain)
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
@@ -196,6 +255,8 @@ _VERBS = [
     _add_eval_nuscenes_detection,
     _add_train,
     _add_eval,
+    _add_record,
+    _add_demo,
     # -- verbs end --
 ]
 

@@ -1,0 +1,32 @@
+"""The demo end to end at toy scale: every stage runs, resumes, and writes the table, the JSON and the pictures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from gamead.demo import DemoConfig, run_demo
+
+TOY = DemoConfig(train_scenes=2, val_scenes=1, steps=4, closed_loop_episodes=1, workers=1, pictures=1,
+                 episode_keyframes=8)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys):
+    results = run_demo(tmp_path, TOY, progress=False)
+    printed = capsys.readouterr().out
+    for name in ("expert", "cv", "GameAD", "SparseDrive"):
+        assert f"| {name} |" in printed
+        assert name in results["open_loop"] and name in results["closed_loop"]
+    assert results["open_loop"]["expert"]["L2_avg"] == 0.0  # the expert row replays the GT drive
+    assert results["open_loop"]["GameAD"]["num_samples"] == results["open_loop"]["cv"]["num_samples"] > 0
+    report = tmp_path / "report"
+    for name in ("report.md", "bev_0.png", "attention_0.png", "risk_0.png", "training_curves.png"):
+        assert (report / name).stat().st_size > 0, name
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["closed_loop"]["expert"]["episodes"] == 1
+    # a second run reuses the data, the checkpoints and the finished episodes
+    again = run_demo(tmp_path, TOY, progress=False)
+    assert "reused 3" in capsys.readouterr().out
+    assert again["open_loop"]["GameAD"]["L2_avg"] == pytest.approx(results["open_loop"]["GameAD"]["L2_avg"])
