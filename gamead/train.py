@@ -92,8 +92,9 @@ def lr_factor(step: int, total: int, warmup: int, warmup_ratio: float, min_ratio
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def load_or_compute_anchors(cfg: ExperimentConfig, data: str | os.PathLike) -> Any:
-    """The config's anchors file, else k-means anchors of the training data, else the data-free defaults."""
+def load_or_compute_anchors(cfg: ExperimentConfig, data: str | os.PathLike, progress: bool = True) -> Any:
+    """The config's anchors file, else DATA/anchors.npz, else k-means anchors of the training data (gamead.data.anchors
+    falls back to its data-free defaults for groups without samples)."""
     from gamead.data import anchors as anchors_mod
 
     if cfg.anchors:
@@ -101,7 +102,7 @@ def load_or_compute_anchors(cfg: ExperimentConfig, data: str | os.PathLike) -> A
     cached = Path(data) / "anchors.npz"
     if cached.is_file():
         return anchors_mod.load_anchors(cached)
-    return anchors_mod.compute_anchors(data, seed=cfg.train.seed)
+    return anchors_mod.compute_anchors(data, seed=cfg.train.seed, progress=progress)
 
 
 class _Indexed(torch.utils.data.Dataset):
@@ -250,7 +251,7 @@ def train(
     tc = cfg.train
     torch.manual_seed(tc.seed)
     if anchors is None and state is None:
-        anchors = load_or_compute_anchors(cfg, data)
+        anchors = load_or_compute_anchors(cfg, data, progress)
     model = build_model(cfg, _ArrayAnchors(state["model"]) if state is not None else anchors).to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     factor = lambda s: lr_factor(s, tc.steps, tc.warmup_steps, tc.warmup_ratio, tc.min_lr_ratio)  # noqa: E731
