@@ -229,6 +229,14 @@ def test_read_errors_name_file_and_field(tmp_path: Path) -> None:
     with pytest.raises(StoreError, match=r"frames\.npz: frame 0: ego_history: expected shape"):
         read_scene(tmp_path, "s")
 
+    write_scene(tmp_path, "s", random_scene(rng, "s", 3, max_agents=4))
+    _rewrite_npz(npz, command=np.array([0, 7, 2]))
+    with pytest.raises(StoreError, match=r"frames\.npz: command: expected values in \[0, 1, 2\], got \[7\]"):
+        read_scene(tmp_path, "s")
+    npz.write_bytes(b"")
+    with pytest.raises(StoreError, match=r"frames\.npz: not a readable npz"):
+        read_scene(tmp_path, "s")
+
     meta_path = tmp_path / "s" / "scene.json"
     meta = json.loads(meta_path.read_text())
     meta_path.write_text(json.dumps({**meta, "version": 2}))

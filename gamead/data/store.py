@@ -26,6 +26,7 @@ import re
 import shutil
 import tempfile
 import time
+import zipfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -344,7 +345,7 @@ class _SceneArrays:
         try:
             with np.load(path, allow_pickle=False) as npz:
                 self.arrays = {key: npz[key] for key in npz.files}
-        except (OSError, ValueError) as err:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
             raise StoreError(f"{path}: not a readable npz ({err})") from err
         self._check(path)
 
@@ -360,6 +361,11 @@ class _SceneArrays:
         for name in (*_SCALARS, *_FIXED):
             if self.arrays[name].shape[:1] != (t,):
                 raise StoreError(f"{path}: {name}: expected {t} frames, got shape {self.arrays[name].shape}")
+        if self.arrays["frame_index"].tolist() != self.meta["frame_index"]:
+            raise StoreError(f"{path}: frame_index: expected {self.meta['frame_index']} (from {SCENE_META})")
+        bad = sorted(set(self.arrays["command"].tolist()) - {int(c) for c in Command})
+        if bad:
+            raise StoreError(f"{path}: command: expected values in {[int(c) for c in Command]}, got {bad}")
         for group, fields in _GROUPS.items():
             offsets = self.arrays[f"{group}__offsets"]
             if offsets.shape != (t + 1,) or offsets[0] != 0 or np.any(np.diff(offsets) < 0):
