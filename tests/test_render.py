@@ -387,6 +387,13 @@ def test_road_polygon_reaching_behind_the_camera(name):
     near = np.hypot(*(xy - [cam.x, cam.y]).transpose(2, 0, 1)) < 80.0  # haze hides the far road colour
     assert want[near].sum() > 200
     assert _within_a_pixel(drawn, want, near) > 0.999
+    # a painted line along the road's middle, also from behind the camera: paint only where the line is
+    line = R.render(_scene(roads=[road], markings=[[[-50.0, 2.0], [60.0, 2.0]]]), [cam]).images[0].astype(int)
+    painted = np.abs(line - with_road).max(-1) > 8
+    with np.errstate(invalid="ignore"):
+        on_line = (np.abs(xy[..., 1] - 2.0) < R.MARKING_WIDTH / 2) & (xy[..., 0] > -50.0) & (xy[..., 0] < 60.0)
+    assert _within_a_pixel(painted, on_line, near) > 0.999
+    assert painted[near].sum() >= 0.5 * on_line[near].sum()
 
 
 def test_road_and_marking_are_painted_where_expected():
