@@ -1,12 +1,13 @@
 """Benchmark: deformable aggregation time and peak memory against batch size.
 
 Compares the fast path (`sample_multiview`: one embedding_bag gather over a channels-last FeatureTable) with the
-naive path (`sample_per_camera`: one grid_sample per camera and level), both measured in this run on the same inputs,
-and prints the naive / fast ratio. "fast" includes building the FeatureTable; "shared" reuses a prebuilt table, as
-the 6 decoder layers of both heads do within one frame. Each (path, batch) case runs in its own subprocess so that
-the peak resident memory it adds
-(ru_maxrss after the run minus ru_maxrss once the inputs exist) belongs to that case alone; on CUDA the peak comes
-from torch.cuda.max_memory_allocated instead.
+naive path (`sample_per_camera`: one grid_sample per camera and level), all measured in this run on the same inputs
+with their repeats interleaved, and prints the naive / fast ratio of the minimum times. "fast" includes building the
+FeatureTable; "shared" reuses a prebuilt table, as the 6 decoder layers of both heads do within one frame.
+
+Peak memory: each (path, batch) step runs once in its own subprocess, and the peak resident memory it adds
+(ru_maxrss after the step minus ru_maxrss once the inputs exist) is reported; on CUDA the peak comes from
+torch.cuda.max_memory_allocated instead.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/deformable_speed.py --batch-sizes 1 2 4 --queries 900
 """
@@ -17,11 +18,15 @@ import argparse
 import json
 import math
 import resource
+import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import torch
+
+IMPLS = ("naive", "fast", "shared")
 
 
 def _inputs(batch: int, queries: int, args: argparse.Namespace, device: str):
@@ -51,8 +56,8 @@ def _ring_rig(v: int, h: int, w: int) -> torch.Tensor:
     return torch.stack(mats)
 
 
-def run_case(impl: str, batch: int, args: argparse.Namespace) -> dict:
-    """Time `impl` at `batch` in this process; returns ms per iteration and peak extra memory in MiB."""
+def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], None]:
+    """A closure running one forward (and backward) of `impl` at `batch` on fixed inputs."""
     from gamead.perception.deformable import FeatureTable, sample_multiview, sample_per_camera
 
     device = args.device
@@ -60,37 +65,48 @@ def run_case(impl: str, batch: int, args: argparse.Namespace) -> dict:
     if args.backward:
         levels = [lvl.requires_grad_() for lvl in levels]
         weights.requires_grad_()
-    shared = FeatureTable.from_levels(levels) if impl == "shared" else None
-
-    def fn(levels, uv, weights):
-        if impl == "naive":
-            return sample_per_camera(levels, uv, weights)
-        table = shared if shared is not None else FeatureTable.from_levels(levels)
-        return sample_multiview(table, uv, weights)
-
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    if device.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats()
-        base_cuda = torch.cuda.memory_allocated()
+    shared = FeatureTable.from_levels([lvl.detach() for lvl in levels]) if impl == "shared" else None
 
     def step() -> None:
-        out = fn(levels, uv, weights)
+        if impl == "naive":
+            out = sample_per_camera(levels, uv, weights)
+        else:
+            out = sample_multiview(shared if shared is not None else FeatureTable.from_levels(levels), uv, weights)
         if args.backward:
-            out.sum().backward(retain_graph=shared is not None)
+            out.sum().backward()
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    for _ in range(args.warmup):
+    return step
+
+
+def peak_memory(impl: str, batch: int, args: argparse.Namespace) -> float:
+    """MiB one step of `impl` adds on top of its inputs (run alone in a fresh process)."""
+    step = _runner(impl, batch, args)
+    if args.device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
         step()
-    start = time.perf_counter()
+        return (torch.cuda.max_memory_allocated() - base) / 2**20
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    step()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024  # Linux reports KiB
+
+
+def time_all(batch: int, args: argparse.Namespace) -> dict[str, list[float]]:
+    """Milliseconds per step of every path at `batch`, the paths interleaved repeat by repeat so that load from
+    other processes hits them alike."""
+    steps = {impl: _runner(impl, batch, args) for impl in IMPLS}
+    for step in steps.values():
+        for _ in range(args.warmup):
+            step()
+    times: dict[str, list[float]] = {impl: [] for impl in IMPLS}
     for _ in range(args.repeats):
-        step()
-    ms = (time.perf_counter() - start) / args.repeats * 1e3
-    if device.startswith("cuda"):
-        peak = (torch.cuda.max_memory_allocated() - base_cuda) / 2**20
-    else:
-        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024  # Linux: KiB
-    return {"impl": impl, "batch": batch, "ms": ms, "peak_mib": peak}
+        for impl, step in steps.items():
+            start = time.perf_counter()
+            step()
+            times[impl].append((time.perf_counter() - start) * 1e3)
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,50 +119,73 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--groups", type=int, default=8)
     parser.add_argument("--height", type=int, default=256)
     parser.add_argument("--width", type=int, default=704)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--backward", action="store_true", help="time forward + backward")
     parser.add_argument("--out", default="", help="write the results as JSON here (atomically)")
-    parser.add_argument("--case", nargs=2, metavar=("IMPL", "BATCH"), help=argparse.SUPPRESS)
+    parser.add_argument("--memory-case", nargs=2, metavar=("IMPL", "BATCH"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.case:
-        print(json.dumps(run_case(args.case[0], int(args.case[1]), args)))
+    if args.memory_case:
+        print(json.dumps({"peak_mib": peak_memory(args.memory_case[0], int(args.memory_case[1]), args)}))
         return 0
 
     from tqdm import tqdm
 
-    passthrough = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--out"]
-    if args.out:
-        i = passthrough.index(args.out)
-        passthrough = passthrough[:i] + passthrough[i + 1 :]
+    passthrough = _without_out(argv if argv is not None else sys.argv[1:])
     results = []
-    cases = [(impl, b) for b in args.batch_sizes for impl in ("naive", "fast", "shared")]
-    for impl, b in tqdm(cases, desc="deformable bench"):
-        cmd = [sys.executable, __file__, *passthrough, "--case", impl, str(b)]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    for b in tqdm(args.batch_sizes, desc="deformable bench"):
+        times = time_all(b, args)
+        for impl in IMPLS:
+            cmd = [sys.executable, __file__, *passthrough, "--memory-case", impl, str(b)]
+            done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            peak = json.loads(done.stdout.strip().splitlines()[-1])["peak_mib"]
+            ms = times[impl]
+            results.append({"impl": impl, "batch": b, "ms_min": min(ms), "ms_median": statistics.median(ms),
+                            "ms_all": ms, "peak_mib": peak})  # fmt: skip
     _print(results, args)
     if args.out:
         from gamead.io import write_json
 
-        write_json({"args": {k: v for k, v in vars(args).items() if k != "case"}, "results": results}, args.out)
+        write_json({"args": {k: v for k, v in vars(args).items() if k != "memory_case"}, "results": results}, args.out)
     return 0
+
+
+def _without_out(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--out":
+            skip = True
+        elif not a.startswith("--out="):
+            out.append(a)
+    return out
 
 
 def _print(results: list[dict], args: argparse.Namespace) -> None:
     print(
         f"deformable aggregation, device={args.device}, Q={args.queries}, V={args.cameras}, C={args.channels}, "
         f"P={args.points}, image {args.height}x{args.width}, 4 levels, backward={args.backward}, "
-        f"threads={torch.get_num_threads()}"
+        f"threads={torch.get_num_threads()}, {args.repeats} interleaved repeats (min / median ms)"
     )
     head = ["batch", "naive ms", "fast ms", "shared ms", "naive/fast", "naive/shared", "naive MiB", "fast MiB"]
-    print(" ".join(f"{h:>12}" for h in head))
+    print(" ".join(f"{h:>14}" for h in head))
     by = {(r["impl"], r["batch"]): r for r in results}
     for b in args.batch_sizes:
         n, f, s = by[("naive", b)], by[("fast", b)], by[("shared", b)]
-        row = [b, n["ms"], f["ms"], s["ms"], n["ms"] / f["ms"], n["ms"] / s["ms"], n["peak_mib"], f["peak_mib"]]
-        print(" ".join(f"{x:>12}" if isinstance(x, int) else f"{x:>12.2f}" for x in row))
+        cells = [
+            str(b),
+            f"{n['ms_min']:.0f}/{n['ms_median']:.0f}",
+            f"{f['ms_min']:.0f}/{f['ms_median']:.0f}",
+            f"{s['ms_min']:.0f}/{s['ms_median']:.0f}",
+            f"{n['ms_min'] / f['ms_min']:.2f}",
+            f"{n['ms_min'] / s['ms_min']:.2f}",
+            f"{n['peak_mib']:.0f}",
+            f"{f['peak_mib']:.0f}",
+        ]
+        print(" ".join(f"{c:>14}" for c in cells))
+    print("ratios use the minimum over repeats (least disturbed by other load); MiB = peak added by one step")
 
 
 if __name__ == "__main__":
