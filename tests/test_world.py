@@ -301,3 +301,18 @@ def test_recorded_frames_are_consistent():
     pose_rel = geometry.relative_pose(f1.ego_pose, f0.ego_pose)
     np.testing.assert_allclose(f0.agent_future[i0, 0], geometry.from_frame(f1.agent_boxes[i1, :2], pose_rel), atol=1e-9)
     assert f0.agent_future_mask[i0, 0]
+
+
+@pytest.mark.parametrize("family", ["intersection", "roundabout"])
+def test_route_lanes_are_consecutive_and_continuous(family):
+    world = W.World(W.family_config(family))
+    world.reset(6)
+    lanes = world.route.lanes
+    assert len(set(lanes)) == len(lanes)
+    net = world.road.network
+    for a, b in zip(lanes[:-1], lanes[1:], strict=True):
+        assert a[1] == b[0]
+        end = net.get_lane(a).position(net.get_lane(a).length, 0.0)
+        assert np.linalg.norm(net.get_lane(b).position(0.0, 0.0) - end) < 1.0
+    gaps = np.linalg.norm(np.diff(world.route.points, axis=0), axis=1)
+    assert gaps.max() < 1.5  # no jumps along the sampled route

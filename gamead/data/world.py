@@ -294,7 +294,7 @@ def build_path(network, lanes: Sequence[tuple], spacing: float = 1.0, max_lane_l
 def resolve_lanes(network, nodes: Sequence[str], first_id: int) -> list[tuple]:
     """Lane indices along a node path, starting on lane `first_id`; each next lane is the one closest in position."""
     lanes = [(nodes[0], nodes[1], first_id)]
-    for a, b in itertools.pairwise(nodes):
+    for a, b in itertools.pairwise(nodes[1:]):
         end = network.get_lane(lanes[-1]).position(network.get_lane(lanes[-1]).length, 0.0)
         candidates = network.graph[a][b]
         i = int(np.argmin([np.linalg.norm(lane.position(0.0, 0.0) - end) for lane in candidates]))
