@@ -144,6 +144,40 @@ def test_compute_anchors_deterministic_and_max_frames(store_root: Path) -> None:
     assert not np.array_equal(a.detection, c.detection)
 
 
+def test_compute_anchors_known_values(tmp_path: Path) -> None:
+    """With one cluster per group every anchor is a plain mean, so the frames' values come back exactly."""
+    from gamead.types import BoxIndex, empty_frame
+
+    frame = empty_frame("k", 0, 0.0)
+    frame.agent_boxes = np.zeros((3, len(BoxIndex)))
+    frame.agent_boxes[:, :3] = [[10.0, 5.0, 1.0], [-4.0, 1.0, 0.0], [60.0, 0.0, 0.0]]  # the last is beyond 55 m
+    frame.agent_boxes[:, BoxIndex.YAW] = [np.pi / 2, 0.0, 0.0]
+    frame.agent_velocity = np.zeros((3, 2))
+    frame.agent_class = np.array([8, 0, 0])  # pedestrian, car, car
+    frame.agent_track_id = np.arange(3)
+    frame.agent_num_points = np.ones(3, dtype=np.int64)
+    steps = np.arange(1, MOTION_STEPS + 1, dtype=float)
+    frame.agent_future = np.zeros((3, MOTION_STEPS, 2))
+    frame.agent_future[0] = np.stack([10.0 - 0.5 * steps, 5.0 + steps], axis=-1)  # walks forward and to its left (-x)
+    frame.agent_future_mask = np.zeros((3, MOTION_STEPS), dtype=bool)
+    frame.agent_future_mask[0] = True
+    frame.ego_future = np.stack([np.arange(1.0, 7.0), np.linspace(0.5, 3.0, 6)], axis=-1)
+    frame.command = command_from_future(frame.ego_future)
+    assert frame.command == Command.LEFT
+    write_scene(tmp_path, "k", [frame])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        anchors = compute_anchors(
+            tmp_path, num_detection=1, num_map=1, num_motion=1, num_planning=1, progress=False, min_class_samples=1
+        )
+    np.testing.assert_allclose(anchors.detection, [[3.0, 3.0, 0.5]])
+    # The pedestrian faces +y: in its own frame world +y is forward (x) and world -x is its left (y).
+    expected = np.stack([steps, 0.5 * steps], axis=-1)
+    np.testing.assert_allclose(anchors.motion[8, 0], expected, atol=1e-9)
+    np.testing.assert_allclose(anchors.motion[0, 0], expected, atol=1e-9)  # cars have none: all-class clusters
+    np.testing.assert_allclose(anchors.planning[Command.LEFT, 0], frame.ego_future)
+
+
 def test_compute_anchors_rare_class_falls_back(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     frames = random_scene(rng, "only", 4, max_agents=6)

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from gamead import io
 from gamead.geometry import resample_polyline, to_frame
-from gamead.types import AGENT_CLASSES, KEYFRAME_DT, MAP_POINTS, MOTION_STEPS, PLAN_STEPS, BoxIndex, Command
+from gamead.types import AGENT_CLASSES, KEYFRAME_DT, MAP_POINTS, MOTION_STEPS, PLAN_STEPS, BoxIndex, Command, Frame
 
 DETECTION_RANGE = 55.0
 """Box centres farther than this (metres, in x-y) from the ego are left out of the detection anchors."""
@@ -190,7 +190,8 @@ class _Samples:
     motion: list[list[np.ndarray]] = dataclasses.field(default_factory=lambda: [[] for _ in AGENT_CLASSES])
     planning: list[list[np.ndarray]] = dataclasses.field(default_factory=lambda: [[] for _ in Command])
 
-    def add(self, frame) -> None:
+    def add(self, frame: Frame) -> None:
+        """Collect one frame's box centres, polylines, agent-frame futures and (fully valid) ego future."""
         boxes = frame.agent_boxes
         centres = boxes[:, : BoxIndex.Z + 1]  # (N, 3)
         near = np.hypot(centres[:, 0], centres[:, 1]) < DETECTION_RANGE
