@@ -92,3 +92,28 @@ def test_eval_writes_every_frame_once_in_dataset_order(world: str, tmp_path) -> 
     assert [(str(s), int(f)) for s, f in zip(rows["scene"], rows["frame_index"], strict=True)] == index
     assert result["num_samples_total"] == len(index) and (tmp_path / "eval" / METRICS_JSON).is_file()
     assert np.isfinite(result["L2_avg"]) and result["step"] == 2
+
+
+def _ddp_worker(rank: int, world: str, out: str, port: int) -> None:
+    import os
+
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))  # fmt: skip
+    torch.set_num_threads(1)
+    try:
+        train(_cfg(3), world, out, progress=False)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_process_gloo_smoke(world: str, tmp_path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_ddp_worker, args=(world, str(tmp_path / "ddp"), port), nprocs=2, join=True)
+    state = load_checkpoint(tmp_path / "ddp" / CHECKPOINT)
+    assert state["step"] == 3
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
