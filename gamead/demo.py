@@ -99,10 +99,13 @@ def train_variants(
     data: Path, runs: Path, train_ids: Sequence[str], cfg: DemoConfig, progress: bool
 ) -> dict[str, Path]:
     """Train (or resume) both variants on the same scenes; returns their checkpoint paths."""
-    from gamead.data.anchors import compute_anchors
+    from gamead.data.anchors import compute_anchors, load_anchors, save_anchors
     from gamead.train import train
 
-    anchors = compute_anchors(data)  # one set of anchors for both variants
+    cached = data / "anchors.npz"  # one set of k-means anchors for both variants, computed once
+    if not cached.is_file():
+        save_anchors(compute_anchors(data, progress=progress), cached)
+    anchors = load_anchors(cached)
     checkpoints = {}
     for name in VARIANTS:
         result = train(variant_config(name, cfg), data, runs / name, resume=True, scenes=train_ids,
