@@ -49,6 +49,8 @@ MARKING_COLOR = (232, 232, 222)
 """RGB of painted lane markings."""
 GLASS_COLOR = np.array([34, 44, 58], dtype=np.float32)
 """RGB of the window band on vehicle sides (before shading)."""
+SHADOW_COLOR = (44, 44, 48)
+"""RGB of the shadows the boxes cast on the ground (along -LIGHT_DIR)."""
 VEHICLE_PALETTE = np.array(
     [
         [228, 228, 226],  # white
@@ -93,6 +95,8 @@ WINDOW_BAND = (0.55, 0.88)
 """Window band on vehicle side faces, as fractions of the box height from its bottom."""
 WINDOW_INSET = 0.12
 """Window band inset from each end of a side face, as a fraction of the face width."""
+WINDOW_MIN_LENGTH = 2.5
+"""Boxes shorter than this (metres) get no window band (pedestrians, cones, bicycles)."""
 FIXED_SHIFT = 4
 """Fractional bits of the fixed-point coordinates passed to cv2.fillPoly."""
 
@@ -305,6 +309,9 @@ class _Prepared:
         corners: (N, 8, 3) box corners; face_normals (N, 6, 3) outward; face_centres (N, 6, 3).
         face_colors: (N, 6, 3) float32 shaded RGB; glass_colors (N, 4, 3) for the side faces' window bands.
         glass_quads: (N, 4, 4, 3) window-band quads on the four side faces (SIDE_FACES order).
+        has_glass: (N,) bool, the box is long enough for a window band.
+        shadow_quads: (6 N, 4, 3) every face of every box projected along the light onto the ground (their union
+            is the box's shadow).
     """
 
     road_vertices: np.ndarray
@@ -316,6 +323,8 @@ class _Prepared:
     face_colors: np.ndarray
     glass_quads: np.ndarray
     glass_colors: np.ndarray
+    has_glass: np.ndarray
+    shadow_quads: np.ndarray
 
 
 def _prepare(scene: RenderScene) -> _Prepared:
@@ -341,6 +350,8 @@ def _prepare(scene: RenderScene) -> _Prepared:
         face_colors=face_colors.astype(np.float32),
         glass_quads=_glass_quads(corners),
         glass_colors=np.clip(glass_colors, 0, 255).astype(np.float32),
+        has_glass=boxes[:, BoxIndex.LENGTH] >= WINDOW_MIN_LENGTH,
+        shadow_quads=_shadow_quads(corners),
     )
 
 
@@ -376,6 +387,13 @@ def _box_geometry(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     )  # (N, 6, 3)
     centres = corners[:, FACE_VERTICES].mean(2)  # (N, 6, 4, 3) -> (N, 6, 3)
     return corners, normals, centres
+
+
+def _shadow_quads(corners: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners -> (6 N, 4, 3): each face projected along LIGHT_DIR onto the ground z = 0."""
+    flat = corners - np.maximum(corners[..., 2:3], 0.0) / LIGHT_DIR[2] * LIGHT_DIR  # (N, 8, 3)
+    flat[..., 2] = 0.0
+    return flat[:, FACE_VERTICES].reshape(-1, 4, 3)  # (N, 6, 4, 3) -> (6 N, 4, 3)
 
 
 def _glass_quads(corners: np.ndarray) -> np.ndarray:
@@ -540,11 +558,11 @@ def _draw_road(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
         cv2.fillPoly(image, contours, ROAD_COLOR, cv2.LINE_AA, FIXED_SHIFT)
 
 
-def _draw_markings(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
-    """Fill the painted marking quads that can be seen, clipped to the near plane, in one cv2.fillPoly call."""
-    if len(prep.marking_quads) == 0:
+def _draw_quads(image: np.ndarray, quads: np.ndarray, color: tuple[int, int, int], cam: CameraSpec) -> None:
+    """Fill the ground quads (Q, 4, 3) that can be seen, clipped to the near plane, in one cv2.fillPoly call."""
+    if len(quads) == 0:
         return
-    pts = _to_camera(prep.marking_quads, cam)  # (Q, 4, 3)
+    pts = _to_camera(quads, cam)  # (Q, 4, 3)
     pts = pts[~_frustum_outside(pts, cam)]
     front = (pts[..., 2] >= NEAR).all(-1)
     contours = list(_fixed(_project(pts[front], cam)))
@@ -553,7 +571,7 @@ def _draw_markings(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
         if len(clipped) >= 3:
             contours.append(_fixed(_project(clipped, cam)))
     if contours:
-        cv2.fillPoly(image, contours, MARKING_COLOR, cv2.LINE_AA, FIXED_SHIFT)
+        cv2.fillPoly(image, contours, color, cv2.LINE_AA, FIXED_SHIFT)
 
 
 @dataclasses.dataclass
@@ -603,19 +621,22 @@ def _camera_boxes(prep: _Prepared, cam: CameraSpec) -> _CameraBoxes:
     )
 
 
-def _face_polygons(boxes: _CameraBoxes, m: int, cam: CameraSpec) -> tuple[list[np.ndarray], list[int], list[bool]]:
+def _face_polygons(
+    boxes: _CameraBoxes, m: int, cam: CameraSpec, glass_ok: bool
+) -> tuple[list[np.ndarray], list[int], list[bool]]:
     """Visible polygons of box m in pixels (each (L, 2)), body before its window band, with face index and
     is-glass flag. Near-clipped only when some corner of the box is behind the near plane."""
     pixels, faces, glass = [], [], []
     for face in np.flatnonzero(boxes.offsets[m] < 0):
+        windowed = glass_ok and face < len(SIDE_FACES)
         if boxes.in_front[m]:
             body = boxes.pixels[m, FACE_VERTICES[face]]
-            band = boxes.glass_pixels[m, face] if face < len(SIDE_FACES) else None
+            band = boxes.glass_pixels[m, face] if windowed else None
         else:
             clipped = clip_near(boxes.corners[m, FACE_VERTICES[face]])
             body = _project(clipped, cam) if len(clipped) >= 3 else None
             band = None
-            if body is not None and face < len(SIDE_FACES):
+            if body is not None and windowed:
                 clipped = clip_near(boxes.glass[m, face])
                 band = _project(clipped, cam) if len(clipped) >= 3 else None
         for poly, is_glass in ((body, False), (band, True)):
@@ -634,7 +655,7 @@ def _draw_box(
     Label k + 1 marks polygon k; a face's depth at a pixel centre is d / (n . r) for the ray r = ((u - cx) / f,
     (v - cy) / f, 1), clamped to the face's depth range against rasterisation overshoot at silhouettes.
     """
-    pixels, faces, glass = _face_polygons(boxes, m, cam)
+    pixels, faces, glass = _face_polygons(boxes, m, cam, bool(prep.has_glass[boxes.index[m]]))
     if not pixels:
         return
     allpix = np.concatenate(pixels)
@@ -701,7 +722,8 @@ def _render_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.nda
     image = background.copy()
     zbuf = ground_depth.copy()
     _draw_road(image, prep, cam)
-    _draw_markings(image, prep, cam)
+    _draw_quads(image, prep.marking_quads, MARKING_COLOR, cam)
+    _draw_quads(image, prep.shadow_quads, SHADOW_COLOR, cam)
     boxes = _camera_boxes(prep, cam)
     for m in range(len(boxes.index)):
         _draw_box(image, zbuf, boxes, m, prep, cam)
@@ -749,7 +771,9 @@ def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.
     image, zbuf = background.copy(), ground_depth.copy()
     road = np.split(_to_camera(prep.road_vertices, cam), prep.road_starts[1:]) if len(prep.road_starts) else []
     marks = list(_to_camera(prep.marking_quads, cam))
-    for poly, color in [(p, ROAD_COLOR) for p in road] + [(q, MARKING_COLOR) for q in marks]:
+    shadows = list(_to_camera(prep.shadow_quads, cam))
+    layers = [(p, ROAD_COLOR) for p in road] + [(q, MARKING_COLOR) for q in marks]
+    for poly, color in layers + [(q, SHADOW_COLOR) for q in shadows]:
         clipped = clip_near(poly)
         if len(clipped) >= 3:
             cv2.fillPoly(image, [_fixed(_project(clipped, cam))], color, cv2.LINE_AA, FIXED_SHIFT)
@@ -769,7 +793,7 @@ def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.
             safe = np.where(np.abs(denom) > 1e-9, denom, 1e-9)
             z = np.clip(offset / safe, body[:, 2].min(), body[:, 2].max()).astype(np.float32)
             _reference_fill(image, zbuf, z, body, prep.face_colors[b, face], cam, strict=True)
-            if face < len(SIDE_FACES):
+            if face < len(SIDE_FACES) and prep.has_glass[b]:
                 glass = clip_near(_to_camera(prep.glass_quads[b, face], cam))
                 if len(glass) >= 3:
                     _reference_fill(image, zbuf, z, glass, prep.glass_colors[b, face], cam, strict=False)
@@ -777,7 +801,15 @@ def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.
     return _apply_fog(image, zbuf), zbuf
 
 
-def _reference_fill(image, zbuf, z, poly, color, cam: CameraSpec, strict: bool) -> None:
+def _reference_fill(
+    image: np.ndarray,
+    zbuf: np.ndarray,
+    z: np.ndarray,
+    poly: np.ndarray,
+    color: np.ndarray,
+    cam: CameraSpec,
+    strict: bool,
+) -> None:
     """Full-image mask of one polygon, depth-tested (glass bands pass at equal depth: they share the body plane)."""
     mask = np.zeros(zbuf.shape, dtype=np.uint8)
     cv2.fillPoly(mask, [_fixed(_project(poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)
