@@ -324,3 +324,19 @@ def test_paper_size_forward() -> None:
     assert out.last.anchor.shape == (1, 900, 11) and len(out.layers) == 6
     assert memory.feature.shape == (1, 600, 256) and det.boxes.shape == (1, 300, 7)
     assert torch.isfinite(det.score).all()
+
+
+def test_targets_from_batch() -> None:
+    from gamead.types import collate
+    from tests.fakes import random_frame
+
+    rng = np.random.default_rng(0)
+    frames = [random_frame(rng, num_agents=5), random_frame(rng, num_agents=0)]
+    frames[0].agent_num_points[:2] = 0
+    batch = collate(frames)
+    targets = DetectionTargets.from_batch(batch)
+    assert targets.anchor.shape == (2, 5, 11) and targets.mask.sum() == 5 and not targets.mask[1].any()
+    boxes, vel = anchor_to_boxes(targets.anchor[0])
+    torch.testing.assert_close(boxes[:, :6], batch.agent_boxes[0, :, :6])
+    torch.testing.assert_close(vel, batch.agent_velocity[0])
+    assert DetectionTargets.from_batch(batch, min_points=1).mask[0].tolist() == [False, False, True, True, True]

@@ -254,8 +254,8 @@ class ImageEncoder(nn.Module):
         self.backbone = ResNet(config)
         in_channels = [self.backbone.stage_channels[s - 1] for s in config.out_stages]
         self.neck = FPN(in_channels, config.fpn_channels)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)  # (1, 3, 1, 1)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)  # (1, 3, 1, 1)
 
     def forward(self, images: torch.Tensor) -> ImageFeatures:
         """images (B, V, 3, H, W) RGB in [0, 1] -> ImageFeatures with levels (B, V, C, H / s, W / s)."""

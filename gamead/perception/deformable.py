@@ -359,7 +359,9 @@ class DeformableAggregation(nn.Module):
             logits = self.weights_fc(feature[:, None] + cam[:, :, None])  # (B, V, Q, L*P*G)
             logits = logits.view(b, v, q, cfg.num_levels, cfg.num_points, cfg.num_groups)  # (B, V, Q, L, P, G)
         else:
-            logits = self.weights_fc(feature).view(b, q, v, cfg.num_levels, cfg.num_points, cfg.num_groups)
+            logits = self.weights_fc(feature).view(
+                b, q, v, cfg.num_levels, cfg.num_points, cfg.num_groups
+            )  # (B,Q,V,L,P,G)
             logits = logits.permute(0, 2, 1, 3, 4, 5)  # (B, V, Q, L, P, G)
         joint = logits.permute(0, 2, 5, 1, 3, 4).flatten(3)  # (B, Q, G, V*L*P)
         weights = joint.softmax(-1).view(b, q, cfg.num_groups, v, cfg.num_levels, cfg.num_points)  # (B, Q, G, V, L, P)

@@ -394,7 +394,7 @@ class BoxRefine(nn.Module):
         delta = self.reg(x)  # (B, Q, 11)
         vel = slice(AnchorIndex.VX, AnchorIndex.VZ + 1)
         box = delta[..., : AnchorIndex.VX] + anchor[..., : AnchorIndex.VX]
-        velocity = delta[..., vel] / dt.view(-1, 1, 1).to(delta.dtype) + anchor[..., vel]
+        velocity = delta[..., vel] / dt.view(-1, 1, 1).to(delta.dtype) + anchor[..., vel]  # dt (B, 1, 1)
         return LayerPrediction(torch.cat([box, velocity], -1), self.cls(feature), self.quality(x))
 
 
@@ -515,10 +515,15 @@ class DetectionTargets:
     mask: torch.Tensor
 
     @classmethod
-    def from_batch(cls, batch: Batch) -> DetectionTargets:
-        """From a Batch's agent_boxes (B, N, 7), agent_velocity (B, N, 2), agent_class and agent_mask (B, N)."""
+    def from_batch(cls, batch: Batch, min_points: int = 0) -> DetectionTargets:
+        """From a Batch's agent_boxes (B, N, 7), agent_velocity (B, N, 2), agent_class and agent_mask (B, N).
+
+        Boxes with fewer than `min_points` LiDAR points (agent_num_points) are left out; nuScenes practice trains on
+        boxes with at least one point (min_points=1).
+        """
         anchor = boxes_to_anchor(batch.agent_boxes.float(), batch.agent_velocity.float())
-        return cls(anchor, batch.agent_class.long(), batch.agent_mask.bool())
+        mask = batch.agent_mask.bool() & (batch.agent_num_points >= min_points)
+        return cls(anchor, batch.agent_class.long(), mask)
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -653,9 +658,10 @@ def decode_detections(output: HeadOutput, top_k: int = 300) -> Detections:
     query, label = flat // k, flat % k
     if last.quality is not None:
         centerness = last.quality[..., QualityIndex.CENTERNESS].sigmoid()  # (B, Q)
-        scores = scores * torch.gather(centerness, 1, query)
+        scores = scores * torch.gather(centerness, 1, query)  # (B, K)
     scores, order = scores.sort(1, descending=True)
-    query, label = torch.gather(query, 1, order), torch.gather(label, 1, order)
+    query, label = torch.gather(query, 1, order), torch.gather(label, 1, order)  # (B, K)
     anchor = torch.gather(last.anchor, 1, query[..., None].expand(-1, -1, last.anchor.shape[-1]))  # (B, K, 11)
     boxes, velocity = anchor_to_boxes(anchor)
-    return Detections(boxes, velocity, scores, label, torch.gather(output.track_id, 1, query), query)
+    track_id = torch.gather(output.track_id, 1, query)  # (B, K)
+    return Detections(boxes, velocity, scores, label, track_id, query)

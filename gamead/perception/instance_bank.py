@@ -87,9 +87,8 @@ def warp_box_anchors(anchor: torch.Tensor, motion: torch.Tensor, dt: torch.Tenso
     velocity across.
     """
     pose = motion[:, None]  # (B, 1, 3)
-    xy = anchor[..., AnchorIndex.X : AnchorIndex.Y + 1] + anchor[..., AnchorIndex.VX : AnchorIndex.VY + 1] * dt.view(
-        -1, 1, 1
-    ).to(anchor.dtype)
+    step = dt.view(-1, 1, 1).to(anchor.dtype)  # (B, 1, 1)
+    xy = anchor[..., AnchorIndex.X : AnchorIndex.Y + 1] + anchor[..., AnchorIndex.VX : AnchorIndex.VY + 1] * step
     out = anchor.clone()
     out[..., AnchorIndex.X : AnchorIndex.Y + 1] = from_frame(xy, pose.to(anchor.dtype))
     sin_cos = torch.stack([anchor[..., AnchorIndex.COS_YAW], anchor[..., AnchorIndex.SIN_YAW]], -1)  # heading vector
@@ -323,10 +322,10 @@ class InstanceBank(nn.Module):
         conf = torch.maximum(confidence.detach(), prior_confidence.detach() * self.config.confidence_decay)
         top = conf.topk(self.config.num_temporal, dim=1).indices  # (B, Q_t)
         return InstanceMemory(
-            feature=_gather(feature.detach(), top),
-            anchor=_gather(anchor.detach(), top),
-            confidence=torch.gather(conf, 1, top),
-            track_id=torch.gather(track_id, 1, top),
+            feature=_gather(feature.detach(), top),  # (B, Q_t, C)
+            anchor=_gather(anchor.detach(), top),  # (B, Q_t, D)
+            confidence=torch.gather(conf, 1, top),  # (B, Q_t)
+            track_id=torch.gather(track_id, 1, top),  # (B, Q_t)
             timestamp=timestamp.detach().double(),
             ego_pose=ego_pose.detach(),
             next_track_id=next_track_id.detach(),

@@ -131,7 +131,7 @@ def random_polyline_anchors(
     direction = torch.stack([yaw.cos(), yaw.sin()], -1)  # (num, 2)
     s = torch.linspace(-length / 2, length / 2, num_points)  # (L,)
     points = centre[:, None] + s[None, :, None] * direction[:, None]  # (num, L, 2)
-    return points.flatten(1)
+    return points.flatten(1)  # (num, L*2)
 
 
 class PolylineAnchorEncoder(nn.Module):
@@ -358,4 +358,4 @@ def decode_map(output: HeadOutput, num_points: int = MAP_POINTS, top_k: int = 50
     scores, flat = last.cls_logits.sigmoid().flatten(1).topk(min(top_k, q * k), dim=1)  # (B, K) over Q*classes
     query, label = flat // k, flat % k
     lines = torch.gather(last.anchor, 1, query[..., None].expand(-1, -1, last.anchor.shape[-1]))  # (B, K, L*2)
-    return MapPredictions(lines.unflatten(-1, (num_points, 2)), scores, label, query)
+    return MapPredictions(lines.unflatten(-1, (num_points, 2)), scores, label, query)  # lines (B, K, L, 2)
