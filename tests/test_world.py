@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -310,7 +311,7 @@ def test_route_lanes_are_consecutive_and_continuous(family):
     lanes = world.route.lanes
     assert len(set(lanes)) == len(lanes)
     net = world.road.network
-    for a, b in zip(lanes[:-1], lanes[1:], strict=True):
+    for a, b in itertools.pairwise(lanes):
         assert a[1] == b[0]
         end = net.get_lane(a).position(net.get_lane(a).length, 0.0)
         assert np.linalg.norm(net.get_lane(b).position(0.0, 0.0) - end) < 1.0

@@ -283,6 +283,7 @@ class Expert:
                 v.act()
             for v in clone.vehicles:
                 v.step(cfg.rollout_dt)
+            clone.tick += 1
             _record(others, boxes[t + 1], vels[t + 1])
         return boxes, vels
 

@@ -23,16 +23,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import enum
+import itertools
 import math
 import os
+import types
 from collections.abc import Sequence
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
-import itertools
-
 import numpy as np
-from highway_env.road.lane import AbstractLane, LineType
+from highway_env.road.lane import AbstractLane, LineType, StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
@@ -351,6 +351,103 @@ class LaneGrid:
         return best
 
 
+NEIGHBOUR_RANGE = 150.0
+"""Road users farther than this (m) are not searched as IDM leaders / followers (see fast_neighbour_vehicles)."""
+
+
+def _positions(road) -> tuple[list, np.ndarray]:
+    """(road users, their positions (N, 2)), cached until the road's tick changes (positions only change in steps)."""
+    tick = getattr(road, "tick", 0)
+    cache = getattr(road, "_position_cache", None)
+    if cache is None or cache[0] != tick or cache[1] != len(road.vehicles) + len(road.objects):
+        users = road.vehicles + road.objects
+        pos = np.array([u.position for u in users]).reshape(len(users), 2)
+        cache = (tick, len(users), users, pos)
+        road._position_cache = cache
+    return cache[2], cache[3]
+
+
+def fast_neighbour_vehicles(road, vehicle, lane_index=None):
+    """highway-env's Road.neighbour_vehicles (connected-lane search off), searching only road users within
+    NEIGHBOUR_RANGE metres. Leaders farther away change an IDM acceleration by under (s* / 150 m)^2 of its scale."""
+    from highway_env.vehicle.objects import Landmark
+
+    lane_index = lane_index or vehicle.lane_index
+    if not lane_index:
+        return None, None
+    lane = road.network.get_lane(lane_index)
+    s = lane.local_coordinates(vehicle.position)[0]
+    s_front = s_rear = v_front = v_rear = None
+    users, pos = _positions(road)
+    if not users:
+        return None, None
+    near = np.flatnonzero(np.abs(pos - vehicle.position).max(axis=1) <= NEIGHBOUR_RANGE)
+    if type(lane) is StraightLane:  # the same projection and on_lane test, vectorised
+        rel = pos[near] - lane.start
+        s_all, lat_all = rel @ lane.direction, rel @ lane.direction_lateral
+        on = (np.abs(lat_all) <= lane.width / 2 + 1) & (s_all >= -lane.VEHICLE_LENGTH)
+        on &= s_all < lane.length + lane.VEHICLE_LENGTH
+        near, s_near = near[on], s_all[on]
+    else:
+        s_near = None
+    for k, i in enumerate(near):
+        v = users[i]
+        if v is vehicle or isinstance(v, Landmark):
+            continue
+        if s_near is not None:
+            s_v = float(s_near[k])
+        else:
+            s_v, lat_v = lane.local_coordinates(v.position)
+            if not lane.on_lane(v.position, s_v, lat_v, margin=1):
+                continue
+        if s <= s_v and (s_front is None or s_v <= s_front):
+            s_front, v_front = s_v, v
+        if s_v < s and (s_rear is None or s_v > s_rear):
+            s_rear, v_rear = s_v, v
+    return v_front, v_rear
+
+
+def install_fast_road(road) -> None:
+    """Make a road use fast_neighbour_vehicles (an instance attribute; highway-env's classes are untouched)."""
+    road.neighbour_vehicles = types.MethodType(fast_neighbour_vehicles, road)
+    road.tick = getattr(road, "tick", 0)
+
+
+def physics_step(road, dt: float) -> None:
+    """Road.step (and RegulatedRoad's rule enforcement) with the pairwise collision scan pre-filtered.
+
+    Pairs are checked in highway-env's order, and only those that pass the same spherical test RoadObject._is_colliding
+    starts with (centre distance <= mean diagonal + own speed * dt), so the outcome is the same as Road.step's.
+    """
+    from highway_env.road.regulation import RegulatedRoad
+
+    if isinstance(road, RegulatedRoad):
+        road.steps += 1
+        if road.steps % int(1 / dt / road.REGULATION_FREQUENCY) == 0:
+            road.enforce_road_rules()
+    for vehicle in road.vehicles:
+        vehicle.step(dt)
+    road.tick = getattr(road, "tick", 0) + 1
+    vehicles, objects = road.vehicles, road.objects
+    if not vehicles:
+        return
+    pos = np.array([v.position for v in vehicles])  # (N, 2)
+    diag = np.array([v.diagonal for v in vehicles])
+    reach = diag / 2 + np.array([v.speed for v in vehicles]) * dt
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)  # (N, N)
+    close = dist <= reach[:, None] + diag[None] / 2
+    obj_close = np.zeros((len(vehicles), len(objects)), dtype=bool)
+    if objects:
+        opos = np.array([o.position for o in objects])
+        odiag = np.array([o.diagonal for o in objects])
+        obj_close = np.linalg.norm(pos[:, None] - opos[None], axis=-1) <= reach[:, None] + odiag[None] / 2
+    for i, vehicle in enumerate(vehicles):
+        for j in np.flatnonzero(close[i, i + 1 :]) + i + 1:
+            vehicle.handle_collisions(vehicles[j], dt)
+        for j in np.flatnonzero(obj_close[i]):
+            vehicle.handle_collisions(objects[j], dt)
+
+
 def install_lane_grid(network) -> LaneGrid:
     """Route `network.get_closest_lane_index` through a LaneGrid (an instance attribute; the class is untouched)."""
     grid = LaneGrid(network)
@@ -543,6 +640,7 @@ class World:
         self.env = _make_env(self.config, seed)
         self.road = self.env.road
         install_lane_grid(self.road.network)
+        install_fast_road(self.road)
         self._next_track = 0
         builder = _BUILDERS[self.config.family]
         ego_state, nodes, lane_id = builder(self)
@@ -562,7 +660,7 @@ class World:
         dt = 1.0 / self.config.sim_hz
         for _ in range(self.config.substeps):
             self.road.act()
-            self.road.step(dt)
+            physics_step(self.road, dt)
             self.collided = self.collided or bool(self.ego.crashed)
         self.keyframe += 1
         self._traffic_update()
@@ -1092,4 +1190,7 @@ def deep_copy_road(road, vehicles: Sequence) -> tuple[object, dict]:
     copies = [copy.deepcopy(v, memo) for v in vehicles]
     clone.vehicles = copies
     clone.objects = list(road.objects)
+    clone._position_cache = None
+    if "neighbour_vehicles" in road.__dict__:  # re-bind to the clone, or it would search the original's vehicles
+        install_fast_road(clone)
     return clone, {id(v): c for v, c in zip(vehicles, copies, strict=True)}
