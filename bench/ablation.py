@@ -170,7 +170,8 @@ def markdown(result: dict) -> str:
         "",
         f"Data: `{result['data']}` ({result['data_kind']}); {result['num_train_scenes']} training scenes, "
         f"{result['num_val_scenes']} held-out scenes ({result['num_val_samples']} evaluated samples); preset "
-        f"`{result['preset']}`, {result['steps']} steps, batch {result['batch_size']}, seeds {result['seeds']}.",
+        f"`{result['preset']}`, {result['steps']} steps, batch {result['batch_size']}, lr {result['lr']}, "
+        f"seeds {result['seeds']}.",
         "Cumulative convention (SparseDrive), GT command at test time; PRE with tau = 2 s, sigma = 5 m. "
         "Mean over seeds; lower is better for every column.",
         "",
@@ -218,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="tiny-object")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (short runs of the tiny preset)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--val-frac", type=float, default=0.2)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -228,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--note", default="", help="a sentence for the markdown (what to read into it)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    base = get_config(args.preset).replace(train__steps=args.steps, train__batch_size=args.batch_size)
+    base = get_config(args.preset).replace(
+        train__steps=args.steps, train__batch_size=args.batch_size, train__lr=args.lr
+    )
     train_scenes, val_scenes = split_scenes(args.data, args.val_frac)
     runs = Path(args.runs)
     train_root = training_view(args.data, train_scenes, runs / "train_store")
@@ -249,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "steps": args.steps,
         "batch_size": args.batch_size,
+        "lr": args.lr,
         "seeds": args.seeds,
         "num_train_scenes": len(train_scenes),
         "num_val_scenes": len(val_scenes),
