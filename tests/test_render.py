@@ -335,22 +335,35 @@ def test_scene_validation_names_the_field():
 # --- ground layers ------------------------------------------------------------------------------------------------
 
 
+def _strip_spans(scene: R.RenderScene) -> np.ndarray:
+    """(G, 2) sorted x extents of the painted strips of a scene whose markings run along x."""
+    parts = R._marking_polygons(scene).parts()
+    return np.array(sorted((p[:, 0].min(), p[:, 0].max()) for p in parts)).reshape(-1, 2)
+
+
 def test_dash_pattern_and_offset():
-    line = [[0.0, 0.0], [15.0, 0.0], [30.0, 0.0]]  # two segments: dashes may span vertices
-    quads = R._marking_quads(_scene(markings=[line], dashed=[True]))
-    spans = np.sort(np.stack([quads[:, :, 0].min(1), quads[:, :, 0].max(1)], -1), 0)
+    line = [[0.0, 0.0], [15.0, 0.0], [30.0, 0.0]]  # two segments: a strip may span a vertex
     half = R.MARKING_WIDTH / 2
-    # dashes [0, 3], [9, 12], [18, 21], [27, 30], each widened by half a width at both ends
-    np.testing.assert_allclose(
-        spans, [[-half, 3 + half], [9 - half, 12 + half], [18 - half, 21 + half], [27 - half, 30 + half]], atol=1e-9
-    )
+    # dashes [0, 3], [9, 12], [18, 21], [27, 30], each lengthened by half a width at both ends
+    want = [[0, 3], [9, 12], [18, 21], [27, 30]]
+    np.testing.assert_allclose(_strip_spans(_scene(markings=[line], dashed=[True])), np.add(want, [-half, half]))
     shifted = _scene(markings=[line], dashed=[True])
     shifted.marking_offset = [1.0]  # the line starts 1 m into the pattern: the first dash is 2 m long
-    quads = R._marking_quads(shifted)
-    starts = np.sort(quads[:, :, 0].min(1))
-    np.testing.assert_allclose(starts, [-half, 8 - half, 17 - half, 26 - half], atol=1e-9)
-    solid = R._marking_quads(_scene(markings=[line], dashed=[False]))
-    assert len(solid) == 2  # one quad per segment
+    np.testing.assert_allclose(
+        _strip_spans(shifted), np.add([[0, 2], [8, 11], [17, 20], [26, 29]], [-half, half]), atol=1e-9
+    )
+    solid = R._marking_polygons(_scene(markings=[line, [[0.0, 5.0], [10.0, 5.0]]], dashed=[False, False]))
+    assert len(solid.starts) == 2  # one strip per solid line
+    np.testing.assert_allclose(_strip_spans(_scene(markings=[line], dashed=[False])), [[-half, 30 + half]])
+
+
+def test_marking_strip_is_mitred_at_bends():
+    """A solid line bending by 90 degrees: a closed strip whose area is length x width (mitred corner)."""
+    strip = R._marking_polygons(_scene(markings=[[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]])).parts()
+    assert len(strip) == 1
+    xy = strip[0][:, :2]
+    area = 0.5 * abs(np.dot(xy[:, 0], np.roll(xy[:, 1], -1)) - np.dot(xy[:, 1], np.roll(xy[:, 0], -1)))
+    assert area == pytest.approx((20.0 + R.MARKING_WIDTH) * R.MARKING_WIDTH, rel=1e-6)
 
 
 def _ground_points(cam: R.CameraSpec) -> np.ndarray:

@@ -304,8 +304,7 @@ class _Prepared:
     """Scene geometry in 3D, ego frame, computed once per render call.
 
     Attributes:
-        road_vertices: (sum L, 3) every road polygon's vertices, concatenated; road_starts (K,) their start indices.
-        marking_quads: (Q, 4, 3) painted quads on the ground.
+        road: the road surface polygons; markings: the painted strips (_marking_polygons).
         corners: (N, 8, 3) box corners; face_normals (N, 6, 3) outward; face_centres (N, 6, 3).
         face_colors: (N, 6, 3) float32 shaded RGB; glass_colors (N, 4, 3) for the side faces' window bands.
         glass_quads: (N, 4, 4, 3) window-band quads on the four side faces (SIDE_FACES order).
@@ -314,9 +313,8 @@ class _Prepared:
             is the box's shadow).
     """
 
-    road_vertices: np.ndarray
-    road_starts: np.ndarray
-    marking_quads: np.ndarray
+    road: _Ragged
+    markings: _Ragged
     corners: np.ndarray
     face_normals: np.ndarray
     face_centres: np.ndarray
@@ -328,11 +326,6 @@ class _Prepared:
 
 
 def _prepare(scene: RenderScene) -> _Prepared:
-    polys = [np.asarray(p, dtype=np.float64) for p in scene.road_polygons]
-    lengths = np.array([len(p) for p in polys], dtype=np.int64)
-    flat = np.concatenate(polys) if polys else np.zeros((0, 2))
-    road_vertices = np.concatenate([flat, np.zeros((len(flat), 1))], 1)  # (sum L, 3)
-    road_starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if polys else np.zeros(0, np.int64)
     boxes = np.asarray(scene.boxes, dtype=np.float64)
     corners, normals, centres = _box_geometry(boxes)
     base = _base_colors(scene, boxes.shape[0])
@@ -341,9 +334,8 @@ def _prepare(scene: RenderScene) -> _Prepared:
     side = np.asarray(SIDE_FACES)
     glass_colors = GLASS_COLOR * (0.7 + 0.6 * shade[:, side, None])  # (N, 4, 3)
     return _Prepared(
-        road_vertices=road_vertices,
-        road_starts=road_starts,
-        marking_quads=_marking_quads(scene),
+        road=_Ragged.of(scene.road_polygons),
+        markings=_marking_polygons(scene),
         corners=corners,
         face_normals=normals,
         face_centres=centres,
@@ -407,26 +399,90 @@ def _glass_quads(corners: np.ndarray) -> np.ndarray:
     return np.stack([b0 + s * along + t * up for s, t in params], 2)  # (N, 4, 4, 3)
 
 
-def _marking_quads(scene: RenderScene) -> np.ndarray:
-    """Painted pieces of every marking as ground quads (Q, 4, 3), MARKING_WIDTH wide, all markings at once."""
+@dataclasses.dataclass
+class _Ragged:
+    """Ground polygons of different lengths, concatenated.
+
+    Attributes:
+        vertices: (V, 3) ego-frame vertices (z = 0) of every polygon, one polygon after the other.
+        starts: (G,) index of each polygon's first vertex (every polygon has >= 3 vertices).
+    """
+
+    vertices: np.ndarray
+    starts: np.ndarray
+
+    @staticmethod
+    def of(polygons: Sequence[np.ndarray]) -> _Ragged:
+        """From a list of (L, 2) polygons."""
+        if not polygons:
+            return _Ragged(np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
+        lengths = np.array([len(p) for p in polygons], dtype=np.int64)
+        flat = np.concatenate([np.asarray(p, dtype=np.float64) for p in polygons])  # (V, 2)
+        return _Ragged(np.concatenate([flat, np.zeros((len(flat), 1))], 1), np.cumsum(lengths) - lengths)
+
+    def parts(self, points: np.ndarray | None = None) -> list[np.ndarray]:
+        """The polygons of `points` (default: the vertices), an array laid out like the vertices."""
+        points = self.vertices if points is None else points
+        return np.split(points, self.starts[1:]) if len(self.starts) else []
+
+
+def _marking_polygons(scene: RenderScene) -> _Ragged:
+    """Painted pieces of every marking as ground strips MARKING_WIDTH wide: one polygon per solid line and one per
+    dash (left edge forward, right edge back), mitred at the line's vertices and extended by half a width at both
+    ends. Vectorised over all markings."""
     if not scene.markings:
-        return np.zeros((0, 4, 3))
+        return _Ragged.of([])
+    start, end, new = _painted_pieces(scene)
+    if len(start) == 0:
+        return _Ragged.of([])
+    d = end - start
+    d /= np.linalg.norm(d, axis=1, keepdims=True)  # (Q, 2) unit directions
+    n = np.stack([-d[:, 1], d[:, 0]], -1)  # (Q, 2) left normals
+    group = np.cumsum(new) - 1  # (Q,) strip of each piece
+    last = np.r_[new[1:], True]  # the piece ends its strip
+    bisector = n + np.roll(n, 1, axis=0)
+    bisector /= np.maximum(np.linalg.norm(bisector, axis=1, keepdims=True), 1e-9)
+    miter = 1.0 / np.maximum((bisector * n).sum(-1, keepdims=True), 0.5)
+    half = MARKING_WIDTH / 2
+    # vertices of strip g: the starts of its pieces, then the end of its last piece
+    strips = int(group[-1]) + 1
+    pos_start = np.arange(len(start)) + group
+    pos_end = np.flatnonzero(last) + np.arange(strips) + 1
+    points, normals = np.empty((len(start) + strips, 2)), np.empty((len(start) + strips, 2))
+    points[pos_start] = start - np.where(new[:, None], d * half, 0.0)
+    points[pos_end] = end[last] + d[last] * half
+    normals[pos_start] = np.where(new[:, None], n, bisector * miter)
+    normals[pos_end] = n[last]
+    owner = np.empty(len(points), dtype=np.int64)
+    owner[pos_start], owner[pos_end] = group, np.arange(strips)
+    count = np.bincount(owner, minlength=strips)  # (G,) vertices per strip edge
+    first = np.cumsum(count) - count
+    local = np.arange(len(points)) - first[owner]
+    out = np.empty((2 * len(points), 2))
+    out[2 * first[owner] + local] = points + normals * half  # left edge, forward
+    out[2 * first[owner] + 2 * count[owner] - 1 - local] = points - normals * half  # right edge, backward
+    return _Ragged(np.concatenate([out, np.zeros((len(out), 1))], 1), 2 * first)
+
+
+def _painted_pieces(scene: RenderScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Painted pieces of all markings in order: start (Q, 2), end (Q, 2), and (Q,) True where a piece starts a new
+    strip (a new marking, a new dash, or a gap)."""
     a, b, line, s0, s1 = _marking_segments(scene)
     dashed = np.asarray(scene.marking_dashed, dtype=bool)[line]
     # Dash k covers arc length [k P, k P + D]; a segment meets dashes floor(s0 / P) ... floor(s1 / P).
     k0 = np.floor(s0 / DASH_PERIOD).astype(np.int64)
     count = np.where(dashed, np.floor(s1 / DASH_PERIOD).astype(np.int64) - k0 + 1, 1)
     seg = np.repeat(np.arange(len(a)), count)  # (Q',) segment of each candidate piece
-    k = k0[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+    k = np.where(dashed[seg], k0[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count), 0)
     lo = np.where(dashed[seg], np.maximum(s0[seg], k * DASH_PERIOD), s0[seg])
     hi = np.where(dashed[seg], np.minimum(s1[seg], k * DASH_PERIOD + DASH_LENGTH), s1[seg])
     keep = hi - lo > 1e-6
-    seg, lo, hi = seg[keep], lo[keep], hi[keep]
+    seg, lo, hi, k = seg[keep], lo[keep], hi[keep], k[keep]
     frac = lambda t: ((t - s0[seg]) / (s1[seg] - s0[seg]))[:, None]  # noqa: E731
     start = a[seg] + frac(lo) * (b[seg] - a[seg])
     end = a[seg] + frac(hi) * (b[seg] - a[seg])
-    quads = _segment_quads(start, end)  # (Q, 4, 2)
-    return np.concatenate([quads, np.zeros((*quads.shape[:2], 1))], -1)
+    new = np.r_[True, (line[seg][1:] != line[seg][:-1]) | (k[1:] != k[:-1]) | (lo[1:] - hi[:-1] > 1e-6)]
+    return start, end, new
 
 
 def _marking_segments(scene: RenderScene) -> tuple[np.ndarray, ...]:
@@ -446,16 +502,6 @@ def _marking_segments(scene: RenderScene) -> tuple[np.ndarray, ...]:
     s0, s1 = start - base + offset[line], end - base + offset[line]
     ok = length > 1e-9
     return a[ok], b[ok], line[ok], s0[ok], s1[ok]
-
-
-def _segment_quads(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Segments a -> b (S, 2) -> quads (S, 4, 2) of MARKING_WIDTH, extended by half a width at both ends."""
-    d = b - a
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    n = np.stack([-d[:, 1], d[:, 0]], -1) * (MARKING_WIDTH / 2)
-    a = a - d * (MARKING_WIDTH / 2)
-    b = b + d * (MARKING_WIDTH / 2)
-    return np.stack([a + n, b + n, b - n, a - n], 1)  # (S, 4, 2)
 
 
 # --- projection helpers -------------------------------------------------------------------------------------------
@@ -499,14 +545,18 @@ def clip_near(polygon: np.ndarray, near: float = NEAR) -> np.ndarray:
     return stacked[keep]
 
 
-def _frustum_outside(points_cam: np.ndarray, cam: CameraSpec) -> np.ndarray:
-    """(..., P, 3) camera points -> (...) True where all P points lie outside one frustum side plane or behind the
-    near plane (so the convex hull of the points cannot be visible)."""
+def _outside_planes(points_cam: np.ndarray, cam: CameraSpec) -> np.ndarray:
+    """(..., 3) camera points -> (..., 5) bool: behind the near plane, right of, left of, below, above the frustum."""
     f = cam.focal
     x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
     half_w, half_h = cam.width / 2, cam.height / 2
-    outside = [z < NEAR, f * x > half_w * z, -f * x > half_w * z, f * y > half_h * z, -f * y > half_h * z]
-    return np.any(np.stack([o.all(-1) for o in outside]), 0)
+    return np.stack([z < NEAR, f * x > half_w * z, -f * x > half_w * z, f * y > half_h * z, -f * y > half_h * z], -1)
+
+
+def _frustum_outside(points_cam: np.ndarray, cam: CameraSpec) -> np.ndarray:
+    """(..., P, 3) camera points -> (...) True where all P points lie outside one frustum plane (so the convex
+    hull of the points cannot be visible)."""
+    return _outside_planes(points_cam, cam).all(-2).any(-1)
 
 
 # --- per-camera background ----------------------------------------------------------------------------------------
@@ -533,29 +583,27 @@ def _background(width: int, height: int, focal: float, cam_height: float) -> tup
 # --- drawing ------------------------------------------------------------------------------------------------------
 
 
-def _draw_road(image: np.ndarray, prep: _Prepared, cam: CameraSpec) -> None:
-    """Fill every road polygon (clipped to the near plane) in ROAD_COLOR, one cv2.fillPoly call."""
-    if len(prep.road_starts) == 0:
+def _draw_polygons(image: np.ndarray, polygons: _Ragged, color: tuple[int, int, int], cam: CameraSpec) -> None:
+    """Fill ground polygons that can be seen (clipped to the near plane where they cross it), one cv2.fillPoly call."""
+    if len(polygons.starts) == 0:
         return
-    pts = _to_camera(prep.road_vertices, cam)  # (sum L, 3)
-    z = pts[:, 2]
-    zmin = np.minimum.reduceat(z, prep.road_starts)
-    zmax = np.maximum.reduceat(z, prep.road_starts)
+    pts = _to_camera(polygons.vertices, cam)  # (V, 3)
+    starts = polygons.starts
+    zmin = np.minimum.reduceat(pts[:, 2], starts)
+    hidden = np.logical_and.reduceat(_outside_planes(pts, cam), starts, axis=0).any(-1)  # (G,)
     pix = _fixed(_project(pts, cam))
-    bounds = np.append(prep.road_starts, len(pts))
+    bounds = np.append(starts, len(pts))
     contours = []
-    for k in range(len(prep.road_starts)):
-        if zmax[k] < NEAR:
-            continue
+    for k in np.flatnonzero(~hidden):
         lo, hi = bounds[k], bounds[k + 1]
         if zmin[k] >= NEAR:
             contours.append(pix[lo:hi])
-        else:
-            clipped = clip_near(pts[lo:hi])
-            if len(clipped) >= 3:
-                contours.append(_fixed(_project(clipped, cam)))
+            continue
+        clipped = clip_near(pts[lo:hi])
+        if len(clipped) >= 3:
+            contours.append(_fixed(_project(clipped, cam)))
     if contours:
-        cv2.fillPoly(image, contours, ROAD_COLOR, cv2.LINE_AA, FIXED_SHIFT)
+        cv2.fillPoly(image, contours, color, cv2.LINE_AA, FIXED_SHIFT)
 
 
 def _draw_quads(image: np.ndarray, quads: np.ndarray, color: tuple[int, int, int], cam: CameraSpec) -> None:
@@ -721,8 +769,8 @@ def _render_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.nda
     background, ground_depth = _background(cam.width, cam.height, cam.focal, cam.z)
     image = background.copy()
     zbuf = ground_depth.copy()
-    _draw_road(image, prep, cam)
-    _draw_quads(image, prep.marking_quads, MARKING_COLOR, cam)
+    _draw_polygons(image, prep.road, ROAD_COLOR, cam)
+    _draw_polygons(image, prep.markings, MARKING_COLOR, cam)
     _draw_quads(image, prep.shadow_quads, SHADOW_COLOR, cam)
     boxes = _camera_boxes(prep, cam)
     for m in range(len(boxes.index)):
@@ -769,8 +817,8 @@ def _reference_camera(prep: _Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.
     """One camera, the simple way: no culling, one fillPoly per polygon, every face depth-tested over the image."""
     background, ground_depth = _background(cam.width, cam.height, cam.focal, cam.z)
     image, zbuf = background.copy(), ground_depth.copy()
-    road = np.split(_to_camera(prep.road_vertices, cam), prep.road_starts[1:]) if len(prep.road_starts) else []
-    marks = list(_to_camera(prep.marking_quads, cam))
+    road = prep.road.parts(_to_camera(prep.road.vertices, cam))
+    marks = prep.markings.parts(_to_camera(prep.markings.vertices, cam))
     shadows = list(_to_camera(prep.shadow_quads, cam))
     layers = [(p, ROAD_COLOR) for p in road] + [(q, MARKING_COLOR) for q in marks]
     for poly, color in layers + [(q, SHADOW_COLOR) for q in shadows]:
@@ -860,8 +908,8 @@ def render_bev(
     road = [px(np.asarray(p, dtype=np.float64)) for p in scene.road_polygons]
     if road:
         cv2.fillPoly(image, road, ROAD_COLOR, cv2.LINE_AA, FIXED_SHIFT)
-    if len(prep.marking_quads):
-        cv2.fillPoly(image, list(px(prep.marking_quads[..., :2])), MARKING_COLOR, cv2.LINE_AA, FIXED_SHIFT)
+    if len(prep.markings.starts):
+        cv2.fillPoly(image, [px(p[:, :2]) for p in prep.markings.parts()], MARKING_COLOR, cv2.LINE_AA, FIXED_SHIFT)
     boxes = np.asarray(scene.boxes, dtype=np.float64)
     colors = _base_colors(scene, len(boxes))
     for corners, color in zip(prep.corners[:, :4, :2], colors):
