@@ -252,13 +252,13 @@ def sample_multiview(
 def _bilinear_taps(
     uv: torch.Tensor, shape: tuple[int, int], first_row: int, cameras: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows (B, V, Q, P, 4) and coefficients (B, V, Q, P, 4) of the 4 neighbours; outside pixels get weight 0."""
+    """uv (B, Q, V, P, 2) -> rows and coefficients (B, Q, V, P, 4) of the 4 neighbours; outside pixels weigh 0."""
     h, w = shape
     x = uv[..., 0] * w - 0.5  # pixel centres at integer + 0.5 (align_corners=False)
     y = uv[..., 1] * h - 0.5
     x0, y0 = x.floor(), y.floor()
     fx, fy = x - x0, y - y0
-    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)  # (B, V, Q, P, 4)
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)  # (B, Q, V, P, 4)
     ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
     coef = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
     inside = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
@@ -267,21 +267,23 @@ def _bilinear_taps(
 
 
 def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The gather for one chunk of queries. Every large tensor is built directly in the (B, Q, G, V, L, P, 4) layout
+    embedding_bag reads, so none is permuted (copied) afterwards."""
     b, v, q = uv.shape[:3]
     c, g = table.channels, weights.shape[-1]
-    cameras = torch.arange(b * v, device=uv.device).view(b, v, 1, 1, 1)  # flat (batch, camera) index
-    rows, coefs = [], []
-    for lvl, (shape, first) in enumerate(zip(table.shapes, table.offsets)):
-        r, coef = _bilinear_taps(uv, shape, first, cameras)
-        rows.append(r)
-        coefs.append(coef[..., None] * weights[:, :, :, lvl, :, None, :])  # (B, V, Q, P, 4, G)
-    rows = torch.stack(rows, 3)  # (B, V, Q, L, P, 4)
-    taps = torch.stack(coefs, 3)  # (B, V, Q, L, P, 4, G)
-    index = rows[..., None] * g + torch.arange(g, device=uv.device)  # (B, V, Q, L, P, 4, G): row of group g
-    index = index.permute(0, 2, 6, 1, 3, 4, 5).reshape(b * q * g, -1)  # (B*Q*G, V*L*P*4)
-    taps = taps.permute(0, 2, 6, 1, 3, 4, 5).reshape(b * q * g, -1)  # (B*Q*G, V*L*P*4)
+    uv = uv.permute(0, 2, 1, 3, 4)  # (B, Q, V, P, 2)
+    cameras = torch.arange(b * v, device=uv.device).view(b, 1, v, 1, 1)  # flat (batch, camera) index
+    taps = [_bilinear_taps(uv, shape, first, cameras) for shape, first in zip(table.shapes, table.offsets)]
+    rows = torch.stack([r for r, _ in taps], 3)  # (B, Q, V, L, P, 4)
+    coef = torch.stack([k for _, k in taps], 3)  # (B, Q, V, L, P, 4)
+    groups = torch.arange(g, device=uv.device).view(1, 1, g, 1, 1, 1, 1)
+    index = rows[:, :, None] * g + groups  # (B, Q, G, V, L, P, 4): row of group g in the (rows*G, C/G) view
+    group_weights = weights.permute(0, 2, 5, 1, 3, 4).contiguous()  # (B, Q, G, V, L, P), small
+    per_tap = coef[:, :, None] * group_weights[..., None]  # (B, Q, G, V, L, P, 4)
     group_rows = table.rows.view(-1, c // g)  # (rows*G, C/G)
-    out = F.embedding_bag(index, group_rows, per_sample_weights=taps, mode="sum")  # (B*Q*G, C/G)
+    out = F.embedding_bag(
+        index.reshape(b * q * g, -1), group_rows, per_sample_weights=per_tap.reshape(b * q * g, -1), mode="sum"
+    )  # (B*Q*G, C/G)
     return out.view(b, q, c)  # (B, Q, C)
 
 
