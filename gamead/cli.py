@@ -246,6 +246,33 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("closed-loop", help="drive a planner through seeded world episodes; Bench2Drive-style scores")
+    p.add_argument("--planner", required=True, help="CKPT (object-mode checkpoint .pt), expert, cv or idm")
+    p.add_argument("--family", required=True, help="world family: intersection, roundabout, merge, highway")
+    p.add_argument("--episodes", type=int, default=100, help="episodes; seeds SEED, SEED+1, ...")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--out", required=True, help="directory for the episode JSONL (resumed) and the summary JSON")
+    p.add_argument("--ego", choices=["exact", "pid"], default="exact", help="exact plan following or PID + bicycle")
+    p.add_argument("--shard", default="0/1", help="i/n: run only episodes j with j %% n == i (0 <= i < n)")
+    p.add_argument("--episode-keyframes", type=int, default=None, help="override the world's episode length")
+    p.set_defaults(func=_run_closed_loop)
+
+
+def _run_closed_loop(args: argparse.Namespace) -> int:
+    from gamead.sim import closed_loop
+
+    overrides = {} if args.episode_keyframes is None else {"episode_keyframes": args.episode_keyframes}
+    cfg = closed_loop.ClosedLoopConfig(
+        planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
+        ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
+    )  # fmt: skip
+    summary = closed_loop.run_closed_loop(cfg)
+    print(closed_loop.summaries_table([summary]))
+    print(f"wrote {cfg.episode_file} and {cfg.summary_file}")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
@@ -257,6 +284,7 @@ _VERBS = [
     _add_eval,
     _add_record,
     _add_demo,
+    _add_closed_loop,
     # -- verbs end --
 ]
 
