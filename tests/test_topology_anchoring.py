@@ -247,3 +247,11 @@ def test_camera_perception_from_a_batch_every_parameter_learns() -> None:
             assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
     with pytest.raises(ValueError, match="no cameras"):
         FrameContext.from_batch(collate([random_frame(rng)]), ctx.features)
+
+
+def test_final_activation_variant_gives_nonnegative_delta() -> None:
+    rta = TopologyAnchoring(dataclasses.replace(CFG, delta_final_activation=True))
+    det, _ = _inputs()
+    assert (rta.modulation(det) >= 0).all()
+    assert isinstance(rta.modulation.net[-1], torch.nn.ReLU)
+    assert isinstance(TopologyAnchoring(CFG).modulation.net[-1], torch.nn.Conv1d)

@@ -40,6 +40,8 @@ class TopologyAnchoringConfig:
         delta_layers: pointwise conv layers producing delta (each but the last followed by the activation; the last is
             followed by it too when `delta_final_activation`).
         delta_final_activation: apply the activation after the last delta layer as well ("conv + activation").
+            Off by default: a final ReLU would make delta >= 0 and, with zero_init_delta, stall the last layer
+            (ReLU's gradient at 0 is 0), so the default is conv, ReLU, conv.
         zero_init_delta: zero-initialise the last delta layer, so that RTA starts as the identity.
         stop_map_gradient: detach the map embeddings (unidirectional: no gradient from detection into the map branch).
         dropout: attention dropout.
