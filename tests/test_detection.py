@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
 from gamead.perception.deformable import FeatureTable
@@ -340,3 +342,25 @@ def test_targets_from_batch() -> None:
     torch.testing.assert_close(boxes[:, :6], batch.agent_boxes[0, :, :6])
     torch.testing.assert_close(vel, batch.agent_velocity[0])
     assert DetectionTargets.from_batch(batch, min_points=1).mask[0].tolist() == [False, False, True, True, True]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    prev=st.tuples(st.floats(-100, 100), st.floats(-100, 100), st.floats(-3.1, 3.1)),
+    cur=st.tuples(st.floats(-100, 100), st.floats(-100, 100), st.floats(-3.1, 3.1)),
+    box=st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3.1, 3.1)),
+)
+def test_warp_matches_global_geometry(prev, cur, box) -> None:
+    """A static box seen from the previous ego pose, warped, equals the same global box seen from the current pose."""
+    from gamead.geometry import from_frame, relative_pose, to_frame, wrap_angle
+
+    prev_pose, cur_pose = torch.tensor([prev], dtype=torch.float64), torch.tensor([cur], dtype=torch.float64)
+    local = torch.tensor([[box[0], box[1], 0.0, 4.0, 2.0, 1.5, box[2]]], dtype=torch.float64)
+    anchor = boxes_to_anchor(local)[None]  # (1, 1, 11)
+    warped = warp_box_anchors(anchor, relative_pose(prev_pose, cur_pose), torch.tensor([0.5], dtype=torch.float64))
+    world_xy = from_frame(local[:, :2], prev_pose)
+    expected_xy = to_frame(world_xy, cur_pose)
+    expected_yaw = wrap_angle(local[:, 6] + prev_pose[:, 2] - cur_pose[:, 2])
+    torch.testing.assert_close(warped[0, :, :2], expected_xy, atol=1e-6, rtol=0)
+    yaw_error = wrap_angle(anchor_yaw(warped)[0] - expected_yaw).abs()
+    assert float(yaw_error.min(2 * math.pi - yaw_error)) < 1e-6
