@@ -142,6 +142,8 @@ def test_bank_resets_per_slot() -> None:
     assert q.temporal_track_id[0].tolist() == [4, 7, -1] and (q.temporal_track_id[1:] == -1).all()
     assert q.next_track_id.tolist() == [8, 0, 0, 0]
     assert bank.get(now, torch.zeros(4, 3), torch.ones(4, dtype=torch.bool), None).has_memory.sum() == 0
+    with pytest.raises(ValueError, match="memory holds"):
+        bank.get(now[:2], torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), memory)
 
 
 def test_bank_merge_and_cache() -> None:

@@ -254,6 +254,11 @@ class InstanceBank(nn.Module):
                 dt=torch.full((b,), cfg.default_dt, dtype=feature.dtype, device=feature.device),
                 next_track_id=torch.zeros(b, dtype=torch.long, device=feature.device),
             )
+        if memory.feature.shape[0] != b or memory.feature.shape[1] != cfg.num_temporal:
+            raise ValueError(
+                f"InstanceBank.get: memory holds {tuple(memory.feature.shape[:2])} (B, Q_t) instances, expected "
+                f"({b}, {cfg.num_temporal}); pass memory=None (or is_first) when the batch layout changes"
+            )
         gap = (timestamp.double() - memory.timestamp.double()).to(feature.dtype)  # (B,)
         has = ~is_first.bool() & (gap > 0) & (gap <= cfg.max_gap)
         dt = torch.where(has, gap, torch.full_like(gap, cfg.default_dt))
