@@ -1,7 +1,7 @@
 """Benchmark: frames/s of render.render (6 cameras, 128 x 352) against the naive per-face renderer.
 
-The typical scene is render.example_scene: a four-way intersection with 30 vehicles, 21 road polygons and 44
-markings (212 painted quads). Both renderers draw the same scene in the same run:
+The typical scene is render_example.example_scene: a four-way intersection with 30 vehicles, 21 road polygons and
+44 markings (100 painted strips). Both renderers draw the same scene in the same run:
 
 - `render.render`: frustum and back-face culling, one cv2.fillPoly call per ground layer, per-box depth test over
   the box's bounding rectangle;
@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from gamead.data import render
+from gamead.data.render_example import example_scene
 
 
 def time_fps(fn: Callable[[], object], frames: int, repeats: int) -> tuple[float, float]:
@@ -43,7 +44,7 @@ def time_fps(fn: Callable[[], object], frames: int, repeats: int) -> tuple[float
 
 def _render_many(args: tuple[int, int]) -> int:
     seed, frames = args
-    scene, rig = render.example_scene(seed), render.nuscenes_rig()
+    scene, rig = example_scene(seed), render.nuscenes_rig()
     for _ in range(frames):
         render.render(scene, rig)
     return frames
@@ -99,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--world", default=None, help="also time a world keyframe of this family")
     parser.add_argument("--workers", type=int, default=0, help="also time N processes rendering in parallel")
     args = parser.parse_args(argv)
-    report("example_scene(seed=0)", render.example_scene(0), args.frames, args.repeats, baseline=True)
+    report("example_scene(seed=0)", example_scene(0), args.frames, args.repeats, baseline=True)
     if args.world:
         report(
             f"world keyframe ({args.world}, seed 0, keyframe 10)",

@@ -3,8 +3,8 @@
     .venv/bin/python bench/world_frame.py [--family roundabout] [--seed 0] [--keyframe 10] [--hand-made]
 
 By default the scene is a real world keyframe (gamead/data/world.py, driven by the privileged expert); with
---hand-made (or when the world cannot be built) it is render.example_scene, a hand-built intersection. The caption
-printed and drawn says which.
+--hand-made (or when the world cannot be built) it is render_example.example_scene, a hand-built intersection.
+The caption printed and drawn says which.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from gamead.data import render
+from gamead.data.render_example import example_scene
 from gamead.types import CameraSet
 
 LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -78,7 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--family", default="roundabout")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keyframe", type=int, default=10)
-    parser.add_argument("--hand-made", action="store_true", help="draw render.example_scene instead of the world")
+    parser.add_argument(
+        "--hand-made", action="store_true", help="draw render_example.example_scene instead of the world"
+    )
     args = parser.parse_args(argv)
     scene = caption = None
     if not args.hand_made:
@@ -89,8 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"world keyframe unavailable ({type(err).__name__}: {err}); using the hand-made scene", file=sys.stderr
             )
     if scene is None:
-        scene = render.example_scene(args.seed)
-        caption = f"hand-made intersection (render.example_scene, seed {args.seed}); render.render at 352x128"
+        scene = example_scene(args.seed)
+        caption = f"hand-made intersection (render_example.example_scene, seed {args.seed}); render.render at 352x128"
     rig = render.nuscenes_rig()
     picture = compose_frame(render.render(scene, rig), render.render_bev(scene, size=520, rig=rig), caption)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,11 +11,14 @@ import math
 import cv2
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gamead import geometry
 from gamead.data import render as R
-from gamead.types import CAMERA_NAMES, BoxIndex
+from gamead.data.render_example import example_scene
+from gamead.types import CAMERA_NAMES, EGO_LENGTH, EGO_WIDTH, BoxIndex
 
 W, H = 352, 128
 
@@ -270,8 +273,21 @@ def test_box_behind_camera_draws_nothing_and_camera_inside_box_is_safe():
     assert np.isfinite(inside.depth).all()
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_example_scene_is_a_typical_scene_without_overlaps(seed):
+    scene = example_scene(seed)
+    scene.validate()
+    assert len(scene.boxes) == 30 and len(scene.road_polygons) >= 20 and len(scene.markings) >= 40
+    bev = torch.as_tensor(scene.boxes[:, [BoxIndex.X, BoxIndex.Y, BoxIndex.LENGTH, BoxIndex.WIDTH, BoxIndex.YAW]])
+    hits = geometry.boxes_intersect(bev[:, None], bev[None])  # (N, N)
+    assert hits.sum() == len(bev)  # each box meets only itself
+    ego = torch.tensor([0.0, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0], dtype=bev.dtype)
+    assert not geometry.boxes_intersect(bev, ego).any()
+    np.testing.assert_allclose(scene.boxes[:, BoxIndex.Z], scene.boxes[:, BoxIndex.HEIGHT] / 2)  # on the ground
+
+
 def test_matches_naive_reference_on_example_scene():
-    scene = R.example_scene(seed=1)
+    scene = example_scene(seed=1)
     rig = R.nuscenes_rig()
     fast = R.render(scene, rig, depth=True)
     slow = R.render_reference(scene, rig, depth=True)

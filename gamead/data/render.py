@@ -1,23 +1,25 @@
 """Multi-camera pinhole renderer for the embedded world (issue 3, item 3).
 
 Draws synthetic camera images from a scene given in the canonical ego frame (x forward, y left, z up): a sky gradient,
-a flat ground plane, road surface polygons and painted lane markings on it, and vehicles as shaded cuboids with a
-darker window band. The rig is nuScenes-like, with the camera poses and fields of view of REFERENCE section 4 (which
-states them in CARLA's frame: y right, yaw clockwise) converted to the canonical frame.
+a flat ground plane, road surface polygons and painted lane markings on it, vehicles as shaded cuboids with a darker
+window band, and the shadows they cast on the ground. The rig is nuScenes-like, with the camera poses and fields of
+view of REFERENCE section 4 (which states them in CARLA's frame: y right, yaw clockwise) converted to the canonical
+frame.
 
 Conventions
 - Cameras are level (yaw only), with OpenCV camera axes: x right, y down, z forward (`CameraSpec.sensor2ego`).
 - Pixels: pixel (row i, column j) covers [j, j + 1) x [i, i + 1) in image coordinates, so its centre is (j + 0.5,
   i + 0.5) and the principal point of a W x H camera is (W / 2, H / 2). A point that projects to (u, v) through
   `CameraSet.lidar2img` is drawn at pixel (floor(v), floor(u)).
-- Occlusion: ground layers (road, markings) are painted first, in order; vehicles are drawn over them with a
+- Occlusion: ground layers (road, markings, shadows) are painted first, in order; vehicles are drawn over them with a
   per-pixel depth test (the depth of each face is exact at the pixel centre: 1/z is affine on a plane). Polygons are
   clipped against the near plane, so geometry straddling or behind a camera is correct.
 - Depth: metric z along the camera axis, 0 for sky (the `CameraSet.depth` convention).
 
 Everything is vectorised with numpy and cv2.fillPoly; the Python loops run over polygons and visible boxes, never
 over pixels. `render_reference` is a deliberately naive version (every face of every box rasterised over the whole
-image, no culling) used as a correctness cross-check and as the benchmark baseline.
+image, no culling) used as a correctness cross-check and as the benchmark baseline. A hand-built test scene lives in
+gamead/data/render_example.py.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-import itertools
 import math
 from collections.abc import Sequence
 
@@ -937,91 +938,3 @@ def _bev_frustum(image: np.ndarray, cam: CameraSpec, px) -> None:
     o = tuple(int(v) for v in px(origin))
     for ray in rays:
         cv2.line(image, o, tuple(int(v) for v in px(ray)), (250, 250, 120), 1, cv2.LINE_AA, FIXED_SHIFT)
-
-
-# --- a hand-built scene (benchmark, tests, docs) ------------------------------------------------------------------
-
-LANE_WIDTH = 3.5
-"""Metres, lane width of example_scene's roads."""
-
-
-def example_scene(seed: int = 0, num_vehicles: int = 30, arm_length: float = 80.0) -> RenderScene:
-    """A hand-built four-way intersection 25 m ahead of the ego, two lanes each way on both roads.
-
-    About 21 road polygons (each arm in 4 pieces, the junction box, 4 corner fillets), about 44 markings (centre
-    lines, dashed lane dividers, edge lines, stop lines; long lines split in two with `marking_offset` so the dashes
-    run on) and `num_vehicles` cars, vans and a few trucks queued in the lanes and crossing the junction. The ego
-    sits at the origin driving +x in the inner lane of the right-hand carriageway.
-    """
-    rng = np.random.default_rng(seed)
-    centre = np.array([25.0, LANE_WIDTH / 2])  # the ego's lane is the inner inbound lane of the -x arm
-    half = 2 * LANE_WIDTH
-    polygons, markings, dashed, offsets = [], [], [], []
-    for k in range(4):
-        _add_arm(centre, k * math.pi / 2, half, arm_length, polygons, markings, dashed, offsets)
-    polygons.append(centre + np.array([[half, half], [-half, half], [-half, -half], [half, -half]]))
-    for k in range(4):
-        polygons.append(centre + geometry.rotate(_fillet(half), k * math.pi / 2))
-    boxes, ids = _example_vehicles(rng, centre, half, arm_length, num_vehicles)
-    return RenderScene(
-        road_polygons=polygons,
-        markings=markings,
-        marking_dashed=dashed,
-        boxes=boxes,
-        box_ids=ids,
-        marking_offset=offsets,
-    )
-
-
-def _add_arm(centre, angle, half, length, polygons, markings, dashed, offsets) -> None:
-    """One road arm leaving the junction along `angle`: 4 surface pieces and its painted lines."""
-    pieces = np.linspace(half, half + length, 5)
-    for a, b in itertools.pairwise(pieces):
-        quad = np.array([[a, half], [b, half], [b, -half], [a, -half]])
-        polygons.append(centre + geometry.rotate(quad, angle))
-    mid = (half + half + length) / 2
-    lines = [(0.0, False), (LANE_WIDTH, True), (-LANE_WIDTH, True), (half - 0.3, False), (-half + 0.3, False)]
-    for lateral, is_dashed in lines:
-        for a, b in ((half, mid), (mid, half + length)):
-            pts = np.stack([np.linspace(a, b, 6), np.full(6, lateral)], -1)
-            markings.append(centre + geometry.rotate(pts, angle))
-            dashed.append(is_dashed)
-            offsets.append(a - half)
-    stop = np.array([[half + 0.5, 0.0], [half + 0.5, half - 0.3]])  # across the inbound lanes (left of outbound)
-    markings.append(centre + geometry.rotate(stop, angle))
-    dashed.append(False)
-    offsets.append(0.0)
-
-
-def _fillet(half: float, radius: float = 5.0, points: int = 6) -> np.ndarray:
-    """Corner fillet between the +x and +y arms: the area between the two road edges and a quarter circle."""
-    theta = np.linspace(-math.pi / 2, -math.pi, points)
-    arc = np.stack([half + radius + radius * np.cos(theta), half + radius + radius * np.sin(theta)], -1)
-    return np.concatenate([[[half, half]], arc], 0)
-
-
-def _example_vehicles(rng, centre, half, length, count) -> tuple[np.ndarray, np.ndarray]:
-    """Vehicles on lane slots 15 +- 1.5 m apart (no two overlap), two crossing the junction, none within 9 m of the
-    ego; returns (count, 7) boxes and (count,) ids."""
-    slots = [(centre + np.array([-lat, 0.0]), -math.pi / 2, False) for lat in (LANE_WIDTH / 2, 3 * LANE_WIDTH / 2)]
-    for k in range(4):
-        angle = k * math.pi / 2
-        for lateral in (LANE_WIDTH / 2, 3 * LANE_WIDTH / 2, -LANE_WIDTH / 2, -3 * LANE_WIDTH / 2):
-            heading = angle + (math.pi if lateral > 0 else 0.0)  # right-hand traffic: inbound left of outward
-            first = half + (9.0 if k == 3 and lateral < 0 else 3.0)  # clear of the two crossing cars
-            for s in np.arange(first, half + length - 5, 15.0):
-                pos = np.array([s + rng.uniform(-1.5, 1.5), lateral])
-                slots.append((centre + geometry.rotate(pos, angle), heading, True))
-    slots = [slot for slot in slots if np.hypot(*slot[0]) > 9.0]
-    chosen = np.concatenate([[0, 1], 2 + rng.choice(len(slots) - 2, size=max(count - 2, 0), replace=False)])
-    boxes = []
-    for i in chosen[:count]:
-        (x, y), yaw, may_be_big = slots[i]
-        if may_be_big and rng.uniform() < 0.15:
-            size = (rng.uniform(8.0, 11.0), 2.5, rng.uniform(3.0, 3.6))
-        else:
-            size = (rng.uniform(4.1, 5.0), rng.uniform(1.75, 2.0), rng.uniform(1.45, 1.9))
-        yaw = geometry.wrap_angle(yaw + rng.uniform(-0.03, 0.03))
-        boxes.append([x, y, size[2] / 2, *size, yaw])
-    ids = rng.permutation(1000)[: len(boxes)]
-    return np.asarray(boxes, dtype=np.float64).reshape(-1, 7), ids.astype(np.int64)
