@@ -2,9 +2,10 @@
 mode on held-out scenes; plus the attention-dilution study with the trained models.
 
 Every variant trains from the same preset, data, seeds and steps; only `ModulesConfig` differs. Scenes are split by
-sorted id: the last `--val-frac` are held out (never seen in training, nor by the k-means anchors, which are computed
-from a training-only view of the store). Metrics: gamead.metrics.planning, cumulative convention, GT command at test
-time; L2 (m), collision (%), PRE (%, tau 2 s, sigma 5 m), TPC legacy and aligned (m).
+sorted id: the last `--val-frac`, or every scene after the first `--train-scenes`, are held out (never seen in
+training, nor by the k-means anchors, which are computed from a training-only view of the store). Metrics:
+gamead.metrics.planning, cumulative convention, GT command at test time; L2 (m), collision (%), PRE (%, tau 2 s, sigma
+5 m), TPC legacy and aligned (m).
 
 Dilution (issue 4, item 7): synthetic scenes from bench/attention_dilution.py (agent 0 drives head-on at the ego, the
 other N - 1 drive away 20-60 m off) turned into Frames; the trained GameAD (MRSA) and baseline (plain cross-attention)
@@ -43,10 +44,15 @@ VARIANTS: dict[str, dict[str, bool]] = {
 COLUMNS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_avg", "PRE_avg", "TPC_avg", "TPC_aligned_avg")
 
 
-def split_scenes(root: str, val_frac: float) -> tuple[list[str], list[str]]:
+def split_scenes(root: str, val_frac: float, train_count: int | None = None) -> tuple[list[str], list[str]]:
+    """(training, held-out) scene ids: the first `train_count` sorted scenes and the rest, or the last val_frac."""
     from gamead.data.store import list_scenes
 
     scenes = list_scenes(root)
+    if train_count is not None:
+        if len(scenes) <= train_count:
+            raise ValueError(f"{root}: {len(scenes)} scenes, need more than --train-scenes {train_count}")
+        return scenes[:train_count], scenes[train_count:]
     if len(scenes) < 2:
         raise ValueError(f"{root}: need at least 2 complete scenes to hold some out, got {len(scenes)}")
     n_val = max(1, round(val_frac * len(scenes)))
@@ -76,22 +82,32 @@ def cached_anchors(train_root: Path) -> None:
         save_anchors(compute_anchors(train_root, progress=False), path)
 
 
-def run_variant(
-    base: ExperimentConfig, name: str, seed: int, train_root: Path, root: str, val: list[str], runs: Path
-) -> dict:
-    """Train (resuming) and evaluate one variant; returns its record."""
-    from gamead.evaluate import METRICS_JSON, evaluate
-    from gamead.train import CHECKPOINT, LOSS_LOG, train
+def variant_config(base: ExperimentConfig, name: str, seed: int) -> ExperimentConfig:
+    return base.replace(**{f"modules__{k}": v for k, v in VARIANTS[name].items()}, train__seed=seed)
 
-    cfg = base.replace(**{f"modules__{k}": v for k, v in VARIANTS[name].items()}, train__seed=seed)
-    run = runs / f"{name}-seed{seed}"
+
+def train_variant(base: ExperimentConfig, name: str, seed: int, train_root: Path, runs: Path) -> float:
+    """Train (resuming) one variant; returns the seconds this call took."""
+    from gamead.train import train
+
     start = time.perf_counter()
-    train(cfg, train_root, run, resume=True, progress=False)
-    seconds = time.perf_counter() - start
+    train(variant_config(base, name, seed), train_root, runs / f"{name}-seed{seed}", resume=True, progress=False)
+    return time.perf_counter() - start
+
+
+def eval_variant(base: ExperimentConfig, name: str, seed: int, root: str, val: list[str], runs: Path) -> dict:
+    """Evaluate one trained variant on the held-out scenes (cached per step and scene list); returns its record."""
+    from gamead.evaluate import METRICS_JSON, evaluate
+    from gamead.train import CHECKPOINT, LOSS_LOG
+
+    cfg = variant_config(base, name, seed)
+    run = runs / f"{name}-seed{seed}"
     metrics_path = run / "eval" / METRICS_JSON
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
-    if metrics.get("step") != cfg.train.steps:
+    if metrics.get("step") != cfg.train.steps or metrics.get("val_scenes") != val:
         metrics = evaluate(run / CHECKPOINT, root, run / "eval", scenes=val, progress=False)
+        metrics["val_scenes"] = val
+        write_json(metrics, metrics_path)
     losses = json.loads((run / LOSS_LOG).read_text())
     tail = [r["total"] for r in losses[-50:]]
     return {
@@ -102,7 +118,6 @@ def run_variant(
         "num_samples": metrics["num_samples"],
         "first_loss": losses[0]["total"],
         "final_loss_mean50": float(np.mean(tail)),
-        "train_seconds_this_call": seconds,
         "run": str(run),
     }
 
@@ -221,7 +236,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (short runs of the tiny preset)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--val-frac", type=float, default=0.2)
+    parser.add_argument("--val-frac", type=float, default=0.2, help="held-out share (without --train-scenes)")
+    parser.add_argument(
+        "--train-scenes",
+        type=int,
+        default=None,
+        help="train on the first N sorted scenes, hold out every later one (read after training)",
+    )
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--runs", default="runs/ablation", help="run directories (checkpoints, evals)")
     parser.add_argument("--out", default="results", help="writes OUT/ablation.json and OUT/ablation.md")
@@ -233,14 +254,21 @@ def main(argv: list[str] | None = None) -> int:
     base = get_config(args.preset).replace(
         train__steps=args.steps, train__batch_size=args.batch_size, train__lr=args.lr
     )
-    train_scenes, val_scenes = split_scenes(args.data, args.val_frac)
+    train_scenes, _ = split_scenes(args.data, args.val_frac, args.train_scenes)
     runs = Path(args.runs)
     train_root = training_view(args.data, train_scenes, runs / "train_store")
     cached_anchors(train_root)
+    for seed in args.seeds:  # phase 1: train every variant (a recorder may still be adding held-out scenes)
+        for name in args.variants:
+            seconds = train_variant(base, name, seed, train_root, runs)
+            print(f"trained {name} seed {seed} ({seconds:.0f} s)", flush=True)
+    train_again, val_scenes = split_scenes(args.data, args.val_frac, args.train_scenes)  # phase 2: evaluate
+    if train_again != train_scenes:
+        raise RuntimeError("ablation: the training scenes changed between the phases")
     records = []
     for seed in args.seeds:
         for name in args.variants:
-            rec = run_variant(base, name, seed, train_root, args.data, val_scenes, runs)
+            rec = eval_variant(base, name, seed, args.data, val_scenes, runs)
             print(f"{name} seed {seed}: " + ", ".join(f"{k}={rec['metrics'][k]:.3f}" for k in COLUMNS), flush=True)
             records.append(rec)
     dilution = []
