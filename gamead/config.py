@@ -196,6 +196,87 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Camera mode: ResNet + FPN -> sparse detection + online map (+ RTA) -> the planner (REFERENCE sections 1, 6).
+
+    Flat scalars only, so that it round-trips through JSON unchanged; perception/sparse_perception.py builds the
+    component configs (backbone, detection head, map head, RTA) from it. Ignored in object mode.
+
+    Attributes:
+        depth: ResNet depth (18, 34, 50).
+        embed_dims: FPN channels = instance channels of both heads.
+        image_height: input height the preset is meant for (benchmarks; the model runs at the batch's size).
+        image_width: input width the preset is meant for.
+        num_heads: heads of the decoupled attention and of RTA's gate.
+        num_layers: decoder layers of each head (the same for both, RTA pairs them); at least 2.
+        ffn_dims: hidden width of the decoder FFNs.
+        num_groups: channel groups of the deformable aggregation.
+        dropout: decoder dropout.
+        det_queries: detection queries (anchors).
+        det_temporal: detection instances remembered between frames.
+        det_learned_points: learned key points per box (besides the 7 fixed ones).
+        map_queries: map queries (polyline anchors).
+        map_temporal: map instances remembered between frames.
+        map_learned_points: learned offsets per polyline point.
+        map_num_heights: heights at which each map key point is sampled, spread over +-map_height_span metres.
+        map_height_span: metres.
+        frozen_bn: keep the backbone's BatchNorm statistics and affine parameters frozen.
+        frozen_stages: freeze the stem and the first N ResNet stages (-1 = none).
+        grad_checkpoint: gradient checkpointing of the backbone's residual blocks.
+        backbone_weights: torchvision / timm ResNet checkpoint loaded at the start of a fresh run ("" = none).
+        front_camera: index of CAM_FRONT among the batch's cameras (its stride-32 map gives the ego feature).
+        planner_agents: most confident detection queries handed to the planner as agents (0 = every query).
+        rta_bidirectional: the paper's bidirectional RTA ablation instead of map -> detection (modules.rta on).
+        rta_stop_gradient: unidirectional RTA detaches the map embeddings (no detection gradient into the map branch).
+        detection_weight: factor on the detection losses.
+        map_weight: factor on the map losses.
+        stage: 1 = perception only (no planner is built), 2 = end to end.
+        backbone_lr_scale: the ResNet's learning rate as a fraction of train.lr (SparseDrive: 0.5 in stage 1, 0.1 in
+            stage 2).
+    """
+
+    depth: int = 18
+    embed_dims: int = 64
+    image_height: int = 128
+    image_width: int = 352
+    num_heads: int = 4
+    num_layers: int = 2
+    ffn_dims: int = 128
+    num_groups: int = 4
+    dropout: float = 0.0
+    det_queries: int = 100
+    det_temporal: int = 50
+    det_learned_points: int = 2
+    map_queries: int = 20
+    map_temporal: int = 5
+    map_learned_points: int = 1
+    map_num_heights: int = 1
+    map_height_span: float = 1.0
+    frozen_bn: bool = False
+    frozen_stages: int = -1
+    grad_checkpoint: bool = False
+    backbone_weights: str = ""
+    front_camera: int = 0
+    planner_agents: int = 0
+    rta_bidirectional: bool = False
+    rta_stop_gradient: bool = True
+    detection_weight: float = 1.0
+    map_weight: float = 1.0
+    stage: int = 2
+    backbone_lr_scale: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.stage not in (1, 2):
+            raise ValueError(f"config.camera.stage: expected 1 (perception) or 2 (end to end), got {self.stage}")
+        if self.num_layers < 2:
+            raise ValueError(f"config.camera.num_layers: expected >= 2, got {self.num_layers}")
+        if not 0 <= self.planner_agents <= self.det_queries:
+            raise ValueError(f"config.camera.planner_agents: expected 0..det_queries ({self.det_queries})")
+        if self.map_num_heights < 1:
+            raise ValueError(f"config.camera.map_num_heights: expected >= 1, got {self.map_num_heights}")
+
+
+@dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     """Everything one run needs.
 
@@ -209,6 +290,7 @@ class ExperimentConfig:
         train: optimisation settings.
         anchors: path of an anchors .npz (gamead.data.anchors); "" = compute from the training data, or the
             data-free defaults when that fails.
+        camera: camera-mode perception and two-stage settings (ignored in object mode).
     """
 
     name: str = "tiny-object"
@@ -219,6 +301,7 @@ class ExperimentConfig:
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
     anchors: str = ""
+    camera: CameraConfig = CameraConfig()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -286,9 +369,38 @@ def paper_object() -> ExperimentConfig:
     )  # fmt: skip
 
 
+def tiny_camera() -> ExperimentConfig:
+    """CPU camera preset: ResNet-18, FPN 64, 128x352 input, 100 detection / 20 map queries, 2 decoder layers."""
+    return ExperimentConfig(
+        name="tiny-camera",
+        mode="camera",
+        train=TrainConfig(steps=300, batch_size=2, lr=3e-4, warmup_steps=20, checkpoint_every=50),
+    )
+
+
+def paper_camera() -> ExperimentConfig:
+    """SparseDrive-S sizes: ResNet-50, 256x704, FPN 256, 900 / 100 queries, 6 layers; 3-layer C = 256 planner."""
+    width = 256
+    paper = paper_object()
+    return dataclasses.replace(
+        paper,
+        name="paper-camera",
+        mode="camera",
+        encoder=ObjectEncoderConfig(embed_dim=width, hidden_dim=256),
+        camera=CameraConfig(
+            depth=50, embed_dims=width, image_height=256, image_width=704, num_heads=8, num_layers=6, ffn_dims=1024,
+            num_groups=8, dropout=0.1, det_queries=900, det_temporal=600, det_learned_points=6, map_queries=100,
+            map_temporal=33, map_learned_points=3, map_num_heights=5, grad_checkpoint=True,
+        ),
+        train=TrainConfig(steps=20000, batch_size=8, lr=3e-4, warmup_steps=500, checkpoint_every=1000, log_every=50),
+    )  # fmt: skip
+
+
 PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "tiny-object": tiny_object,
     "paper-object": paper_object,
+    "tiny-camera": tiny_camera,
+    "paper-camera": paper_camera,
 }
 """Named presets. Camera presets are added here by the perception side."""
 

@@ -9,8 +9,9 @@ frame is recorded once (the sampler's end-of-epoch padding repeats are dropped).
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,14 +56,18 @@ def _rows(batch: Batch, plan: torch.Tensor, keep: list[int]) -> dict[str, np.nda
 @torch.no_grad()
 def run_model(
     model: GameAD, data: str | os.PathLike, scenes: Sequence[str] | None = None, batch_size: int = 8,
-    device: str = "cpu", progress: bool = True,
+    device: str = "cpu", progress: bool = True, cameras: bool = False, on_batch: Callable | None = None,
 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order."""
+    """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order.
+
+    `cameras`: load the images (camera mode). `on_batch(batch, out, keep)` sees every batch's output and the slots
+    recorded from it (camera mode collects motion / map / detection samples this way, `CameraSamples.add`).
+    """
     from tqdm import tqdm
 
     from gamead.data.store import FrameDataset, SequenceSampler, collate_indexed
 
-    dataset = FrameDataset(data, scenes=scenes, cameras=False)
+    dataset = FrameDataset(data, scenes=scenes, cameras=cameras)
     sampler = SequenceSampler(dataset, min(batch_size, len(dataset.scenes)), shuffle=False)
     model = model.to(device).eval()
     memory, seen, parts, order = None, set(), [], []
@@ -74,6 +79,8 @@ def run_model(
             if i not in seen:  # two slots may repeat a frame within one batch (end-of-epoch padding)
                 seen.add(i)
                 keep.append(slot)
+        if keep and on_batch is not None:
+            on_batch(batch, out, keep)
         if keep:
             parts.append(_rows(batch, out.plan, keep))
             order += [items[slot][0] for slot in keep]
@@ -103,11 +110,71 @@ def evaluate(
 
     model, cfg, state = model_from_checkpoint(ckpt)
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    rows = run_model(model, data, scenes, batch_size, device, progress)
+    samples = CameraSamples() if cfg.mode == "camera" else None
+    on_batch = samples.add if samples is not None else None
+    rows = run_model(model, data, scenes, batch_size, device, progress, cfg.mode == "camera", on_batch)
     out = Path(out)
     write_npz(out / RESULTS_NPZ, **rows)
     inputs = planning.load_results(out / RESULTS_NPZ)
     result = planning.evaluate_planning(inputs, convention=convention)
     result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data)})
+    if samples is not None:
+        result.update(samples.metrics())
     planning.write_json(result, out / METRICS_JSON)
     return result
+
+
+# --- camera mode: motion, map and detection samples -----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CameraSamples:
+    """Per-frame perception results of a camera model, gathered by `run_model`'s on_batch hook.
+
+    Attributes:
+        motion: metrics.motion samples (the planner's agent tokens and their final-layer motion modes vs the GT).
+        map: metrics.online_map samples (decoded top-k polylines vs the GT polylines).
+        detections: metrics.detection FrameDetections (decoded top-k boxes) for the devkit on converted nuScenes.
+        detection_top_k: boxes kept per frame.
+    """
+
+    motion: list = dataclasses.field(default_factory=list)
+    map: list = dataclasses.field(default_factory=list)
+    detections: list = dataclasses.field(default_factory=list)
+    detection_top_k: int = 300
+
+    def add(self, batch: Batch, out: Any, keep: list[int]) -> None:
+        """Record the kept slots of one batch; out is a sparse_perception.CameraOutput."""
+        from gamead.metrics.detection import FrameDetections
+        from gamead.metrics.motion import MotionSample
+        from gamead.metrics.online_map import MapSample
+        from gamead.perception.detection import decode_detections
+        from gamead.perception.online_map import decode_map
+
+        det = decode_detections(out.perception.detection, self.detection_top_k)
+        mp = decode_map(out.perception.map, top_k=out.perception.map.feature.shape[1])
+        tokens, final = out.perception.tokens, out.planner.final
+        cpu = lambda x: x.detach().float().cpu().numpy()  # noqa: E731
+        for i in keep:
+            agents, lines = batch.agent_mask[i], batch.map_mask[i]
+            self.motion.append(MotionSample(
+                cpu(tokens.agent_pos[i]), tokens.agent_class[i].cpu().numpy(), cpu(tokens.agent_confidence[i]),
+                cpu(final.motion[i]), cpu(batch.agent_boxes[i, agents, :2]), batch.agent_class[i, agents].numpy(),
+                cpu(batch.agent_future[i, agents]), batch.agent_future_mask[i, agents].numpy(),
+            ))  # fmt: skip
+            self.map.append(MapSample(
+                cpu(mp.polylines[i]), mp.label[i].cpu().numpy(), cpu(mp.score[i]), cpu(batch.map_polylines[i, lines]),
+                batch.map_class[i, lines].numpy(),
+            ))  # fmt: skip
+            self.detections.append(FrameDetections(
+                batch.scene_id[i], int(batch.frame_index[i]), cpu(det.boxes[i]).astype(np.float64),
+                cpu(det.velocity[i]).astype(np.float64), det.label[i].cpu().numpy(), cpu(det.score[i]),
+                det.track_id[i].cpu().numpy(),
+            ))  # fmt: skip
+
+    def metrics(self) -> dict[str, Any]:
+        """{"motion": evaluate_motion(...), "map": evaluate_map(...)} (detection goes through the devkit)."""
+        from gamead.metrics.motion import evaluate_motion
+        from gamead.metrics.online_map import evaluate_map
+
+        return {"motion": evaluate_motion(self.motion), "map": evaluate_map(self.map)}

@@ -15,6 +15,7 @@ Everything is masked: padded agents, invalid future steps, zero agents and zero 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import torch
 
@@ -172,3 +173,88 @@ def compute_losses(out: PlannerOutput, batch: Batch, plan_modes: int, cfg: LossC
     total = ego + sum(sum(terms.values()) for terms in per_layer)
     final = per_layer[-1]
     return LossTerms(ego_status=ego, total=total, **final)
+
+
+# --- camera mode ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CameraLossTerms:
+    """Camera-mode terms (scalars): perception (summed over decoder layers, already weighted by the heads' configs and
+    CameraConfig.detection_weight / map_weight) and the planner's LossTerms (zeros in stage 1).
+
+    Attributes:
+        det_cls, det_box, det_centerness, det_yawness: detection head.
+        map_cls, map_reg: online map head.
+        motion_cls, motion_reg, plan_cls, plan_reg, ego_status: as LossTerms.
+        total: the sum that is back-propagated.
+    """
+
+    det_cls: torch.Tensor
+    det_box: torch.Tensor
+    det_centerness: torch.Tensor
+    det_yawness: torch.Tensor
+    map_cls: torch.Tensor
+    map_reg: torch.Tensor
+    motion_cls: torch.Tensor
+    motion_reg: torch.Tensor
+    plan_cls: torch.Tensor
+    plan_reg: torch.Tensor
+    ego_status: torch.Tensor
+    total: torch.Tensor
+
+    def scalars(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name).detach()) for f in dataclasses.fields(self)}
+
+
+def matched_motion_targets(
+    matching: list[tuple[torch.Tensor, torch.Tensor]], batch: Batch, num_queries: int, agent_query: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """GT futures of the planner's agent tokens through the last detection layer's Hungarian assignment (REFERENCE
+    section 1: "motion targets come from the last detection layer's Hungarian assignment").
+
+    matching: per batch element (query idx, GT idx); agent_query (B, N) the query behind each agent token.
+    Returns agent_future (B, N, T, 2), agent_future_mask (B, N, T) and agent_mask (B, N) (matched tokens).
+    """
+    b, t = batch.agent_future.shape[0], batch.agent_future.shape[2]
+    future = batch.agent_future.new_zeros(b, num_queries, t, 2)
+    mask = torch.zeros(b, num_queries, t, dtype=torch.bool, device=future.device)
+    matched = torch.zeros(b, num_queries, dtype=torch.bool, device=future.device)
+    for i, (q_idx, g_idx) in enumerate(matching):
+        future[i, q_idx] = batch.agent_future[i, g_idx]
+        mask[i, q_idx] = batch.agent_future_mask[i, g_idx]
+        matched[i, q_idx] = True
+    idx = agent_query[..., None, None].expand(-1, -1, t, 2)  # (B, N, T, 2)
+    return future.gather(1, idx), mask.gather(1, idx[..., 0]), matched.gather(1, agent_query)
+
+
+def compute_camera_losses(out: Any, batch: Batch, cfg: Any) -> CameraLossTerms:
+    """All camera-mode terms of one batch. out: sparse_perception.CameraOutput; cfg: the ExperimentConfig.
+
+    Detection: Hungarian per layer, focal / L1 / centerness / yawness (perception/detection.py). Map: Hungarian over
+    point orderings, focal + smooth L1 (perception/online_map.py). Planner (stage 2): `compute_losses` with the agents'
+    motion targets taken from the last detection layer's matching.
+    """
+    from gamead.perception.detection import DetectionTargets, detection_loss
+    from gamead.perception.online_map import MapTargets, map_loss
+    from gamead.perception.sparse_perception import detection_config, map_config
+
+    cam, perception = cfg.camera, out.perception
+    det, matching = detection_loss(perception.detection, DetectionTargets.from_batch(batch), detection_config(cam).loss)
+    mp, _ = map_loss(perception.map, MapTargets.from_batch(batch), map_config(cam))
+    terms = {
+        "det_cls": det.cls, "det_box": det.box, "det_centerness": det.centerness, "det_yawness": det.yawness,
+        "map_cls": mp.cls, "map_reg": mp.reg,
+    }  # fmt: skip
+    terms = {k: v * (cam.detection_weight if k.startswith("det") else cam.map_weight) for k, v in terms.items()}
+    zero = perception.detection.feature.new_zeros(())
+    planner = {k: zero for k in ("motion_cls", "motion_reg", "plan_cls", "plan_reg", "ego_status")}
+    total = sum(terms.values(), zero)
+    if out.planner is not None:
+        num_queries = perception.detection.feature.shape[1]
+        future, future_mask, agent_mask = matched_motion_targets(matching, batch, num_queries, perception.agent_query)
+        matched = dataclasses.replace(batch, agent_future=future, agent_future_mask=future_mask, agent_mask=agent_mask)
+        plan_terms = compute_losses(out.planner, matched, cfg.planner.plan_modes, cfg.loss)
+        planner = {k: getattr(plan_terms, k) for k in planner}
+        total = total + plan_terms.total
+    return CameraLossTerms(**terms, **planner, total=total)

@@ -57,9 +57,17 @@ def anchor_arrays(anchors: Any | None = None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_model(cfg: ExperimentConfig, anchors: Any | None = None) -> GameAD:
-    """Build the model a config describes (object mode). `anchors`: an Anchors record (None: the data-free defaults)."""
+    """Build the model a config describes. `anchors`: an Anchors record (None: the data-free defaults).
+
+    mode "camera" builds perception/sparse_perception.py's CameraGameAD (same call signature, memory and checkpoint
+    layout; stage 1 has no planner).
+    """
+    if cfg.mode == "camera":
+        from gamead.perception.sparse_perception import build_camera_model
+
+        return build_camera_model(cfg, anchors)  # type: ignore[return-value]
     if cfg.mode != "object":
-        raise ValueError(f"config.mode: build_model builds object mode only, got {cfg.mode!r}")
+        raise ValueError(f"config.mode: expected 'object' or 'camera', got {cfg.mode!r}")
     if cfg.encoder.embed_dim != cfg.planner.embed_dim:
         raise ValueError(
             f"config: encoder.embed_dim ({cfg.encoder.embed_dim}) must equal "

@@ -25,7 +25,7 @@ import torch
 
 from gamead.config import ExperimentConfig
 from gamead.io import save_torch, write_json
-from gamead.losses import compute_losses
+from gamead.losses import compute_camera_losses, compute_losses
 from gamead.model import GameAD, build_model
 from gamead.types import Batch
 
@@ -234,11 +234,13 @@ def train(
     anchors: Any = None,
     progress: bool = True,
     stop_after: int | None = None,
+    init: str | os.PathLike | None = None,
 ) -> TrainResult:
     """Train `cfg` on the store at `data` (its `scenes`, default all), writing checkpoints and logs under `out`.
 
     `resume` continues from `out/checkpoint.pt` when it exists (its config wins). `stop_after` ends the call after
     that many steps with a checkpoint, as an interruption would (the schedule still spans cfg.train.steps).
+    `init` (camera mode, fresh runs): a stage-1 checkpoint whose perception weights start a stage-2 run.
     """
     from gamead.data.store import FrameDataset, SequenceSampler
 
@@ -253,10 +255,17 @@ def train(
     if anchors is None and state is None:
         anchors = load_or_compute_anchors(cfg, data, progress)
     model = build_model(cfg, _ArrayAnchors(state["model"]) if state is not None else anchors).to(dist.device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    if cfg.mode == "camera" and state is None:
+        from gamead.perception.sparse_perception import initialise_weights
+
+        initialise_weights(model, cfg.camera, init)
+    elif init is not None and state is None:
+        raise ValueError(f"train: init is for camera mode (stage 2 from stage 1), got mode {cfg.mode!r}")
+    params = model.parameter_groups(tc.lr) if cfg.mode == "camera" else model.parameters()
+    optimizer = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     factor = lambda s: lr_factor(s, tc.steps, tc.warmup_steps, tc.warmup_ratio, tc.min_lr_ratio)  # noqa: E731
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-    dataset = FrameDataset(data, scenes=scenes, cameras=False)
+    dataset = FrameDataset(data, scenes=scenes, cameras=cfg.mode == "camera")
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,
                               world_size=dist.world_size)  # fmt: skip
     step, epoch, position, memory = 0, 0, 0, model.empty_memory(tc.batch_size, dist.device)
@@ -372,7 +381,10 @@ def _step(
     """One optimisation step; returns the scalar terms and the detached memory for the next batch."""
     with _autocast(dist.device, cfg.train.amp):
         out, memory = net(batch, memory)
-        terms = compute_losses(out, batch, cfg.planner.plan_modes, cfg.loss)
+        if cfg.mode == "camera":
+            terms = compute_camera_losses(out, batch, cfg)
+        else:
+            terms = compute_losses(out, batch, cfg.planner.plan_modes, cfg.loss)
     if not torch.isfinite(terms.total):
         raise FloatingPointError(f"train: non-finite loss {terms.scalars()} at scenes {batch.scene_id}")
     optimizer.zero_grad(set_to_none=True)

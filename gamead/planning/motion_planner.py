@@ -402,6 +402,8 @@ class MotionPlanner(nn.Module):
             memory = self.empty_memory(b, tokens.agent_feat.device)
         memory = memory.reset(batch.is_first)
         ego_tok = self._ego_token(batch)  # (B, C)
+        if tokens.ego_feat is not None:  # camera mode's image ego feature (REFERENCE section 1)
+            ego_tok = ego_tok + tokens.ego_feat
         templates = self._templates(tokens, batch, b)  # (B, P, T, 2)
         plan_q = ego_tok[:, None] + self.plan_mode_embed(templates.flatten(-2) / 10.0)  # (B, P, C)
         inputs = self._layer_inputs(tokens, ego_tok, plan_q, memory)

@@ -54,6 +54,8 @@ class ObjectTokens:
         map_feat: (B, K, C) map tokens.
         map_centre: (B, K, 2) mean point of each polyline (m).
         map_mask: (B, K) bool real elements.
+        ego_feat: optional (B, C) image feature of the ego, added to the planner's ego token (camera mode: pooled
+            from the front camera's stride-32 map, perception/sparse_perception.py); None in object mode.
     """
 
     agent_feat: torch.Tensor
@@ -68,6 +70,7 @@ class ObjectTokens:
     map_feat: torch.Tensor
     map_centre: torch.Tensor
     map_mask: torch.Tensor
+    ego_feat: torch.Tensor | None = None
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:

@@ -1,0 +1,416 @@
+"""Camera mode: images in, planner tokens out (REFERENCE section 1 "Image side", section 6; paper Method).
+
+`SparsePerception` is the camera-mode encoder: ResNet + FPN (backbone.py) -> one FeatureTable per frame -> the sparse
+detection head and the sparse online-map head stepped layer by layer, with RTA after each map layer gating the same
+detection layer (topology_anchoring.run_anchored_heads; REFERENCE section 6) -> the `ObjectTokens` the motion
+planner also gets from the object encoder in object mode:
+
+- agent tokens = Linear(detection instance feature + anchor embedding) of the (top-k most confident) detection
+  queries, with their decoded centre, yaw, velocity, size (detached: geometry seeds the planner, gradients reach the
+  detection features only), argmax class, track id and confidence = max class probability x centerness;
+- map tokens = Linear(map instance feature + anchor embedding), centred at each polyline's mean point;
+- the ego feature = Linear(mean over the front camera's stride-32 FPN map) (REFERENCE section 1, "Motion and planning":
+  "ego feature pooled from the front camera's stride-32 map"), added to the planner's ego token.
+
+`CameraGameAD` composes it with the planner: `outputs, memory = model(batch, memory)`, where the memory holds both
+heads' instance banks and the planner's memory (explicit, detached, reset per slot by `batch.is_first`). Two-stage
+training (REFERENCE section 1 "Training"): stage 1 builds the model without a planner (perception losses only);
+stage 2 builds the whole model and is initialised from a stage-1 checkpoint (`initialise_weights`), with the backbone
+on a lower learning rate (`CameraGameAD.parameter_groups`).
+
+Auxiliary dense depth is not implemented (the reference makes it optional).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from gamead.config import CameraConfig
+from gamead.perception.backbone import BackboneConfig, ImageEncoder, ImageFeatures, load_backbone_weights
+from gamead.perception.deformable import FeatureTable, PolylineKeyPointsConfig
+from gamead.perception.detection import (
+    DetectionHead,
+    DetectionHeadConfig,
+    DetectionLossConfig,
+    FrameContext,
+    HeadOutput,
+    QualityIndex,
+    SparseDecoderConfig,
+    random_box_anchors,
+)
+from gamead.perception.instance_bank import (
+    AnchorIndex,
+    InstanceBankConfig,
+    InstanceMemory,
+    anchor_size,
+    anchor_yaw,
+    boxes_to_anchor,
+)
+from gamead.perception.online_map import MapHead, MapHeadConfig, random_polyline_anchors
+from gamead.perception.topology_anchoring import (
+    BidirectionalTopologyAnchoring,
+    TopologyAnchoring,
+    TopologyAnchoringConfig,
+    run_anchored_heads,
+)
+from gamead.planning.motion_planner import MotionPlanner, PlannerMemory, PlannerOutput
+from gamead.planning.object_encoder import ObjectTokens
+from gamead.types import MAP_POINTS, Batch, BoxIndex
+
+DEFAULT_BOX_SIZE = (4.5, 1.9, 1.7)
+"""Length, width, height (m) given to detection anchors built from k-means centres."""
+
+
+def backbone_config(cam: CameraConfig) -> BackboneConfig:
+    """ResNet + FPN of the camera config (FPN on C2-C5, strides 4 / 8 / 16 / 32)."""
+    return BackboneConfig(
+        depth=cam.depth, fpn_channels=cam.embed_dims, frozen_bn=cam.frozen_bn, frozen_stages=cam.frozen_stages,
+        checkpoint=cam.grad_checkpoint,
+    )  # fmt: skip
+
+
+def decoder_config(cam: CameraConfig) -> SparseDecoderConfig:
+    """The decoder stack both heads share."""
+    return SparseDecoderConfig(
+        embed_dims=cam.embed_dims, num_heads=cam.num_heads, num_layers=cam.num_layers, ffn_dims=cam.ffn_dims,
+        dropout=cam.dropout, num_groups=cam.num_groups, num_levels=len(backbone_config(cam).out_stages),
+    )  # fmt: skip
+
+
+def detection_config(cam: CameraConfig) -> DetectionHeadConfig:
+    return DetectionHeadConfig(
+        decoder=decoder_config(cam),
+        bank=InstanceBankConfig(num_anchors=cam.det_queries, num_temporal=cam.det_temporal),
+        num_learned_points=cam.det_learned_points,
+        top_k=min(300, cam.det_queries),
+        loss=DetectionLossConfig(),
+    )
+
+
+def map_heights(cam: CameraConfig) -> tuple[float, ...]:
+    """map_num_heights values evenly spread over [-map_height_span, map_height_span] (0.0 alone for one)."""
+    if cam.map_num_heights == 1:
+        return (0.0,)
+    return tuple(float(z) for z in np.linspace(-cam.map_height_span, cam.map_height_span, cam.map_num_heights))
+
+
+def map_config(cam: CameraConfig) -> MapHeadConfig:
+    keypoints = PolylineKeyPointsConfig(
+        embed_dims=cam.embed_dims, num_points=MAP_POINTS, num_learned=cam.map_learned_points, heights=map_heights(cam)
+    )
+    return MapHeadConfig(
+        decoder=decoder_config(cam),
+        bank=InstanceBankConfig(num_anchors=cam.map_queries, num_temporal=cam.map_temporal),
+        keypoints=keypoints,
+        top_k=min(50, cam.map_queries),
+    )
+
+
+def rta_config(cam: CameraConfig) -> TopologyAnchoringConfig:
+    return TopologyAnchoringConfig(
+        embed_dims=cam.embed_dims, num_heads=cam.num_heads, stop_map_gradient=cam.rta_stop_gradient
+    )
+
+
+# --- anchors ------------------------------------------------------------------------------------------------------
+
+
+def _spread(n_have: int, n_want: int) -> np.ndarray:
+    """n_want indices spread evenly over range(n_have) (all of them, repeated cyclically, when n_have < n_want)."""
+    if n_have >= n_want:
+        return np.linspace(0, n_have - 1, n_want).round().astype(np.int64)
+    return np.arange(n_want) % n_have
+
+
+def detection_anchors(anchors: Any | None, num: int) -> torch.Tensor:
+    """(num, 11) box anchors from an Anchors record's k-means centres (car-sized, yaw 0), or the data-free disc."""
+    centres = getattr(anchors, "detection", None)
+    if centres is None or len(centres) == 0:
+        return random_box_anchors(num)
+    centres = np.asarray(centres, dtype=np.float32)[_spread(len(centres), num)]  # (num, 3)
+    boxes = torch.zeros(num, len(BoxIndex))
+    boxes[:, BoxIndex.X : BoxIndex.Z + 1] = torch.as_tensor(centres)
+    boxes[:, BoxIndex.LENGTH : BoxIndex.HEIGHT + 1] = torch.tensor(DEFAULT_BOX_SIZE)
+    return boxes_to_anchor(boxes)
+
+
+def map_anchors(anchors: Any | None, num: int) -> torch.Tensor:
+    """(num, L * 2) polyline anchors from an Anchors record's k-means polylines, or straight segments."""
+    lines = getattr(anchors, "map", None)
+    if lines is None or len(lines) == 0:
+        return random_polyline_anchors(num)
+    lines = np.asarray(lines, dtype=np.float32)[_spread(len(lines), num)]  # (num, L, 2)
+    return torch.as_tensor(lines).flatten(1)  # (num, L*2)
+
+
+# --- outputs and memory ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class PerceptionMemory:
+    """Temporal state of both heads (each None before the first frame); detached by the banks.
+
+    Attributes:
+        detection: the detection head's InstanceMemory.
+        map: the map head's InstanceMemory.
+    """
+
+    detection: InstanceMemory | None = None
+    map: InstanceMemory | None = None
+
+
+@dataclasses.dataclass
+class PerceptionOutput:
+    """What the camera encoder returns for one frame.
+
+    Attributes:
+        detection: the detection head's output (every layer, for the losses).
+        map: the map head's output.
+        tokens: the planner's input (agents = the selected detection queries).
+        agent_query: (B, N) int64 index of the detection query behind each agent token.
+        features: the FPN features (levels (B, V, C, H_l, W_l)).
+    """
+
+    detection: HeadOutput
+    map: HeadOutput
+    tokens: ObjectTokens
+    agent_query: torch.Tensor
+    features: ImageFeatures
+
+
+def _token_proj(inp: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, out), nn.LayerNorm(out))
+
+
+def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, Q, ...) gathered along Q by index (B, N) -> (B, N, ...)."""
+    shape = index.shape + (1,) * (x.ndim - 2)
+    return torch.gather(x, 1, index.view(shape).expand(*index.shape, *x.shape[2:]))  # (B, N, ...)
+
+
+class SparsePerception(nn.Module):
+    """Images -> FPN -> detection + online map (+ RTA) -> ObjectTokens. `forward(batch, memory) -> (out, memory)`.
+
+    Args:
+        cfg: camera settings.
+        token_dim: the planner's channels (tokens are projected from C to it).
+        rta: put RTA between the heads (ModulesConfig.rta); off gives SparseDrive's parallel heads.
+        anchors: an Anchors record (k-means detection centres and map polylines), or None for data-free anchors.
+    """
+
+    def __init__(self, cfg: CameraConfig, token_dim: int, rta: bool = True, anchors: Any | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.embed_dims
+        self.image_encoder = ImageEncoder(backbone_config(cfg))
+        self.detection = DetectionHead(detection_config(cfg), detection_anchors(anchors, cfg.det_queries))
+        self.online_map = MapHead(map_config(cfg), map_anchors(anchors, cfg.map_queries))
+        self.rta = _build_rta(cfg) if rta else None
+        self.agent_proj = _token_proj(c, token_dim)
+        self.map_proj = _token_proj(c, token_dim)
+        self.ego_proj = _token_proj(c, token_dim)
+
+    def forward(
+        self, batch: Batch, memory: PerceptionMemory | None = None
+    ) -> tuple[PerceptionOutput, PerceptionMemory]:
+        memory = memory or PerceptionMemory()
+        if batch.images is None:
+            raise ValueError("SparsePerception: the batch has no images (load the store with cameras=True)")
+        features = self.image_encoder(batch.images)
+        ctx = FrameContext.from_batch(batch, FeatureTable.from_levels(features.levels))
+        heads = run_anchored_heads(self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map)
+        tokens, agent_query = self._tokens(heads.detection, heads.map, self._ego_feature(features))
+        out = PerceptionOutput(heads.detection, heads.map, tokens, agent_query, features)
+        return out, PerceptionMemory(heads.detection_memory, heads.map_memory)
+
+    def _ego_feature(self, features: ImageFeatures) -> torch.Tensor:
+        """(B, token_dim) from the front camera's coarsest (stride-32) FPN map, mean-pooled."""
+        coarse = features.levels[-1]  # (B, V, C, H_l, W_l)
+        if not 0 <= self.cfg.front_camera < coarse.shape[1]:
+            raise ValueError(f"CameraConfig.front_camera: {self.cfg.front_camera} not among {coarse.shape[1]} cameras")
+        return self.ego_proj(coarse[:, self.cfg.front_camera].mean((-2, -1)))  # (B, C) -> (B, token_dim)
+
+    def _tokens(self, det: HeadOutput, mp: HeadOutput, ego: torch.Tensor) -> tuple[ObjectTokens, torch.Tensor]:
+        last = det.last
+        confidence = last.cls_logits.sigmoid().amax(-1) * last.quality[..., QualityIndex.CENTERNESS].sigmoid()
+        confidence = confidence.detach()  # (B, Q)
+        b, q = confidence.shape
+        k = self.cfg.planner_agents or q
+        query = confidence.topk(k, dim=1).indices if k < q else torch.arange(q, device=confidence.device).expand(b, q)
+        anchor = _gather(last.anchor.detach(), query)  # (B, N, 11)
+        agent_feat = self.agent_proj(_gather(det.feature + det.anchor_embed, query))  # (B, N, token_dim)
+        lines = mp.last.anchor.detach().unflatten(-1, (MAP_POINTS, 2))  # (B, K, L, 2)
+        ones = torch.ones(b, k, dtype=torch.bool, device=anchor.device)
+        tokens = ObjectTokens(
+            agent_feat=agent_feat,
+            agent_pos=anchor[..., AnchorIndex.X : AnchorIndex.Y + 1],
+            agent_yaw=anchor_yaw(anchor),
+            agent_velocity=anchor[..., AnchorIndex.VX : AnchorIndex.VY + 1],
+            agent_size=anchor_size(anchor)[..., :2],  # (B, N, 2) length, width
+            agent_class=_gather(last.cls_logits.argmax(-1), query),
+            agent_track_id=_gather(det.track_id, query),
+            agent_confidence=_gather(confidence, query),
+            agent_mask=ones,
+            map_feat=self.map_proj(mp.feature + mp.anchor_embed),  # (B, K, token_dim)
+            map_centre=lines.mean(-2),  # (B, K, 2)
+            map_mask=torch.ones(lines.shape[:2], dtype=torch.bool, device=lines.device),
+            ego_feat=ego,
+        )
+        return tokens, query
+
+
+def _build_rta(cfg: CameraConfig) -> nn.Module:
+    if cfg.rta_bidirectional:
+        return BidirectionalTopologyAnchoring(rta_config(cfg))
+    return TopologyAnchoring(rta_config(cfg))
+
+
+# --- the composed camera model --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class CameraMemory:
+    """Everything a camera model carries from frame to frame.
+
+    Attributes:
+        perception: both heads' instance memories.
+        planner: the planner's memory (None in stage 1, where there is no planner).
+    """
+
+    perception: PerceptionMemory
+    planner: PlannerMemory | None
+
+    def detach(self) -> CameraMemory:
+        """The banks detach what they cache; the planner memory is detached here."""
+        return CameraMemory(self.perception, None if self.planner is None else self.planner.detach())
+
+    def to_state(self) -> dict[str, Any]:
+        """Plain tensors / dicts / None for checkpoints loadable with torch.load(weights_only=True)."""
+        p = self.perception
+        return {
+            "detection": None if p.detection is None else dataclasses.asdict(p.detection),
+            "map": None if p.map is None else dataclasses.asdict(p.map),
+            "planner": None if self.planner is None else self.planner.to_state(),
+        }
+
+
+@dataclasses.dataclass
+class CameraOutput:
+    """A camera model's output.
+
+    Attributes:
+        perception: detection / map outputs and the tokens.
+        planner: the planner's output (None in stage 1).
+    """
+
+    perception: PerceptionOutput
+    planner: PlannerOutput | None
+
+    @property
+    def plan(self) -> torch.Tensor:
+        """(B, T, 2) the chosen plan (what evaluate.run_model records)."""
+        if self.planner is None:
+            raise ValueError("CameraOutput.plan: a stage-1 (perception-only) model has no planner")
+        return self.planner.plan
+
+
+class CameraGameAD(nn.Module):
+    """GameAD in camera mode: `CameraGameAD(encoder=SparsePerception(...), planner=MotionPlanner(...) or None)`.
+
+    The attribute names match object mode's GameAD (`encoder`, `planner`), so checkpoints keep the planner's buffers
+    at `planner.motion_anchors` / `planner.plan_anchors`.
+    """
+
+    def __init__(self, encoder: SparsePerception, planner: MotionPlanner | None) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.planner = planner
+
+    def forward(self, batch: Batch, memory: CameraMemory | None = None) -> tuple[CameraOutput, CameraMemory]:
+        perception_memory = memory.perception if memory is not None else None
+        perception, perception_memory = self.encoder(batch, perception_memory)
+        planner_out, planner_memory = None, None
+        if self.planner is not None:
+            planner_memory = memory.planner if memory is not None else None
+            planner_out, planner_memory = self.planner(perception.tokens, batch, planner_memory)
+        return CameraOutput(perception, planner_out), CameraMemory(perception_memory, planner_memory)
+
+    def empty_memory(self, batch_size: int, device: torch.device | str = "cpu") -> CameraMemory:
+        planner = None if self.planner is None else self.planner.empty_memory(batch_size, device)
+        return CameraMemory(PerceptionMemory(), planner)
+
+    def memory_from_state(self, state: dict[str, Any]) -> CameraMemory:
+        """Inverse of CameraMemory.to_state."""
+        det, mp = state.get("detection"), state.get("map")
+        planner = None
+        if state.get("planner") is not None:
+            if self.planner is None:
+                raise ValueError("CameraGameAD.memory_from_state: the state holds planner memory, the model has none")
+            plan_cls = None
+            if self.planner.rces is not None:
+                from gamead.planning.equilibrium import PlanMemory
+
+                plan_cls = PlanMemory
+            planner = PlannerMemory.from_state(state["planner"], plan_cls)
+        perception = PerceptionMemory(
+            None if det is None else InstanceMemory(**det), None if mp is None else InstanceMemory(**mp)
+        )
+        return CameraMemory(perception, planner)
+
+    def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
+        """AdamW groups: the ResNet trunk at lr x backbone_lr_scale, everything else (FPN included) at lr."""
+        trunk = {id(p) for p in self.encoder.image_encoder.backbone.parameters()}
+        backbone = [p for p in self.parameters() if id(p) in trunk and p.requires_grad]
+        rest = [p for p in self.parameters() if id(p) not in trunk and p.requires_grad]
+        return [
+            {"params": backbone, "lr": lr * self.encoder.cfg.backbone_lr_scale},
+            {"params": rest, "lr": lr},
+        ]
+
+
+def build_camera_model(cfg: Any, anchors: Any | None = None) -> CameraGameAD:
+    """The camera model an ExperimentConfig describes (stage 1: no planner). `anchors`: an Anchors record or None."""
+    from gamead.model import anchor_arrays
+
+    cam: CameraConfig = cfg.camera
+    encoder = SparsePerception(cam, cfg.planner.embed_dim, rta=cfg.modules.rta, anchors=anchors)
+    if cam.stage == 1:
+        return CameraGameAD(encoder=encoder, planner=None)
+    motion, planning = anchor_arrays(anchors)
+    planner = MotionPlanner(
+        cfg.planner, cfg.modules, torch.as_tensor(motion, dtype=torch.float32), torch.as_tensor(planning)
+    )
+    return CameraGameAD(encoder=encoder, planner=planner)
+
+
+def initialise_weights(model: CameraGameAD, cam: CameraConfig, init: str | os.PathLike | None = None) -> list[str]:
+    """Start-of-run weights: the backbone checkpoint (cam.backbone_weights), then a stage-1 checkpoint (`init`).
+
+    `init` is a `gamead train` checkpoint.pt; every tensor of the model must be in it except the planner's (a stage-1
+    run has none), and shapes must agree. Returns the names left at their initial values.
+    """
+    if cam.backbone_weights:
+        load_backbone_weights(model.encoder.image_encoder, cam.backbone_weights)
+    if init is None:
+        return []
+    path = str(init)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--init: no such checkpoint {path!r}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = state.get("model", state) if isinstance(state, dict) else state
+    own = model.state_dict()
+    bad = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"{path}: tensors with other shapes than the model's: {bad[:5]} (another preset?)")
+    missing = [k for k in own if k not in state]
+    lacking = [k for k in missing if not k.startswith("planner.")]
+    if lacking:
+        raise ValueError(f"{path}: lacks perception tensors (expected a camera checkpoint), first: {lacking[:5]}")
+    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
+    return missing

@@ -1,0 +1,297 @@
+"""Camera-mode GameAD (perception/sparse_perception.py): gradients everywhere, black and empty frames, the ego feature,
+module switches, memory, two-stage weights, the paper preset's forward (issue 7 item 8)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gamead.config import ExperimentConfig, get_config
+from gamead.losses import compute_camera_losses, matched_motion_targets
+from gamead.model import build_model
+from gamead.perception.sparse_perception import (
+    CameraGameAD,
+    SparsePerception,
+    detection_anchors,
+    initialise_weights,
+    map_anchors,
+    map_heights,
+)
+from gamead.perception.topology_anchoring import BidirectionalTopologyAnchoring, TopologyAnchoring
+from gamead.types import MAP_POINTS, MOTION_STEPS, PLAN_STEPS, CameraSet, collate, empty_frame
+from tests.fakes import random_cameras, random_frame
+
+IMAGE = (32, 64)
+
+
+def tiny_cfg(**camera: object) -> ExperimentConfig:
+    """A test-sized camera config: C = 32 perception, 16 / 8 queries, the tiny-object planner (C = 64)."""
+    cfg = get_config("tiny-camera")
+    small = {"embed_dims": 32, "ffn_dims": 64, "det_queries": 16, "det_temporal": 8, "map_queries": 8,
+             "map_temporal": 2, "det_learned_points": 1}  # fmt: skip
+    small.update(camera)
+    return cfg.replace(camera=dataclasses.replace(cfg.camera, **small))
+
+
+def camera_batch(seed: int = 0, b: int = 2, index: int = 0, agents: int = 4, maps: int = 3, first: bool = True):
+    rng = np.random.default_rng(seed)
+    frames = [random_frame(rng, f"s{i}", index, agents, maps, cameras=True, image_size=IMAGE) for i in range(b)]
+    return collate(frames, is_first=[first] * b)
+
+
+def _two_frames(model: torch.nn.Module, cfg: ExperimentConfig):
+    """Run a first and a second frame (memory used); return the second frame's losses."""
+    batch = camera_batch(0)
+    _, memory = model(batch)
+    batch2 = camera_batch(1, index=1, first=False)
+    batch2.command = batch.command
+    out, memory = model(batch2, memory.detach())
+    return compute_camera_losses(out, batch2, cfg), out
+
+
+@pytest.mark.parametrize("variant", ["full", "baseline", "bidirectional"])
+def test_every_parameter_gets_a_gradient(variant: str) -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg(rta_bidirectional=variant == "bidirectional")
+    if variant == "baseline":
+        cfg = cfg.replace(modules=cfg.modules.baseline())
+    model = build_model(cfg)
+    loss, _ = _two_frames(model, cfg)
+    loss.total.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert missing == []
+    trunk = model.encoder.image_encoder.backbone
+    assert any(p.grad.abs().sum() > 0 for p in trunk.parameters())
+    assert any(p.grad.abs().sum() > 0 for p in model.planner.parameters())
+
+
+def test_rta_switch_changes_the_module_set() -> None:
+    types = lambda m: {type(x) for x in m.modules()}  # noqa: E731
+    full = types(build_model(tiny_cfg()))
+    assert TopologyAnchoring in full and BidirectionalTopologyAnchoring not in full
+    assert TopologyAnchoring not in types(build_model(tiny_cfg().replace(modules__rta=False)))
+    assert BidirectionalTopologyAnchoring in types(build_model(tiny_cfg(rta_bidirectional=True)))
+
+
+def _black(frame):
+    frame.cameras.images[:] = 0
+    return frame
+
+
+@pytest.mark.parametrize("case", ["black", "no_gt", "black_no_gt"])
+def test_black_frames_and_no_ground_truth_stay_finite(case: str) -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = build_model(cfg)
+    rng = np.random.default_rng(0)
+    frames = []
+    for i in range(2):
+        if "no_gt" in case:
+            frame = empty_frame(f"e{i}")
+            frame.cameras = random_cameras(rng, *IMAGE)
+        else:
+            frame = random_frame(rng, f"s{i}", 0, 3, 2, cameras=True, image_size=IMAGE)
+        frames.append(_black(frame) if "black" in case else frame)
+    batch = collate(frames)
+    out, memory = model(batch)
+    out, memory = model(dataclasses.replace(batch, is_first=torch.zeros(2, dtype=torch.bool)), memory.detach())
+    loss = compute_camera_losses(out, batch, cfg)
+    loss.total.backward()
+    assert torch.isfinite(loss.total)
+    assert out.plan.shape == (2, PLAN_STEPS, 2) and torch.isfinite(out.plan).all()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    if "no_gt" in case:
+        assert loss.det_box == 0 and loss.map_reg == 0 and loss.motion_reg == 0
+
+
+def test_tokens_follow_the_detection_head() -> None:
+    """Agent tokens = the top planner_agents queries by confidence, with their decoded geometry."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(planner_agents=5)
+    model = build_model(cfg).eval()
+    batch = camera_batch(0)
+    with torch.no_grad():
+        out, _ = model(batch)
+    p = out.perception
+    last = p.detection.last
+    conf = last.cls_logits.sigmoid().amax(-1) * last.quality[..., 0].sigmoid()  # (B, Q)
+    assert p.tokens.agent_feat.shape == (2, 5, cfg.planner.embed_dim)
+    assert torch.equal(p.agent_query, conf.topk(5, dim=1).indices)
+    q = p.agent_query[0, 0]
+    assert torch.allclose(p.tokens.agent_pos[0, 0], last.anchor[0, q, :2])
+    assert torch.allclose(p.tokens.agent_confidence[0], conf[0, p.agent_query[0]])
+    assert p.tokens.map_feat.shape == (2, cfg.camera.map_queries, cfg.planner.embed_dim)
+    centre = p.map.last.anchor[0, 0].view(MAP_POINTS, 2).mean(0)  # (2,)
+    assert torch.allclose(p.tokens.map_centre[0, 0], centre)
+    assert out.planner.final.motion.shape[:2] == (2, 5)
+
+
+def test_ego_feature_comes_from_the_front_camera_only() -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = build_model(cfg).eval()
+    batch = camera_batch(0)
+    with torch.no_grad():
+        base = model.encoder(batch)[0].tokens.ego_feat
+        side = batch.images.clone()
+        side[:, 1:] = 1.0 - side[:, 1:]
+        other_cams = model.encoder(dataclasses.replace(batch, images=side))[0].tokens.ego_feat
+        front = batch.images.clone()
+        front[:, 0] = 1.0 - front[:, 0]
+        other_front = model.encoder(dataclasses.replace(batch, images=front))[0].tokens.ego_feat
+    assert base.shape == (2, cfg.planner.embed_dim)
+    assert torch.allclose(base, other_cams, atol=1e-6)
+    assert not torch.allclose(base, other_front, atol=1e-4)
+
+
+def test_matched_motion_targets_by_hand() -> None:
+    batch = collate([empty_frame("a")])
+    gt = torch.arange(2 * MOTION_STEPS * 2, dtype=torch.float32).view(1, 2, MOTION_STEPS, 2)
+    mask = torch.ones(1, 2, MOTION_STEPS, dtype=torch.bool)
+    mask[0, 1, 6:] = False
+    batch = dataclasses.replace(batch, agent_future=gt, agent_future_mask=mask)
+    matching = [(torch.tensor([3, 0]), torch.tensor([1, 0]))]  # query 3 <- GT 1, query 0 <- GT 0
+    agent_query = torch.tensor([[3, 2, 0]])  # tokens: queries 3, 2 (unmatched), 0
+    future, future_mask, matched = matched_motion_targets(matching, batch, 4, agent_query)
+    assert matched.tolist() == [[True, False, True]]
+    assert torch.equal(future[0, 0], gt[0, 1]) and torch.equal(future[0, 2], gt[0, 0])
+    assert future_mask[0, 0].sum() == 6 and future_mask[0, 1].sum() == 0 and future_mask[0, 2].all()
+
+
+def test_stage_one_has_no_planner_and_perception_losses_only() -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg(stage=1)
+    model = build_model(cfg)
+    assert model.planner is None
+    batch = camera_batch(0)
+    out, memory = model(batch)
+    assert memory.planner is None
+    loss = compute_camera_losses(out, batch, cfg)
+    assert loss.plan_reg == 0 and loss.motion_cls == 0 and loss.det_cls > 0
+    loss.total.backward()
+    no_grad = [n for n, p in model.encoder.named_parameters() if p.grad is None]
+    assert no_grad and all(n.split(".")[0] in ("agent_proj", "map_proj", "ego_proj") for n in no_grad)  # planner input
+    with pytest.raises(ValueError, match="stage-1"):
+        _ = out.plan
+
+
+def test_stage_two_starts_from_a_stage_one_checkpoint(tmp_path) -> None:
+    torch.manual_seed(0)
+    stage1 = build_model(tiny_cfg(stage=1))
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"model": stage1.state_dict()}, path)
+    torch.manual_seed(1)
+    cfg2 = tiny_cfg(stage=2)
+    stage2 = build_model(cfg2)
+    missing = initialise_weights(stage2, cfg2.camera, path)
+    assert missing and all(k.startswith("planner.") for k in missing)
+    for name, value in stage1.state_dict().items():
+        assert torch.equal(stage2.state_dict()[name], value), name
+    other = build_model(tiny_cfg(embed_dims=48, num_groups=4))
+    with pytest.raises(ValueError, match="other shapes"):
+        initialise_weights(other, cfg2.camera, path)
+
+
+def test_backbone_learning_rate_group() -> None:
+    cfg = tiny_cfg(backbone_lr_scale=0.1)
+    model = build_model(cfg)
+    groups = model.parameter_groups(1e-3)
+    assert groups[0]["lr"] == pytest.approx(1e-4) and groups[1]["lr"] == 1e-3
+    trunk = set(map(id, model.encoder.image_encoder.backbone.parameters()))
+    assert {id(p) for p in groups[0]["params"]} == trunk
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(model.parameters()))
+
+
+def test_memory_round_trips_through_a_weights_only_checkpoint(tmp_path) -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = build_model(cfg).eval()
+    batch = camera_batch(0)
+    with torch.no_grad():
+        _, memory = model(batch)
+    torch.save(memory.to_state(), tmp_path / "m.pt")
+    restored = model.memory_from_state(torch.load(tmp_path / "m.pt", weights_only=True))
+    batch2 = camera_batch(1, index=1, first=False)
+    with torch.no_grad():
+        a, _ = model(batch2, memory)
+        b, _ = model(batch2, restored)
+    assert torch.equal(a.plan, b.plan)
+    assert torch.equal(a.perception.detection.last.anchor, b.perception.detection.last.anchor)
+    assert torch.equal(restored.perception.detection.track_id, memory.perception.detection.track_id)
+
+
+def test_memory_is_used_and_reset_by_is_first() -> None:
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        _, memory = model(camera_batch(0))
+        second = camera_batch(1, index=1, first=False)
+        with_memory, _ = model(second, memory)
+        fresh, _ = model(dataclasses.replace(second, is_first=torch.ones(2, dtype=torch.bool)), memory)
+        none, _ = model(dataclasses.replace(second, is_first=torch.ones(2, dtype=torch.bool)))
+    det = lambda o: o.perception.detection.last.anchor  # noqa: E731
+    assert torch.allclose(det(fresh), det(none), atol=1e-5)
+    assert not torch.allclose(det(with_memory), det(fresh), atol=1e-5)
+
+
+def test_anchors_from_a_record_and_defaults() -> None:
+    class Record:
+        detection = np.stack([np.arange(10.0), np.zeros(10), np.full(10, 0.8)], -1)
+        map = np.zeros((3, MAP_POINTS, 2))
+
+    box = detection_anchors(Record(), 4)
+    assert box.shape == (4, 11) and box[:, 0].tolist() == [0.0, 3.0, 6.0, 9.0]
+    assert box[:, 4].exp().allclose(torch.tensor(4.5))  # LOG_L
+    assert detection_anchors(None, 7).shape == (7, 11)
+    assert map_anchors(Record(), 5).shape == (5, MAP_POINTS * 2)
+    assert map_anchors(None, 5).shape == (5, MAP_POINTS * 2)
+    cfg = get_config("paper-camera").camera
+    assert map_heights(cfg) == (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+
+@pytest.mark.parametrize("name", ["tiny-camera", "paper-camera"])
+def test_camera_presets_round_trip(name: str) -> None:
+    cfg = get_config(name)
+    again = ExperimentConfig.from_json(cfg.to_json())
+    assert again == cfg and json.loads(again.to_json()) == cfg.to_dict()
+    assert cfg.mode == "camera"
+
+
+def test_camera_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="stage"):
+        tiny_cfg(stage=3)
+    with pytest.raises(ValueError, match="num_layers"):
+        tiny_cfg(num_layers=1)
+    with pytest.raises(ValueError, match="no images"):
+        build_model(tiny_cfg())(collate([empty_frame("a")]))
+
+
+def test_presets_sizes() -> None:
+    tiny, paper = get_config("tiny-camera").camera, get_config("paper-camera").camera
+    assert (tiny.depth, tiny.det_queries, tiny.map_queries) == (18, 100, 20)
+    assert tiny.image_height * tiny.image_width <= 128 * 352
+    assert (paper.depth, paper.embed_dims, paper.det_queries, paper.map_queries) == (50, 256, 900, 100)
+    assert (paper.image_height, paper.image_width, paper.num_layers) == (256, 704, 6)
+
+
+@pytest.mark.slow
+def test_paper_preset_builds_and_runs_one_forward_on_cpu() -> None:
+    torch.manual_seed(0)
+    cfg = get_config("paper-camera")
+    model = build_model(cfg).eval()
+    assert isinstance(model, CameraGameAD) and isinstance(model.encoder, SparsePerception)
+    rng = np.random.default_rng(0)
+    frame = random_frame(rng, "p", 0, 6, 4, cameras=True, image_size=(cfg.camera.image_height, cfg.camera.image_width))
+    assert isinstance(frame.cameras, CameraSet)
+    batch = collate([frame])
+    with torch.no_grad():
+        out, memory = model(batch)
+    assert out.plan.shape == (1, PLAN_STEPS, 2) and torch.isfinite(out.plan).all()
+    assert out.perception.detection.feature.shape == (1, 900, 256)
+    assert out.perception.map.last.anchor.shape == (1, 100, MAP_POINTS * 2)
+    assert memory.perception.detection.feature.shape == (1, 600, 256)
