@@ -1,0 +1,309 @@
+"""Closed-loop scores per episode and their bootstrap aggregates (Bench2Drive-style, REFERENCE section 4, adapted).
+
+Per episode (one seeded drive in the world):
+
+- route completion RC (%): share of the route goal driven.
+- infractions and their penalties (Bench2Drive weights): collision with a pedestrian x0.5, a vehicle x0.6, a static
+  object x0.65; time-out (the episode ran out of keyframes before the route was completed; Bench2Drive's scenario
+  time-out) x0.7; off-road driving x (1 - off-road % / 100), where off-road % is the share of the driven distance
+  spent off every lane (the World's `off_road` flag, our stand-in for Bench2Drive's off-route share). The world has no
+  red lights, stop signs or emergency vehicles, so those penalties never apply. An episode ends at its first
+  collision (the World stops there), so at most one collision penalty applies.
+- driving score DS = RC x product of penalties (Bench2Drive; the benchmark DS is the mean over episodes).
+- success: the route was completed with no infraction (no collision, no time-out, never off-road).
+- efficiency (%): mean over keyframes of ego speed / mean speed of the moving vehicles within `efficiency_radius`
+  x 100 (keyframes with no such vehicle, or one slower than `min_traffic_speed`, are skipped; NaN if none is left).
+- comfort (%): share of `comfort_window`-second segments of the ego's sim-rate drive whose Savitzky-Golay smoothed
+  longitudinal acceleration, lateral acceleration, longitudinal jerk, jerk magnitude, yaw rate and yaw acceleration
+  all stay inside nuPlan's comfort bounds (which Bench2Drive adopts): lon. acc. in [-4.05, 2.40] m/s^2,
+  |lat. acc.| <= 4.89 m/s^2, |lon. jerk| <= 4.13 m/s^3, |jerk| <= 8.37 m/s^3, |yaw rate| <= 0.95 rad/s,
+  |yaw acc.| <= 1.93 rad/s^2. Bench2Drive uses 20-frame (1 s at 20 Hz) segments; we use 1 s at the world's sim rate.
+- minimum TTC (s): min over keyframes and agents in range of geometry.time_to_collision (centre points, capped 8 s).
+- PRE (%): the open-loop PRE (metrics.planning.risk_exposure, paper eq. Phi) evaluated on the DRIVEN path: at each
+  keyframe, the ego's next 6 actual positions against the agents' actual future boxes, averaged over valid steps.
+
+Aggregates: mean over episodes with a seeded percentile-bootstrap 95 % confidence interval (episodes resampled with
+replacement); rates (collision, success, ...) are means of 0/1 values in %.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+PENALTIES: dict[str, float] = {"pedestrian": 0.5, "vehicle": 0.6, "static": 0.65, "timeout": 0.7}
+"""Bench2Drive's multiplicative penalties per infraction (the ones the world can produce)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ComfortBounds:
+    """nuPlan's comfort bounds (adopted by Bench2Drive) and how the drive is smoothed and cut into segments.
+
+    Attributes:
+        min_lon_accel: m/s^2 (nuPlan -4.05).
+        max_lon_accel: m/s^2 (nuPlan 2.40).
+        max_abs_lat_accel: m/s^2 (nuPlan 4.89).
+        max_abs_lon_jerk: m/s^3 (nuPlan 4.13).
+        max_abs_mag_jerk: m/s^3 (nuPlan 8.37).
+        max_abs_yaw_rate: rad/s (nuPlan 0.95).
+        max_abs_yaw_accel: rad/s^2 (nuPlan 1.93).
+        window: Savitzky-Golay window in samples (odd; shrunk to the series length), polynomial order 2.
+        segment: seconds per comfort segment (Bench2Drive: 20 frames at 20 Hz = 1 s).
+    """
+
+    min_lon_accel: float = -4.05
+    max_lon_accel: float = 2.40
+    max_abs_lat_accel: float = 4.89
+    max_abs_lon_jerk: float = 4.13
+    max_abs_mag_jerk: float = 8.37
+    max_abs_yaw_rate: float = 0.95
+    max_abs_yaw_accel: float = 1.93
+    window: int = 7
+    segment: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoreConfig:
+    """Parameters of the per-episode scores; stored with every summary.
+
+    Attributes:
+        comfort: comfort bounds and smoothing.
+        efficiency_radius: vehicles within this many metres of the ego count as surrounding traffic.
+        min_traffic_speed: keyframes whose surrounding traffic is slower than this (m/s) are skipped for efficiency.
+        completion_tolerance: a route with RC >= 100 - this (%) counts as completed.
+    """
+
+    comfort: ComfortBounds = ComfortBounds()
+    efficiency_radius: float = 30.0
+    min_traffic_speed: float = 0.5
+    completion_tolerance: float = 1e-6
+
+
+@dataclasses.dataclass
+class EpisodeTrace:
+    """What a closed-loop episode leaves behind, the input of `score_episode` (canonical global frame).
+
+    Attributes:
+        route_completion: fraction of the route goal driven, [0, 1].
+        collided_with: None, or the infraction class of the first collision ("vehicle", "static", "pedestrian").
+        timed_out: the episode ran out of keyframes before completing the route.
+        ego_states: (S, 4) x, y, yaw, speed at the sim rate, the start included (controller.StateIndex layout).
+        sim_dt: seconds between ego_states rows.
+        keyframe_speed: (K,) ego speed at each keyframe.
+        traffic_speed: (K,) mean speed of the surrounding vehicles at each keyframe, NaN where there is none.
+        off_road: (K,) whether the ego was off every lane at each keyframe.
+        step_distance: (K,) metres driven in the keyframe interval ending at each keyframe (0 for the first).
+        min_ttc: (K,) min TTC over agents in range at each keyframe (TTC_MAX where there is none).
+        risk: (K, T) PRE's Phi along the driven path at each keyframe's next T steps.
+        risk_mask: (K, T) bool, valid Phi entries.
+    """
+
+    route_completion: float
+    collided_with: str | None
+    timed_out: bool
+    ego_states: np.ndarray
+    sim_dt: float
+    keyframe_speed: np.ndarray
+    traffic_speed: np.ndarray
+    off_road: np.ndarray
+    step_distance: np.ndarray
+    min_ttc: np.ndarray
+    risk: np.ndarray
+    risk_mask: np.ndarray
+
+    def validate(self) -> EpisodeTrace:
+        """Check shapes and values; raise ValueError naming the field."""
+        if not 0.0 <= self.route_completion <= 1.0 + 1e-9:
+            raise ValueError(
+                f"EpisodeTrace.route_completion: expected a fraction in [0, 1], got {self.route_completion}"
+            )
+        if self.collided_with is not None and self.collided_with not in PENALTIES:
+            raise ValueError(
+                f"EpisodeTrace.collided_with: expected None or one of {list(PENALTIES)}, got {self.collided_with!r}"
+            )
+        if self.ego_states.ndim != 2 or self.ego_states.shape[1] != 4:
+            raise ValueError(f"EpisodeTrace.ego_states: expected (S, 4), got {self.ego_states.shape}")
+        k = len(self.keyframe_speed)
+        for name in ("traffic_speed", "off_road", "step_distance", "min_ttc"):
+            if len(getattr(self, name)) != k:
+                raise ValueError(
+                    f"EpisodeTrace.{name}: expected length {k} (keyframes), got {len(getattr(self, name))}"
+                )
+        if self.risk.shape != self.risk_mask.shape or (self.risk.size and self.risk.shape[0] != k):
+            raise ValueError(f"EpisodeTrace.risk/risk_mask: expected (K={k}, T) each, got {self.risk.shape}")
+        return self
+
+
+# --- per-episode scores -------------------------------------------------------------------------------------------
+
+
+def off_road_percent(trace: EpisodeTrace) -> float:
+    """Share (%) of the driven distance spent off-road; a keyframe interval counts as off-road when it ends off-road."""
+    total = float(np.sum(trace.step_distance))
+    if total <= 1e-9:
+        return 100.0 * float(np.mean(trace.off_road)) if len(trace.off_road) else 0.0
+    return 100.0 * float(np.sum(trace.step_distance * trace.off_road)) / total
+
+
+def driving_score(
+    route_completion_pct: float, collided_with: str | None, timed_out: bool, off_road_pct: float
+) -> float:
+    """DS = RC x product of penalties (Bench2Drive, adapted: see the module docstring)."""
+    penalty = 1.0
+    if collided_with is not None:
+        penalty *= PENALTIES[collided_with]
+    if timed_out:
+        penalty *= PENALTIES["timeout"]
+    penalty *= 1.0 - off_road_pct / 100.0
+    return route_completion_pct * penalty
+
+
+def efficiency(trace: EpisodeTrace, cfg: ScoreConfig) -> float:
+    """Mean ego speed / surrounding traffic speed x 100 over keyframes with moving traffic; NaN if there is none."""
+    traffic = np.asarray(trace.traffic_speed, dtype=np.float64)
+    valid = np.isfinite(traffic) & (traffic >= cfg.min_traffic_speed)
+    if not valid.any():
+        return math.nan
+    return 100.0 * float(np.mean(np.asarray(trace.keyframe_speed)[valid] / traffic[valid]))
+
+
+def comfort_signals(states: np.ndarray, dt: float, window: int) -> dict[str, np.ndarray]:
+    """Smoothed lon./lat. acceleration, lon. jerk, jerk magnitude, yaw rate, yaw acceleration (each (S,)).
+
+    Savitzky-Golay (order 2) derivatives: of the speed (lon. acceleration and jerk), of the unwrapped yaw (yaw rate and
+    acceleration; lateral acceleration = speed x yaw rate) and of the velocity vector (jerk magnitude). Needs S >= 3.
+    """
+    n = len(states)
+    win = min(window if window % 2 else window + 1, n if n % 2 else n - 1)
+    yaw, speed = np.unwrap(states[:, 2]), states[:, 3]
+    velocity = np.stack([np.cos(yaw), np.sin(yaw)], -1) * speed[:, None]  # (S, 2)
+    smooth = lambda x, d: savgol_filter(x, win, 2, deriv=d, delta=dt, axis=0, mode="interp")  # noqa: E731
+    yaw_rate = smooth(yaw, 1)
+    return {
+        "lon_accel": smooth(speed, 1),
+        "lat_accel": speed * yaw_rate,
+        "lon_jerk": smooth(speed, 2),
+        "mag_jerk": np.linalg.norm(smooth(velocity, 2), axis=-1),
+        "yaw_rate": yaw_rate,
+        "yaw_accel": smooth(yaw, 2),
+    }
+
+
+def comfortable_samples(signals: Mapping[str, np.ndarray], bounds: ComfortBounds) -> np.ndarray:
+    """(S,) bool: every smoothed signal inside its bound at that sample."""
+    return (
+        (signals["lon_accel"] >= bounds.min_lon_accel)
+        & (signals["lon_accel"] <= bounds.max_lon_accel)
+        & (np.abs(signals["lat_accel"]) <= bounds.max_abs_lat_accel)
+        & (np.abs(signals["lon_jerk"]) <= bounds.max_abs_lon_jerk)
+        & (signals["mag_jerk"] <= bounds.max_abs_mag_jerk)
+        & (np.abs(signals["yaw_rate"]) <= bounds.max_abs_yaw_rate)
+        & (np.abs(signals["yaw_accel"]) <= bounds.max_abs_yaw_accel)
+    )
+
+
+def comfort(states: np.ndarray, dt: float, bounds: ComfortBounds) -> float:
+    """Share (%) of `bounds.segment`-second segments whose samples are all comfortable; NaN under 3 samples."""
+    states = np.asarray(states, dtype=np.float64)
+    if len(states) < 3:
+        return math.nan
+    ok = comfortable_samples(comfort_signals(states, dt, bounds.window), bounds)
+    size = max(1, round(bounds.segment / dt))
+    segments = [ok[i : i + size].all() for i in range(0, len(ok), size)]
+    return 100.0 * float(np.mean(segments))
+
+
+def pre_percent(trace: EpisodeTrace) -> float:
+    """PRE (%) along the driven path: mean of the valid Phi entries (NaN if none)."""
+    mask = np.asarray(trace.risk_mask, dtype=bool)
+    return 100.0 * float(np.asarray(trace.risk)[mask].mean()) if mask.any() else math.nan
+
+
+def score_episode(trace: EpisodeTrace, cfg: ScoreConfig = ScoreConfig()) -> dict[str, Any]:
+    """Every per-episode score of a trace (see the module docstring), as a JSON-ready dict."""
+    trace.validate()
+    rc = 100.0 * float(np.clip(trace.route_completion, 0.0, 1.0))
+    off_pct = off_road_percent(trace)
+    completed = rc >= 100.0 - cfg.completion_tolerance
+    infraction = trace.collided_with is not None or trace.timed_out or off_pct > 0.0
+    return {
+        "route_completion": rc,
+        "driving_score": driving_score(rc, trace.collided_with, trace.timed_out, off_pct),
+        "success": float(completed and not infraction),
+        "collision": float(trace.collided_with is not None),
+        "collided_with": trace.collided_with,
+        "collision_vehicle": float(trace.collided_with == "vehicle"),
+        "collision_static": float(trace.collided_with == "static"),
+        "timeout": float(trace.timed_out),
+        "off_road_pct": off_pct,
+        "off_road": float(off_pct > 0.0),
+        "efficiency": efficiency(trace, cfg),
+        "comfort": comfort(trace.ego_states, trace.sim_dt, cfg.comfort),
+        "min_ttc": float(np.min(trace.min_ttc)) if len(trace.min_ttc) else math.nan,
+        "pre": pre_percent(trace),
+        "keyframes": len(trace.keyframe_speed),
+    }
+
+
+# --- aggregation --------------------------------------------------------------------------------------------------
+
+SUMMARY_SCORES: tuple[tuple[str, str, float], ...] = (
+    ("driving_score", "DS", 1.0),
+    ("route_completion", "RC %", 1.0),
+    ("success", "success %", 100.0),
+    ("collision", "collision %", 100.0),
+    ("collision_vehicle", "veh. coll. %", 100.0),
+    ("collision_static", "static coll. %", 100.0),
+    ("timeout", "time-out %", 100.0),
+    ("off_road", "off-road ep. %", 100.0),
+    ("off_road_pct", "off-road dist. %", 1.0),
+    ("efficiency", "efficiency", 1.0),
+    ("comfort", "comfort %", 1.0),
+    ("min_ttc", "min TTC s", 1.0),
+    ("pre", "PRE %", 1.0),
+)
+"""(episode key, table label, scale): the scores `aggregate` summarises; 0/1 keys become rates in %."""
+
+
+def bootstrap_ci(
+    values: Sequence[float], resamples: int = 1000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float, float]:
+    """(mean, low, high): percentile bootstrap of the mean over the finite values; NaNs when there are none."""
+    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(1)  # (resamples,)
+    alpha = (1.0 - level) / 2.0
+    return float(x.mean()), float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
+
+
+def aggregate(episodes: Sequence[Mapping[str, Any]], resamples: int = 1000, seed: int = 0) -> dict[str, Any]:
+    """Mean and bootstrap 95 % CI per score over the finished (status "ok") episodes; failures are counted apart."""
+    ok = [e for e in episodes if e.get("status") == "ok"]
+    out: dict[str, Any] = {"episodes": len(ok), "failed": len(episodes) - len(ok), "scores": {}}
+    for key, label, scale in SUMMARY_SCORES:
+        values = [None if e.get(key) is None else float(e[key]) * scale for e in ok]
+        mean, low, high = bootstrap_ci(values, resamples, seed)
+        n = sum(v is not None and np.isfinite(v) for v in values)
+        out["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high, "n": n}
+    return out
+
+
+def format_summary(summary: Mapping[str, Any], title: str = "") -> str:
+    """A plain-text table: one row per score with its mean and 95 % CI."""
+    lines = [title] if title else []
+    lines.append(f"episodes {summary['episodes']} (failed {summary['failed']})")
+    lines.append(f"{'score':<18}{'mean':>9}  {'95 % CI':>19}  {'n':>4}")
+    for _, row in summary["scores"].items():
+        if row["n"] == 0:
+            lines.append(f"{row['label']:<18}{'-':>9}  {'-':>19}  {0:>4}")
+            continue
+        ci = f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
+        lines.append(f"{row['label']:<18}{row['mean']:>9.2f}  {ci:>19}  {row['n']:>4}")
+    return "\n".join(lines)

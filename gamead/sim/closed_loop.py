@@ -1,0 +1,429 @@
+"""Closed-loop driving: any planner drives seeded episodes of the world, re-planning at 2 Hz, traffic reacting.
+
+One episode: `world.reset(seed)`, then every keyframe (0.5 s) the planner sees the observation Frame and returns a
+plan; the ego drives it for one keyframe (exactly, or through Bench2Drive's PID controller and a kinematic bicycle:
+`controller.py`) while highway-env's IDM/MOBIL traffic reacts; the World stops at a collision, at route completion
+or when its keyframes run out (time-out). The drive is scored by gamead.metrics.closed_loop.
+
+Runs stream one JSON line per episode to `OUT/episodes_<tag>_<family>[_<ego>][.shard<i>of<n>].jsonl` (flushed and
+fsynced per line), so a crash loses nothing and a re-run skips the episodes already there; an episode whose simulator
+or planner raises is recorded with status "failed" and its error, and the run goes on. The summary (mean and
+bootstrap 95 % CI per score over every finished episode of the run, all shards) goes to
+`OUT/closed_loop_<tag>_<family>[_<ego>].json` (atomic). `<ego>` is left out for the default ego.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+import traceback
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gamead import geometry
+from gamead.data import world as world_lib
+from gamead.data.world import EgoIndex, Snapshot, World
+from gamead.io import write_json
+from gamead.metrics import closed_loop as scores
+from gamead.metrics.planning import PlanningMetricParams, risk_exposure
+from gamead.sim import controller as ctl
+from gamead.sim.planners import Planner, PlannerFactory, planner_factory, planner_tag
+from gamead.types import AGENT_CLASSES, KEYFRAME_DT, PLAN_STEPS
+
+DEFAULT_EGO = "exact"
+"""The ego used when none is named (the World's own plan-following ego)."""
+STATIC_CLASSES = frozenset({AGENT_CLASSES.index("barrier"), AGENT_CLASSES.index("traffic_cone")})
+PEDESTRIAN_CLASSES = frozenset({AGENT_CLASSES.index("pedestrian")})
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopConfig:
+    """One closed-loop run: a planner on a family, episodes with seeds seed, seed + 1, ...
+
+    Attributes:
+        planner: "expert", "cv", "idm" or a checkpoint path.
+        family: world scenario family (world.FAMILIES).
+        out: directory for the episode JSONL files and the summary.
+        episodes: number of episodes (seeds seed ... seed + episodes - 1).
+        seed: seed of the first episode.
+        ego: "exact" (follow the plan exactly) or "pid" (Bench2Drive PID control + kinematic bicycle).
+        shard: (i, n): run only the episodes whose index j has j % n == i (0 <= i < n).
+        world_overrides: WorldConfig fields to replace (e.g. episode_keyframes for short tests).
+        controller: the PID controller and bicycle (ego "pid").
+        score: per-episode score parameters.
+        ttc_range: agents within this many metres (|x| and |y|, ego frame) count for minimum TTC and PRE.
+        bootstrap_resamples: resamples of the bootstrap confidence intervals.
+        bootstrap_seed: seed of the bootstrap.
+    """
+
+    planner: str
+    family: str
+    out: str
+    episodes: int = 100
+    seed: int = 0
+    ego: str = DEFAULT_EGO
+    shard: tuple[int, int] = (0, 1)
+    world_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    controller: ctl.ControllerConfig = dataclasses.field(default_factory=ctl.ControllerConfig)
+    score: scores.ScoreConfig = dataclasses.field(default_factory=scores.ScoreConfig)
+    ttc_range: float = 50.0
+    bootstrap_resamples: int = 1000
+    bootstrap_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.ego not in ctl.EGO_MODELS:
+            raise ValueError(f"ClosedLoopConfig.ego: expected one of {ctl.EGO_MODELS}, got {self.ego!r}")
+        if self.family not in world_lib.FAMILIES:
+            raise ValueError(f"ClosedLoopConfig.family: expected one of {world_lib.FAMILIES}, got {self.family!r}")
+        i, n = self.shard
+        if not (n >= 1 and 0 <= i < n):
+            raise ValueError(f"ClosedLoopConfig.shard: expected (i, n) with 0 <= i < n, got {self.shard}")
+        if self.episodes < 0:
+            raise ValueError(f"ClosedLoopConfig.episodes: expected >= 0, got {self.episodes}")
+
+    @property
+    def stem(self) -> str:
+        """<tag>_<family>[_<ego>]: the run's name in file names."""
+        ego = "" if self.ego == DEFAULT_EGO else f"_{self.ego}"
+        return f"{planner_tag(self.planner)}_{self.family}{ego}"
+
+    @property
+    def episode_file(self) -> Path:
+        i, n = self.shard
+        shard = "" if n == 1 else f".shard{i}of{n}"
+        return Path(self.out) / f"episodes_{self.stem}{shard}.jsonl"
+
+    @property
+    def summary_file(self) -> Path:
+        return Path(self.out) / f"closed_loop_{self.stem}.json"
+
+    def seeds(self) -> list[int]:
+        """This shard's episode seeds."""
+        i, n = self.shard
+        return [self.seed + j for j in range(self.episodes) if j % n == i]
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'i/n' -> (i, n), 0 <= i < n; a clear error otherwise."""
+    try:
+        i, n = (int(part) for part in text.split("/"))
+    except ValueError as err:
+        raise ValueError(f"--shard: expected i/n with integers 0 <= i < n, got {text!r}") from err
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard: expected i/n with 0 <= i < n, got {text!r}")
+    return i, n
+
+
+# --- the world with a selectable ego ------------------------------------------------------------------------------
+
+
+class ClosedLoopWorld(World):
+    """The World with a selectable ego ("exact" or "pid") that also records the ego's sim-rate states.
+
+    "exact" keeps World's own plan-following script. "pid" drives the plan with controller.follow_plan (Bench2Drive
+    PID + kinematic bicycle) from the ego's current speed; the controller's PID windows carry over between keyframes
+    and reset with the episode. `sim_states` holds the ego's (x, y, yaw, speed) in the canonical global frame at every
+    simulation step, the start included.
+
+    Note: this overrides World._script_from_plan (the World has no public hook for the ego's motion yet).
+    """
+
+    def __init__(
+        self, config: world_lib.WorldConfig, ego: str = DEFAULT_EGO, controller: ctl.ControllerConfig | None = None
+    ):
+        super().__init__(config)
+        if ego not in ctl.EGO_MODELS:
+            raise ValueError(f"ego: expected one of {ctl.EGO_MODELS}, got {ego!r}")
+        self.ego_model = ego
+        self.controller = controller or ctl.ControllerConfig()
+        self.controller_state = ctl.ControllerState()
+        self.sim_states: list[np.ndarray] = []
+
+    def reset(self, seed: int):
+        frame = super().reset(seed)
+        self.controller_state = ctl.ControllerState()
+        self.sim_states = [self._ego_state()]
+        return frame
+
+    def _ego_state(self) -> np.ndarray:
+        pose = self.ego_pose()
+        return np.array([pose[0], pose[1], pose[2], float(self.ego.speed)])
+
+    def _script_from_plan(self, plan: np.ndarray) -> np.ndarray:
+        if self.ego_model == "exact":
+            script = super()._script_from_plan(plan)
+        else:
+            script = self._pid_script(plan)
+        xy = world_lib.he_to_global(script[:, :2])
+        yaw = world_lib.he_heading_to_yaw(script[:, 2])
+        self.sim_states.extend(np.concatenate([xy, yaw[:, None], script[:, 3:4]], 1))
+        return script
+
+    def _pid_script(self, plan: np.ndarray) -> np.ndarray:
+        """Per-substep states (S, 4) (highway-env frame) of the PID + bicycle ego driving `plan` for one keyframe."""
+        dt = 1.0 / self.config.sim_hz
+        local, self.controller_state = ctl.follow_plan(
+            self.controller, self.controller_state, plan, float(self.ego.speed), KEYFRAME_DT, dt
+        )
+        pose = self.ego_pose()
+        xy = world_lib.global_to_he(geometry.from_frame(local[:, :2], pose))
+        heading = world_lib.yaw_to_he_heading(local[:, ctl.StateIndex.YAW] + pose[2])
+        return np.concatenate([xy, heading[:, None], local[:, ctl.StateIndex.SPEED, None]], 1)
+
+
+# --- what the world does not expose: derived from its public state ------------------------------------------------
+
+
+def world_value(world: World, name: str) -> Any:
+    """A World fact that is a property or a method (`done`, `route_completion`), read either way."""
+    value = getattr(world, name)
+    return value() if callable(value) else value
+
+
+def crashed_flags(world: World) -> dict[int, bool]:
+    """{id(road user): crashed} for every other vehicle and object (to find the new collision partner after a step)."""
+    return {id(v): bool(getattr(v, "crashed", False)) for v in _others(world)}
+
+
+def _others(world: World) -> list:
+    return [v for v in world.road.vehicles + world.road.objects if v is not world.ego]
+
+
+def collision_class(world: World, before: Mapping[int, bool]) -> str:
+    """Infraction class of the ego's collision: the road user that became crashed this step, nearest first."""
+    fresh = [v for v in _others(world) if getattr(v, "crashed", False) and not before.get(id(v), False)]
+    candidates = fresh or _others(world)
+    if not candidates:
+        return "vehicle"
+    partner = min(candidates, key=lambda v: float(np.linalg.norm(v.position - world.ego.position)))
+    cls = getattr(partner, "agent_class", None)
+    if cls in STATIC_CLASSES or partner.__class__.__name__ == "Obstacle":
+        return "static"
+    if cls in PEDESTRIAN_CLASSES:
+        return "pedestrian"
+    return "vehicle"
+
+
+def traffic_speed(snap: Snapshot, radius: float) -> float:
+    """Mean speed of the moving-class road users (not static) within `radius` m of the ego; NaN if none."""
+    ego_xy = snap.ego[[EgoIndex.X, EgoIndex.Y]]
+    near = np.linalg.norm(snap.agent_pose[:, :2] - ego_xy, axis=1) <= radius
+    moving = ~np.isin(snap.agent_class, list(STATIC_CLASSES))
+    keep = near & moving
+    return float(np.linalg.norm(snap.agent_velocity[keep], axis=1).mean()) if keep.any() else math.nan
+
+
+def min_ttc(snap: Snapshot, rng: float) -> float:
+    """Min over agents within the perception square of geometry.time_to_collision (centres); TTC_MAX if none."""
+    pose = snap.ego[[EgoIndex.X, EgoIndex.Y, EgoIndex.YAW]]
+    xy = geometry.to_frame(snap.agent_pose[:, :2], pose)
+    keep = (np.abs(xy[:, 0]) <= rng) & (np.abs(xy[:, 1]) <= rng)
+    if not keep.any():
+        return geometry.TTC_MAX
+    p_rel = torch.as_tensor(snap.agent_pose[keep, :2] - pose[:2])
+    v_rel = torch.as_tensor(snap.agent_velocity[keep] - snap.ego[[EgoIndex.VX, EgoIndex.VY]])
+    return float(geometry.time_to_collision(p_rel, v_rel).min())
+
+
+def driven_risk(log: Sequence[Snapshot], rng: float, params: PlanningMetricParams) -> tuple[np.ndarray, np.ndarray]:
+    """PRE's Phi (K, T) along the driven path and its mask: at keyframe k, the ego's actual positions at k+1..k+T
+    against every agent present then within the perception square of frame k (metrics.planning.risk_exposure)."""
+    k_total = len(log)
+    traj = np.zeros((k_total, PLAN_STEPS, 2))
+    mask = np.zeros((k_total, PLAN_STEPS), dtype=bool)
+    per_step = [[] for _ in range(PLAN_STEPS)]
+    for k in range(k_total):
+        pose = log[k].ego[[EgoIndex.X, EgoIndex.Y, EgoIndex.YAW]]
+        for t in range(PLAN_STEPS):
+            j = min(k + 1 + t, k_total - 1)
+            mask[k, t] = k + 1 + t < k_total
+            traj[k, t] = geometry.to_frame(log[j].ego[[EgoIndex.X, EgoIndex.Y]], pose)
+            xy = geometry.to_frame(log[j].agent_pose[:, :2], pose)
+            keep = (np.abs(xy[:, 0]) <= rng) & (np.abs(xy[:, 1]) <= rng) & mask[k, t]
+            per_step[t].append((xy[keep], geometry.rotate(log[j].agent_velocity[keep], -pose[2])))
+    n = max((len(xy) for step in per_step for xy, _ in step), default=0)
+    boxes = np.zeros((k_total, PLAN_STEPS, n, 2))
+    vel = np.zeros((k_total, PLAN_STEPS, n, 2))
+    box_mask = np.zeros((k_total, PLAN_STEPS, n), dtype=bool)
+    for t, step in enumerate(per_step):
+        for k, (xy, v) in enumerate(step):
+            boxes[k, t, : len(xy)], vel[k, t, : len(xy)], box_mask[k, t, : len(xy)] = xy, v, True
+    f = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    phi = risk_exposure(f(traj), f(boxes), torch.as_tensor(box_mask), f(vel), params)  # (K, T)
+    return phi.numpy(), mask
+
+
+# --- one episode --------------------------------------------------------------------------------------------------
+
+
+def run_episode(world: ClosedLoopWorld, planner: Planner, seed: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Drive one seeded episode and score it. Returns the scores plus the episode's facts (JSON-ready)."""
+    start = time.perf_counter()
+    frame = world.reset(seed)
+    planner.reset(seed)
+    off_road, collided_with = [bool(world.off_road)], None
+    while not world_value(world, "done"):
+        plan = np.asarray(planner.plan(frame), dtype=np.float64)
+        before = crashed_flags(world)
+        frame = world.step(plan)
+        off_road.append(bool(world.off_road))
+        if world.collided and collided_with is None:
+            collided_with = collision_class(world, before)
+    trace = episode_trace(world, off_road, collided_with, cfg)
+    record = scores.score_episode(trace, cfg.score)
+    record.update(seconds=time.perf_counter() - start, sim_seconds=world.time)
+    return record
+
+
+def episode_trace(
+    world: ClosedLoopWorld, off_road: Sequence[bool], collided_with: str | None, cfg: ClosedLoopConfig
+) -> scores.EpisodeTrace:
+    """The EpisodeTrace of a finished episode, from the world's log and sim-rate ego states."""
+    log = world.log
+    ego_xy = np.stack([s.ego[[EgoIndex.X, EgoIndex.Y]] for s in log])  # (K, 2)
+    step = np.concatenate([[0.0], np.linalg.norm(np.diff(ego_xy, axis=0), axis=1)])
+    completion = float(world_value(world, "route_completion"))
+    completed = completion >= 1.0
+    risk, risk_mask = driven_risk(log, cfg.ttc_range, PlanningMetricParams())
+    return scores.EpisodeTrace(
+        route_completion=completion,
+        collided_with=collided_with,
+        timed_out=bool(not world.collided and not completed),
+        ego_states=np.stack(world.sim_states),
+        sim_dt=1.0 / world.config.sim_hz,
+        keyframe_speed=np.array([np.linalg.norm(s.ego[[EgoIndex.VX, EgoIndex.VY]]) for s in log]),
+        traffic_speed=np.array([traffic_speed(s, cfg.score.efficiency_radius) for s in log]),
+        off_road=np.asarray(off_road, dtype=bool),
+        step_distance=step,
+        min_ttc=np.array([min_ttc(s, cfg.ttc_range) for s in log]),
+        risk=risk,
+        risk_mask=risk_mask,
+    )
+
+
+# --- runs: JSONL streaming, resume, shards, summary ---------------------------------------------------------------
+
+
+def read_episodes(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The complete JSON lines of an episode file ([] if missing). A torn last line (a crash mid-write) is dropped
+    and the file rewritten without it, so that appending goes on cleanly."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    good, torn = [], False
+    for line in path.read_text().splitlines():
+        try:
+            good.append(json.loads(line))
+        except json.JSONDecodeError:
+            torn = True
+    if torn:
+        from gamead.io import atomic_open
+
+        with atomic_open(path, "w") as handle:
+            handle.writelines(json.dumps(e) + "\n" for e in good)
+    return good
+
+
+def append_episode(path: str | os.PathLike, record: Mapping[str, Any]) -> None:
+    """Append one JSON line and flush it to disk (fsync) before returning."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps(_json_ready(record), allow_nan=False)
+    with open(path, "a") as handle:
+        handle.write(line + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def _json_ready(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _json_ready(obj.item())
+    return obj
+
+
+def run_files(cfg: ClosedLoopConfig) -> list[Path]:
+    """Every episode file of this run in cfg.out (all shards)."""
+    return sorted(Path(cfg.out).glob(f"episodes_{cfg.stem}.jsonl")) + sorted(
+        Path(cfg.out).glob(f"episodes_{cfg.stem}.shard*of*.jsonl")
+    )
+
+
+def finished_episodes(cfg: ClosedLoopConfig) -> dict[int, dict[str, Any]]:
+    """{seed: record} of the episodes already in this run's files (any shard), last record per seed."""
+    out: dict[int, dict[str, Any]] = {}
+    for path in run_files(cfg):
+        for record in read_episodes(path):
+            out[int(record["seed"])] = record
+    return out
+
+
+def safe_episode(world: ClosedLoopWorld, planner: Planner, seed: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """run_episode, with any exception recorded as a failed episode (status "failed", the error and its origin)."""
+    meta = {"seed": seed, "family": cfg.family, "planner": planner_tag(cfg.planner), "ego": cfg.ego}
+    try:
+        return {**meta, "status": "ok", **run_episode(world, planner, seed, cfg)}
+    except Exception as err:  # a failing episode is data; the run goes on
+        origin = traceback.extract_tb(err.__traceback__)[-1]
+        where = f"{Path(origin.filename).name}:{origin.lineno}"
+        return {**meta, "status": "failed", "error": f"{type(err).__name__}: {err}", "where": where}
+
+
+def run_closed_loop(
+    cfg: ClosedLoopConfig, progress: bool = True, factory: PlannerFactory | None = None
+) -> dict[str, Any]:
+    """Run this shard's unfinished episodes (streamed to JSONL), then write and return the run's summary."""
+    from tqdm import tqdm
+
+    done = finished_episodes(cfg)
+    todo = [s for s in cfg.seeds() if s not in done]
+    if todo:
+        world_cfg = world_lib.family_config(cfg.family, **dict(cfg.world_overrides))
+        world = ClosedLoopWorld(world_cfg, cfg.ego, cfg.controller)
+        factory = factory or planner_factory(cfg.planner)
+        planner = factory(world)
+        bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
+        for seed in bar:
+            record = safe_episode(world, planner, seed, cfg)
+            append_episode(cfg.episode_file, record)
+            if record["status"] == "ok":
+                bar.set_postfix(DS=f"{record['driving_score']:.0f}", col=int(record["collision"]))
+    return write_summary(cfg)
+
+
+def write_summary(cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Aggregate every finished episode of the run's seeds (all shards) into the summary file; returns it."""
+    wanted = set(range(cfg.seed, cfg.seed + cfg.episodes))
+    episodes = [e for s, e in sorted(finished_episodes(cfg).items()) if s in wanted]
+    summary = scores.aggregate(episodes, cfg.bootstrap_resamples, cfg.bootstrap_seed)
+    summary.update(
+        planner=cfg.planner,
+        family=cfg.family,
+        ego=cfg.ego,
+        seeds=[cfg.seed, cfg.seed + cfg.episodes - 1],
+        expected=cfg.episodes,
+        failures=[{"seed": e["seed"], "error": e.get("error")} for e in episodes if e.get("status") != "ok"],
+        score_config=dataclasses.asdict(cfg.score),
+        controller=dataclasses.asdict(cfg.controller) if cfg.ego == "pid" else None,
+        world_overrides=dict(cfg.world_overrides),
+        pre_params={"tau": geometry.RISK_TAU, "sigma": geometry.RISK_SIGMA},
+    )
+    write_json(summary, cfg.summary_file)
+    return summary
+
+
+def summaries_table(summaries: Iterable[Mapping[str, Any]]) -> str:
+    """One text table per summary (mean and 95 % CI per score)."""
+    return "\n\n".join(scores.format_summary(s, f"{s['planner']} / {s['family']} / ego {s['ego']}") for s in summaries)

@@ -1,0 +1,242 @@
+"""Planner adapters for closed-loop driving, all behind one small Protocol (`Planner`).
+
+A planner sees one observation `Frame` per keyframe (2 Hz) and returns a plan (PLAN_STEPS, 2) in the current ego
+frame (x forward, y left), the positions at +0.5 s ... +3 s. Privileged planners (the expert, IDM) also read the
+World they are bound to; `planner_factory(spec)` returns a function World -> Planner, so that a checkpoint is loaded
+once and bound to each episode's world.
+
+- `ExpertPlanner`: the privileged look-ahead expert of gamead.data.expert (the demonstrations' author).
+- `ConstantVelocityPlanner` ("cv"): keeps the current velocity (ego frame) for 3 s. Reads only the frame.
+- `IDMPlanner` ("idm"): follows the route's centreline with the Intelligent Driver Model behind the nearest agent on
+  the route ahead (highway-env's IDM constants), speed capped in curves; blind to crossing traffic until it is on the
+  route: the "plain IDM ego" of issue 3.
+- `CheckpointPlanner` (a .pt path): a trained object-mode model (`outputs, memory = model(batch, memory)`), its
+  temporal memory carried from keyframe to keyframe and reset at each episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from gamead import geometry
+from gamead.data import world as world_lib
+from gamead.types import EGO_LENGTH, KEYFRAME_DT, PLAN_STEPS, EgoStatusIndex, Frame
+
+BUILTIN_PLANNERS: tuple[str, ...] = ("expert", "cv", "idm")
+"""Planner names `planner_factory` knows besides checkpoint paths."""
+
+
+class Planner(Protocol):
+    """What closed-loop driving needs from a planner."""
+
+    def reset(self, seed: int) -> None:
+        """Start a new episode (clear any temporal state)."""
+
+    def plan(self, frame: Frame) -> np.ndarray:
+        """The plan (PLAN_STEPS, 2) in the frame's ego frame for the observation `frame`."""
+
+
+PlannerFactory = Callable[[world_lib.World], Planner]
+
+
+def plan_times() -> np.ndarray:
+    """(PLAN_STEPS,) seconds of the plan's waypoints: 0.5, 1.0, ..., 3.0."""
+    return KEYFRAME_DT * np.arange(1, PLAN_STEPS + 1)
+
+
+# --- frame-only baselines -----------------------------------------------------------------------------------------
+
+
+class ConstantVelocityPlanner:
+    """Keeps the ego's current velocity (frame.ego_status VEL_X, VEL_Y, ego frame) for the whole plan."""
+
+    def reset(self, seed: int) -> None:
+        """Stateless."""
+
+    def plan(self, frame: Frame) -> np.ndarray:
+        velocity = frame.ego_status[[EgoStatusIndex.VEL_X, EgoStatusIndex.VEL_Y]]
+        return plan_times()[:, None] * velocity[None, :]
+
+
+# --- privileged planners ------------------------------------------------------------------------------------------
+
+
+class ExpertPlanner:
+    """The privileged look-ahead expert (gamead.data.expert.Expert) driving the world it is bound to."""
+
+    def __init__(self, world: world_lib.World, config: Any | None = None) -> None:
+        from gamead.data.expert import Expert
+
+        self.world = world
+        self.expert = Expert(config)
+
+    def reset(self, seed: int) -> None:
+        self.expert.reset(self.world)
+
+    def plan(self, frame: Frame) -> np.ndarray:
+        return np.asarray(self.expert.plan(self.world), dtype=np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class IDMConfig:
+    """The Intelligent Driver Model along the route (highway-env's IDMVehicle constants).
+
+    Attributes:
+        max_acceleration: a, m/s^2 (highway-env COMFORT_ACC_MAX 3.0).
+        comfort_deceleration: b, m/s^2 (highway-env -COMFORT_ACC_MIN 5.0).
+        time_gap: T, s (highway-env TIME_WANTED 1.5).
+        min_gap: s0, bumper-to-bumper metres (highway-env DISTANCE_WANTED 5 m beyond the length).
+        delta: acceleration exponent (highway-env 4).
+        lateral_accel: the speed is capped at sqrt(lateral_accel / curvature) ahead (m/s^2).
+        corridor: an agent counts as on the route when its centre is within this many metres of the centreline.
+        lookahead: metres of route searched for a leader.
+        integration_dt: seconds per integration step of the roll-out.
+    """
+
+    max_acceleration: float = 3.0
+    comfort_deceleration: float = 5.0
+    time_gap: float = 1.5
+    min_gap: float = 5.0
+    delta: float = 4.0
+    lateral_accel: float = 3.0
+    corridor: float = 2.0
+    lookahead: float = 80.0
+    integration_dt: float = 0.1
+
+
+def idm_acceleration(cfg: IDMConfig, speed: float, target: float, gap: float, leader_speed: float) -> float:
+    """IDM: a [1 - (v / v0)^delta - (s* / s)^2], s* = s0 + v T + v (v - v_l) / (2 sqrt(a b)); gap = inf: free road."""
+    free = 1.0 - (max(speed, 0.0) / max(target, 1e-3)) ** cfg.delta
+    if not math.isfinite(gap):
+        return cfg.max_acceleration * free
+    closing = speed * (speed - leader_speed) / (2.0 * math.sqrt(cfg.max_acceleration * cfg.comfort_deceleration))
+    wanted = cfg.min_gap + max(0.0, speed * cfg.time_gap + closing)
+    return cfg.max_acceleration * (free - (wanted / max(gap, 1e-3)) ** 2)
+
+
+class IDMPlanner:
+    """Route-following IDM (privileged: reads the World's route); the leader comes from the frame's agents."""
+
+    def __init__(self, world: world_lib.World, config: IDMConfig = IDMConfig()) -> None:
+        self.world = world
+        self.config = config
+
+    def reset(self, seed: int) -> None:
+        """Stateless."""
+
+    def plan(self, frame: Frame) -> np.ndarray:
+        route = self.world.route
+        s0, _, _ = route.project(self.world.ego.position)
+        ahead = np.arange(0.0, self.config.lookahead + 1e-9, 1.0)
+        centre = geometry.to_frame(world_lib.he_to_global(route.interpolate(s0 + ahead)), frame.ego_pose)  # (L, 2)
+        gap, leader_speed = self._leader(frame, centre, ahead)
+        speed = float(np.linalg.norm(frame.ego_status[[EgoStatusIndex.VEL_X, EgoStatusIndex.VEL_Y]]))
+        s = self._rollout(speed, gap, leader_speed, self._speed_cap(route, s0))
+        return _interpolate_path(centre, ahead, s)
+
+    def _leader(self, frame: Frame, centre: np.ndarray, ahead: np.ndarray) -> tuple[float, float]:
+        """Bumper gap (m) to the nearest agent on the route ahead and its speed along the route (inf, 0 if none)."""
+        if frame.num_agents == 0:
+            return math.inf, 0.0
+        xy = frame.agent_boxes[:, :2]
+        d = np.linalg.norm(xy[:, None, :] - centre[None, :, :], axis=-1)  # (N, L)
+        nearest = d.argmin(1)
+        on_route = (d.min(1) <= self.config.corridor) & (nearest > 0)
+        if not on_route.any():
+            return math.inf, 0.0
+        tangent = np.gradient(centre, axis=0)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+        gaps = ahead[nearest] - (EGO_LENGTH + frame.agent_boxes[:, 3]) / 2.0
+        gaps = np.where(on_route, gaps, np.inf)
+        i = int(np.argmin(gaps))
+        leader_speed = float(np.dot(frame.agent_velocity[i], tangent[nearest[i]]))
+        return max(float(gaps[i]), 0.0), leader_speed
+
+    def _speed_cap(self, route: world_lib.Path, s0: float) -> Callable[[float], float]:
+        """Speed cap at metres ahead: the family's limit and the curvature limit, looked 10 m ahead."""
+        kappa = route.curvature()
+        limit = self.world.config.ego_speed_limit
+        cap = np.minimum(np.sqrt(self.config.lateral_accel / np.maximum(kappa, 1e-6)), limit)
+        return lambda s: float(np.interp(s0 + s + 10.0, route.s, cap))
+
+    def _rollout(self, speed: float, gap: float, leader_speed: float, cap: Callable[[float], float]) -> np.ndarray:
+        """Arc lengths (PLAN_STEPS,) driven at the plan times; the leader keeps its speed."""
+        cfg = self.config
+        per_step = round(KEYFRAME_DT / cfg.integration_dt)
+        dt = KEYFRAME_DT / per_step
+        s, v, out = 0.0, speed, []
+        for _ in range(PLAN_STEPS):
+            for _ in range(per_step):
+                acc = idm_acceleration(cfg, v, cap(s), gap - s, leader_speed)
+                acc = max(acc, -2.0 * cfg.comfort_deceleration)
+                v_next = max(v + acc * dt, 0.0)
+                s += 0.5 * (v + v_next) * dt
+                gap += leader_speed * dt
+                v = v_next
+            out.append(s)
+        return np.asarray(out)
+
+
+def _interpolate_path(points: np.ndarray, s_points: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points (len(s), 2) at arc lengths s along a polyline `points` (L, 2) sampled at `s_points` (L,)."""
+    return np.stack([np.interp(s, s_points, points[:, 0]), np.interp(s, s_points, points[:, 1])], -1)
+
+
+# --- trained checkpoints ------------------------------------------------------------------------------------------
+
+
+class CheckpointPlanner:
+    """A trained object-mode model; its temporal memory is carried between keyframes and reset per episode."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model.eval()
+        self.memory = None
+        self.first = True
+
+    def reset(self, seed: int) -> None:
+        self.memory = None
+        self.first = True
+
+    def plan(self, frame: Frame) -> np.ndarray:
+        import torch
+
+        from gamead.types import collate
+
+        batch = collate([frame], is_first=[self.first])
+        with torch.no_grad():
+            outputs, self.memory = self.model(batch, self.memory)
+        self.first = False
+        plan = outputs.plan[0].detach().cpu().numpy().astype(np.float64)  # (T, 2)
+        if plan.shape != (PLAN_STEPS, 2) or not np.isfinite(plan).all():
+            raise ValueError(f"checkpoint planner: expected a finite ({PLAN_STEPS}, 2) plan, got {plan.shape}")
+        return plan
+
+
+def planner_tag(spec: str) -> str:
+    """A short name for file names: the builtin name, or the checkpoint's file stem."""
+    return spec if spec in BUILTIN_PLANNERS else Path(spec).stem
+
+
+def planner_factory(spec: str) -> PlannerFactory:
+    """World -> Planner for "expert", "cv", "idm" or a checkpoint path (loaded once, here)."""
+    if spec == "expert":
+        return ExpertPlanner
+    if spec == "cv":
+        return lambda world: ConstantVelocityPlanner()
+    if spec == "idm":
+        return IDMPlanner
+    path = Path(spec)
+    if not path.is_file():
+        raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS} or a checkpoint file")
+    from gamead.train import model_from_checkpoint
+
+    model, cfg, _ = model_from_checkpoint(path)
+    if getattr(cfg, "mode", "object") != "object":
+        raise ValueError(f"{path}: closed loop drives object-mode checkpoints, this one is {cfg.mode!r}")
+    return lambda world: CheckpointPlanner(model)

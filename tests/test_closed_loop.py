@@ -1,0 +1,210 @@
+"""Closed-loop runs: JSONL streaming and resume, failed episodes, shards, both egos, and derived world facts."""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gamead import geometry
+from gamead.data.world import Snapshot
+from gamead.sim import closed_loop as cl
+from gamead.sim.planners import ConstantVelocityPlanner, IDMConfig, IDMPlanner, idm_acceleration
+from gamead.types import AGENT_CLASSES, PLAN_STEPS
+
+FAMILY = "merge"  # the cheapest family to reset and step
+SHORT = {"episode_keyframes": 3}
+
+
+class CountingPlanner(ConstantVelocityPlanner):
+    """Constant velocity; counts the episodes it was reset for, can raise on chosen seeds."""
+
+    def __init__(self, fail_on=(), interrupt_on=()):
+        self.seeds, self.fail_on, self.interrupt_on = [], set(fail_on), set(interrupt_on)
+
+    def reset(self, seed):
+        if seed in self.interrupt_on:
+            raise KeyboardInterrupt  # stands in for the run being killed
+        self.seeds.append(seed)
+        self.current = seed
+
+    def plan(self, frame):
+        if self.current in self.fail_on:
+            raise RuntimeError("simulated simulator failure")
+        return super().plan(frame)
+
+
+def _cfg(tmp_path, **kw):
+    return cl.ClosedLoopConfig(
+        **{"planner": "cv", "family": FAMILY, "out": str(tmp_path), "episodes": 4, "seed": 10,
+           "world_overrides": SHORT, **kw}
+    )  # fmt: skip
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_resume_after_kill_runs_only_the_rest(tmp_path):
+    cfg = _cfg(tmp_path)
+    first = CountingPlanner(interrupt_on={12})
+    with pytest.raises(KeyboardInterrupt):
+        cl.run_closed_loop(cfg, progress=False, factory=lambda world: first)
+    assert [e["seed"] for e in _lines(cfg.episode_file)] == [10, 11]
+    second = CountingPlanner()
+    summary = cl.run_closed_loop(cfg, progress=False, factory=lambda world: second)
+    assert second.seeds == [12, 13]
+    assert [e["seed"] for e in _lines(cfg.episode_file)] == [10, 11, 12, 13]
+    assert summary["episodes"] == 4 and summary["failed"] == 0
+    third = CountingPlanner()
+    cl.run_closed_loop(cfg, progress=False, factory=lambda world: third)
+    assert third.seeds == []  # everything finished: nothing re-runs
+    assert json.loads(cfg.summary_file.read_text())["episodes"] == 4
+
+
+def test_failed_episode_is_recorded_and_the_run_goes_on(tmp_path):
+    cfg = _cfg(tmp_path, episodes=3)
+    planner = CountingPlanner(fail_on={11})
+    summary = cl.run_closed_loop(cfg, progress=False, factory=lambda world: planner)
+    lines = _lines(cfg.episode_file)
+    assert [e["status"] for e in lines] == ["ok", "failed", "ok"]
+    assert "simulated simulator failure" in lines[1]["error"] and lines[1]["where"].startswith("test_closed_loop.py")
+    assert summary["episodes"] == 2 and summary["failed"] == 1
+    assert summary["failures"] == [{"seed": 11, "error": "RuntimeError: simulated simulator failure"}]
+
+
+def test_torn_last_line_is_dropped(tmp_path):
+    path = tmp_path / "episodes.jsonl"
+    cl.append_episode(path, {"seed": 1, "status": "ok", "x": float("nan")})
+    with open(path, "a") as handle:
+        handle.write('{"seed": 2, "sta')  # killed mid-write
+    assert cl.read_episodes(path) == [{"seed": 1, "status": "ok", "x": None}]
+    cl.append_episode(path, {"seed": 3, "status": "ok"})
+    assert [e["seed"] for e in cl.read_episodes(path)] == [1, 3]
+
+
+def test_shards_split_the_seeds_and_the_summary_joins_them(tmp_path):
+    seen = []
+    for i in range(2):
+        planner = CountingPlanner()
+        cl.run_closed_loop(_cfg(tmp_path, shard=(i, 2)), progress=False, factory=lambda world, p=planner: p)
+        seen.append(planner.seeds)
+    assert seen == [[10, 12], [11, 13]]
+    summary = json.loads(_cfg(tmp_path).summary_file.read_text())
+    assert summary["episodes"] == 4
+    assert cl.parse_shard("1/3") == (1, 3)
+    for bad in ("3/3", "x", "1/0"):
+        with pytest.raises(ValueError, match="shard"):
+            cl.parse_shard(bad)
+
+
+def test_two_episode_smoke_with_both_egos_and_builtin_planners(tmp_path):
+    for planner, ego in (("cv", "pid"), ("idm", "exact")):
+        cfg = _cfg(tmp_path, planner=planner, ego=ego, episodes=2, world_overrides={"episode_keyframes": 4})
+        summary = cl.run_closed_loop(cfg, progress=False)
+        lines = _lines(cfg.episode_file)
+        assert [e["status"] for e in lines] == ["ok", "ok"], lines
+        for e in lines:
+            assert 0.0 <= e["route_completion"] <= 100.0 and 0.0 <= e["driving_score"] <= e["route_completion"]
+            assert e["keyframes"] <= 5 and e["ego"] == ego
+            assert e["min_ttc"] is None or 0.0 <= e["min_ttc"] <= geometry.TTC_MAX
+        assert summary["episodes"] == 2 and summary["ego"] == ego
+        assert cfg.summary_file.name == f"closed_loop_{planner}_{FAMILY}{'' if ego == 'exact' else '_pid'}.json"
+        assert "DS" in cl.summaries_table([summary])
+
+
+def test_world_egos_record_sim_states_and_pid_follows_a_straight_plan():
+    from gamead.data.world import family_config
+
+    for ego in ("exact", "pid"):
+        world = cl.ClosedLoopWorld(family_config(FAMILY, **SHORT), ego)
+        frame = world.reset(3)
+        speed = float(np.linalg.norm(frame.ego_status[6:8]))
+        plan = ConstantVelocityPlanner().plan(frame)
+        pose0 = world.ego_pose()
+        world.step(plan)
+        assert len(world.sim_states) == 1 + world.config.substeps
+        moved = geometry.to_frame(world.ego_pose()[:2], pose0)
+        assert moved[0] == pytest.approx(speed * 0.5, rel=0.05) and abs(moved[1]) < 0.05
+        np.testing.assert_allclose(world.sim_states[-1][:3], world.ego_pose(), atol=1e-9)
+        world.reset(4)
+        assert len(world.sim_states) == 1
+
+
+def test_idm_acceleration_known_values():
+    cfg = IDMConfig()
+    assert idm_acceleration(cfg, 0.0, 10.0, math.inf, 0.0) == pytest.approx(3.0)
+    assert idm_acceleration(cfg, 10.0, 10.0, math.inf, 0.0) == pytest.approx(0.0)
+    # 10 m/s behind a standing car 20 m ahead: s* = 5 + 15 + 100 / (2 sqrt(15))
+    wanted = 5.0 + 15.0 + 100.0 / (2 * math.sqrt(15.0))
+    assert idm_acceleration(cfg, 10.0, 10.0, 20.0, 0.0) == pytest.approx(3.0 * (0.0 - (wanted / 20.0) ** 2))
+
+
+def test_idm_planner_stops_behind_a_standing_leader():
+    from gamead.data.world import family_config
+
+    world = cl.ClosedLoopWorld(family_config("highway", episode_keyframes=2), "exact")
+    frame = world.reset(0)
+    planner = IDMPlanner(world)
+    free = planner.plan(frame)
+    assert free.shape == (PLAN_STEPS, 2) and np.all(np.diff(free[:, 0]) > 0)
+    leader_xy = free[-1].copy()  # a car standing on the route where the free plan ends (3 s ahead)
+    frame.agent_boxes = np.array([[*leader_xy, 0.75, 4.5, 1.8, 1.5, 0.0]])
+    frame.agent_velocity = np.zeros((1, 2))
+    blocked = planner.plan(frame)
+    assert np.linalg.norm(blocked[-1]) < np.linalg.norm(free[-1])
+    assert np.linalg.norm(blocked[-1]) < np.linalg.norm(leader_xy) - 4.5  # stops short of its rear bumper
+
+
+def _snap(ego, agents, vels, classes):
+    n = len(agents)
+    return Snapshot(
+        time=0.0,
+        ego=np.asarray(ego, dtype=float),
+        crashed=False,
+        track_id=np.arange(n),
+        agent_class=np.asarray(classes, dtype=np.int64),
+        agent_pose=np.concatenate([np.asarray(agents, dtype=float).reshape(n, 2), np.zeros((n, 1))], 1),
+        agent_velocity=np.asarray(vels, dtype=float).reshape(n, 2),
+        agent_size=np.tile([4.5, 1.8, 1.5], (n, 1)),
+    )
+
+
+def test_traffic_speed_and_min_ttc_from_a_snapshot():
+    car, barrier = AGENT_CLASSES.index("car"), AGENT_CLASSES.index("barrier")
+    snap = _snap([0, 0, 0, 10, 0], [[20, 0], [0, 10], [5, 5], [100, 0]], [[0, 0], [0, 10], [0, 0], [30, 0]],
+                 [car, car, barrier, car])  # fmt: skip
+    assert cl.traffic_speed(snap, 30.0) == pytest.approx((0.0 + 10.0) / 2)  # barrier and far car left out
+    # the barrier at (5, 5) closes at 10 cos 45 deg: TTC = d / (d + eps) with d = sqrt(50) (below the car ahead's 2 s)
+    d = math.sqrt(50.0)
+    assert cl.min_ttc(snap, 50.0) == pytest.approx(d / (10.0 * 5.0 / d + geometry.TTC_EPS))
+    no_barrier = _snap([0, 0, 0, 10, 0], [[20, 0], [0, 10]], [[0, 0], [0, 10]], [car, car])
+    assert cl.min_ttc(no_barrier, 50.0) == pytest.approx(20.0 / (10.0 + geometry.TTC_EPS))  # the crossing car opens
+    assert cl.min_ttc(_snap([0, 0, 0, 10, 0], np.zeros((0, 2)), np.zeros((0, 2)), []), 50.0) == geometry.TTC_MAX
+    assert math.isnan(cl.traffic_speed(_snap([0, 0, 0, 1, 0], [[5, 0]], [[0, 0]], [barrier]), 30.0))
+
+
+def test_driven_risk_matches_the_kernel_by_hand():
+    from gamead.metrics.planning import PlanningMetricParams
+
+    car = AGENT_CLASSES.index("car")
+    log = [_snap([10.0 * k, 0, 0, 20, 0], [[30, 0]], [[0, 0]], [car]) for k in range(3)]  # 20 m/s at a car
+    phi, mask = cl.driven_risk(log, 50.0, PlanningMetricParams())
+    assert phi.shape == (3, PLAN_STEPS) and mask[0, :2].all() and not mask[0, 2:].any() and not mask[2].any()
+    for t, x in enumerate((10.0, 20.0)):
+        d = 30.0 - x
+        ttc = min(d / (20.0 + 1e-3), 8.0)  # ego velocity: finite difference of the driven positions
+        assert phi[0, t] == pytest.approx(math.exp(-ttc / 2.0 - d / 5.0), rel=1e-6)
+
+
+def test_collision_class_from_the_new_crashed_partner():
+    ego = SimpleNamespace(position=np.zeros(2))
+    old = SimpleNamespace(position=np.array([1.0, 0.0]), crashed=True, agent_class=AGENT_CLASSES.index("car"))
+    new = SimpleNamespace(position=np.array([3.0, 0.0]), crashed=True, agent_class=AGENT_CLASSES.index("barrier"))
+    world = SimpleNamespace(ego=ego, road=SimpleNamespace(vehicles=[ego, old], objects=[new]))
+    before = {id(old): True, id(new): False}
+    assert cl.collision_class(world, before) == "static"  # the already-crashed car is not the partner
+    assert cl.collision_class(world, {}) == "vehicle"  # both new: the nearest one
