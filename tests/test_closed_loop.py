@@ -208,3 +208,34 @@ def test_collision_class_from_the_new_crashed_partner():
     before = {id(old): True, id(new): False}
     assert cl.collision_class(world, before) == "static"  # the already-crashed car is not the partner
     assert cl.collision_class(world, {}) == "vehicle"  # both new: the nearest one
+
+
+def test_checkpoint_planner_drives_with_memory(tmp_path):
+    import torch
+
+    from gamead.config import tiny_object
+    from gamead.io import save_torch
+    from gamead.model import build_model
+
+    torch.manual_seed(0)
+    cfg = tiny_object()
+    save_torch({"model": build_model(cfg).state_dict(), "config": cfg.to_dict()}, tmp_path / "tiny.pt")
+    run = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=2)
+    summary = cl.run_closed_loop(run, progress=False)
+    lines = _lines(run.episode_file)
+    assert run.episode_file.name == f"episodes_tiny_{FAMILY}.jsonl"
+    assert [e["status"] for e in lines] == ["ok", "ok"], lines
+    assert summary["episodes"] == 2
+    from gamead.data.world import family_config
+    from gamead.sim.planners import planner_factory
+
+    world = cl.ClosedLoopWorld(family_config(FAMILY, **SHORT))
+    planner = planner_factory(str(tmp_path / "tiny.pt"))(world)
+    frame = world.reset(0)
+    plan = planner.plan(frame)
+    assert plan.shape == (PLAN_STEPS, 2) and np.isfinite(plan).all()
+    assert planner.memory is not None and not planner.first
+    planner.reset(1)
+    assert planner.memory is None and planner.first
+    with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
+        planner_factory(str(tmp_path / "nope.pt"))
