@@ -5,9 +5,9 @@ naive path (`sample_per_camera`: one grid_sample per camera and level), all meas
 with their repeats interleaved, and prints the naive / fast ratio of the minimum times. "fast" includes building the
 FeatureTable; "shared" reuses a prebuilt table, as the 6 decoder layers of both heads do within one frame.
 
-Peak memory: each (path, batch) step runs once in its own subprocess, and the peak resident memory it adds
-(ru_maxrss after the step minus ru_maxrss once the inputs exist) is reported; on CUDA the peak comes from
-torch.cuda.max_memory_allocated instead.
+Peak memory: each (path, batch) step runs once in its own subprocess (glibc's mmap threshold fixed, so freed blocks
+leave the resident set), and the peak resident memory it adds (ru_maxrss after the step minus the resident size once
+the inputs exist) is reported; on CUDA the peak comes from torch.cuda.max_memory_allocated instead.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/deformable_speed.py --batch-sizes 1 2 4 --queries 900
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import statistics
 import subprocess
@@ -35,12 +36,13 @@ def _inputs(batch: int, queries: int, args: argparse.Namespace, device: str):
     gen = torch.Generator().manual_seed(0)
     v, c, g, p = args.cameras, args.channels, args.groups, args.points
     h, w = args.height, args.width
-    levels = [torch.randn(batch, v, c, h // s, w // s, generator=gen).to(device) for s in (4, 8, 16, 32)]
+    # filled in place, so that making the inputs peaks no higher than holding them (see peak_memory)
+    levels = [torch.empty(batch, v, c, h // s, w // s).normal_(generator=gen).to(device) for s in (4, 8, 16, 32)]
     lidar2img = _ring_rig(v, h, w).expand(batch, -1, -1, -1).contiguous().to(device)
     points = (torch.rand(batch, queries, p, 3, generator=gen) * 2 - 1) * torch.tensor([50.0, 50.0, 2.0])
     uv, valid = project_points(points.to(device), lidar2img, (h, w))
-    weights = torch.rand(batch, v, queries, len(levels), p, g, generator=gen).to(device)
-    weights = weights * valid[:, :, :, None, :, None]
+    weights = torch.empty(batch, v, queries, len(levels), p, g).uniform_(generator=gen).to(device)
+    weights.mul_(valid[:, :, :, None, :, None])
     return levels, uv, weights
 
 
@@ -88,9 +90,15 @@ def peak_memory(impl: str, batch: int, args: argparse.Namespace) -> float:
         base = torch.cuda.memory_allocated()
         step()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _resident_mib()
     step()
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024  # Linux reports KiB
+    return max(0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base)  # Linux: ru_maxrss in KiB
+
+
+def _resident_mib() -> float:
+    """Current resident memory of this process (Linux /proc)."""
+    with open("/proc/self/statm") as handle:
+        return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def time_all(batch: int, args: argparse.Namespace) -> dict[str, list[float]]:
@@ -138,7 +146,9 @@ def main(argv: list[str] | None = None) -> int:
         times = time_all(b, args)
         for impl in IMPLS:
             cmd = [sys.executable, __file__, *passthrough, "--memory-case", impl, str(b)]
-            done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+            # a fixed mmap threshold makes glibc hand big freed blocks back at once, so RSS follows live memory
+            env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
+            done = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
             peak = json.loads(done.stdout.strip().splitlines()[-1])["peak_mib"]
             ms = times[impl]
             results.append({"impl": impl, "batch": b, "ms_min": min(ms), "ms_median": statistics.median(ms),
