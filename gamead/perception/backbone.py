@@ -39,7 +39,9 @@ class BackboneConfig:
         frozen_bn: keep every BatchNorm in eval mode (running statistics used, not updated) with frozen affine
             parameters, also while the model is training.
         frozen_stages: freeze the stem and the first `frozen_stages` stages (0 = stem trainable too, -1 = none).
-        checkpoint: gradient checkpointing per residual block while training (less memory, one more forward).
+        checkpoint: gradient checkpointing per residual block while training (less memory, one more forward). With
+            trainable BN the recomputed forward updates the running statistics a second time (as mmcv's with_cp
+            does); with frozen_bn it is exact.
         normalize: subtract the ImageNet mean and divide by its std inside the encoder (inputs in [0, 1]).
     """
 
