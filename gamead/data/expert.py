@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
+import pathlib
 import time
 from collections.abc import Sequence
 
@@ -512,25 +514,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--families", nargs="+", default=list(world_lib.FAMILIES), choices=world_lib.FAMILIES)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--out", default="results/expert_stats.json")
+    parser.add_argument("--merge", nargs="+", default=None, help="combine earlier --out JSON files instead of running")
     args = parser.parse_args(argv)
+    if args.merge:
+        rows = [
+            EpisodeResult(**r) for path in args.merge for r in json.loads(pathlib.Path(path).read_text())["episodes"]
+        ]
+        seeds = sorted({json.loads(pathlib.Path(path).read_text())["seed"] for path in args.merge})
+        write_stats(rows, args.out, seeds[0] if len(seeds) == 1 else seeds)
+        return 0
+    write_stats(evaluate(args.families, args.episodes, args.seed), args.out, args.seed)
+    return 0
+
+
+def write_stats(results: Sequence[EpisodeResult], out: str, seed: int | list[int]) -> None:
+    """Write the per-family statistics and every episode to `out` (JSON) and a markdown table beside it."""
     from gamead import io
 
-    results = evaluate(args.families, args.episodes, args.seed)
     stats = summarize(results)
     table = format_stats(stats)
     print(table)
-    payload = {
-        "seed": args.seed,
-        "episodes_per_family": args.episodes,
-        "families": stats,
-        "episodes": [dataclasses.asdict(r) for r in results],
-    }
-    io.write_json(payload, args.out)
-    md = args.out[: -len(".json")] + ".md" if args.out.endswith(".json") else args.out + ".md"
+    payload = {"seed": seed, "families": stats, "episodes": [dataclasses.asdict(r) for r in results]}
+    io.write_json(payload, out)
+    md = out[: -len(".json")] + ".md" if out.endswith(".json") else out + ".md"
+    counts = sorted({s["episodes"] for s in stats.values()})
     with io.atomic_open(md, "w") as handle:
-        handle.write(f"# Expert statistics ({args.episodes} episodes per family, seed {args.seed})\n\n{table}\n")
-    print(f"wrote {args.out} and {md}")
-    return 0
+        handle.write(
+            f"# Expert statistics (measured; {'/'.join(map(str, counts))} seeded episodes per family, seed {seed})\n\n"
+            f"{table}\n\nCollision: the ego box touched another road user (highway-env's own test). Route completion:"
+            " mean fraction of the route goal driven. Completed: episodes that drove all of it. Decisions/s: expert"
+            " planning calls per second of its own compute (2 shared CPU cores, other jobs running).\n"
+        )
+    print(f"wrote {out} and {md}")
 
 
 if __name__ == "__main__":
