@@ -157,3 +157,17 @@ def test_output_shapes() -> None:
     assert out.command_plans.shape == (2, 6, 6, 2) and out.plan.shape == (2, 6, 2)
     assert out.ego_status.shape == (2, 10) and out.attention.shape == (2, 18, 4) and out.risk.shape == (2, 18, 4)
     assert torch.equal(out.chosen_index // 6, _batch(0).command)
+
+
+def test_consistency_term_steers_only_the_choice() -> None:
+    plans = torch.stack([_straight(s) for s in (1, 2, 3, 4, 5, 6)] * 3)
+    scores = torch.zeros(18)
+    scores[12 + 1] = 1.0
+    tokens = _tokens([[0.0, 40.0]], [0.0])  # far to the side: nothing collides
+    pred = _pred(plans, scores, tokens)
+    consistency = torch.zeros(1, 18)
+    consistency[0, 12 + 4] = 2.0  # RCES: mode 4 of STRAIGHT matches the history
+    _, got, idx = select_plan(pred, tokens, torch.tensor([2]), CFG, consistency)
+    assert int(idx) == 4 and float(got[0, 4]) == 2.0
+    assert torch.equal(pred.plan_score[0], scores)  # the supervised scores are untouched
+    assert int(select_plan(pred, tokens, torch.tensor([2]), CFG)[2]) == 1
