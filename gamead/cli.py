@@ -114,6 +114,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="switch one module off (repeatable)")  # fmt: skip
     p.add_argument("--scenes", default=None, help="a text file of scene ids to train on (default: every scene)")
     p.add_argument("--resume", action="store_true", help="continue exactly from OUT/checkpoint.pt if present")
+    p.add_argument("--stage", type=int, choices=[1, 2], default=None,
+                   help="camera configs: 1 = perception only, 2 = end to end (backbone lr x0.5 / x0.1)")  # fmt: skip
+    p.add_argument("--init", default=None, help="camera stage 2: start from this stage-1 checkpoint.pt")
     p.set_defaults(func=_run_train)
 
 
@@ -128,8 +131,12 @@ def _run_train(args: argparse.Namespace) -> int:
     cfg = cfg.replace(**{k: v for k, v in overrides.items() if v is not None})
     modules = cfg.modules.baseline() if args.baseline else cfg.modules
     cfg = cfg.replace(modules=modules, **{f"modules__{m}": False for m in args.off})
+    if args.stage is not None:
+        from gamead.perception.sparse_perception import with_stage
+
+        cfg = with_stage(cfg, args.stage)
     scenes = Path(args.scenes).read_text().split() if args.scenes else None
-    result = train(cfg, args.data, args.out, resume=args.resume, scenes=scenes)
+    result = train(cfg, args.data, args.out, resume=args.resume, scenes=scenes, init=args.init)
     last = result.losses[-1] if result.losses else {}
     print(f"trained to step {result.step}; last loss {last.get('total', float('nan')):.4f}; {result.checkpoint}")
     return 0

@@ -414,3 +414,17 @@ def initialise_weights(model: CameraGameAD, cam: CameraConfig, init: str | os.Pa
         raise ValueError(f"{path}: lacks perception tensors (expected a camera checkpoint), first: {lacking[:5]}")
     model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
     return missing
+
+
+STAGE_BACKBONE_LR_SCALE = {1: 0.5, 2: 0.1}
+"""SparseDrive's backbone learning-rate factor per training stage (REFERENCE section 1 "Training")."""
+
+
+def with_stage(cfg: Any, stage: int) -> Any:
+    """The ExperimentConfig for training stage 1 (perception only) or 2 (end to end), with that stage's backbone
+    learning-rate factor."""
+    if stage not in STAGE_BACKBONE_LR_SCALE:
+        raise ValueError(f"stage: expected 1 or 2, got {stage}")
+    if cfg.mode != "camera":
+        raise ValueError(f"stage: two-stage training is for camera configs, got mode {cfg.mode!r}")
+    return cfg.replace(camera__stage=stage, camera__backbone_lr_scale=STAGE_BACKBONE_LR_SCALE[stage])

@@ -1,0 +1,138 @@
+"""Camera mode end to end on the world's rendered cameras: the loss falls, two-stage training through the CLI, exact
+resume, evaluation (planning, motion, map) and detection through the devkit on converted nuScenes data (issue 7
+items 6-8)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gamead import cli
+from gamead.config import ExperimentConfig, get_config
+from gamead.data import anchors as anchors_mod
+from gamead.data import record
+from gamead.data.store import FrameDataset
+from gamead.evaluate import CameraSamples, evaluate, run_model
+from gamead.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+RESOLUTION = (96, 32)  # (W, H) of the rendered cameras
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Two rendered intersection scenes of 8 keyframes at 96x32, 6 cameras, with small k-means anchors."""
+    root = tmp_path_factory.mktemp("camera_world")
+    record.record_dataset(
+        "intersection", 2, root, cameras=True, resolution=RESOLUTION, world_overrides={"episode_keyframes": 8},
+        progress=False,
+    )  # fmt: skip
+    found = anchors_mod.compute_anchors(root, num_detection=16, num_map=8, progress=False)
+    anchors_mod.save_anchors(found, root / "anchors.npz")
+    return str(root)
+
+
+def _cfg(steps: int, stage: int = 2) -> ExperimentConfig:
+    cfg = get_config("tiny-camera")
+    cam = dataclasses.replace(
+        cfg.camera, embed_dims=32, ffn_dims=64, det_queries=16, det_temporal=8, map_queries=8, map_temporal=2,
+        det_learned_points=1, frozen_stages=1, stage=stage,
+    )  # fmt: skip
+    return cfg.replace(
+        camera=cam, train__steps=steps, train__batch_size=2, train__lr=1e-3, train__warmup_steps=3,
+        train__checkpoint_every=100, train__log_every=100,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_camera_training_reduces_the_loss(world: str, tmp_path) -> None:
+    torch.set_num_threads(1)
+    result = train(_cfg(30), world, tmp_path / "run", progress=False)
+    totals = [r["total"] for r in result.losses]
+    assert len(totals) == 30 and all(math.isfinite(t) for t in totals)
+    assert np.mean(totals[-6:]) < 0.9 * np.mean(totals[:6])
+    for key in ("det_cls", "map_cls", "plan_reg"):
+        series = [r[key] for r in result.losses]
+        assert np.mean(series[-6:]) < np.mean(series[:6]), key
+
+
+def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> None:
+    torch.set_num_threads(1)
+    config = tmp_path / "cam.json"
+    config.write_text(_cfg(2).to_json())
+    base = ["train", "--config", str(config), "--data", world, "--steps", "2"]
+    assert cli.main([*base, "--out", str(tmp_path / "s1"), "--stage", "1"]) == 0
+    stage1 = load_checkpoint(tmp_path / "s1" / CHECKPOINT)
+    assert stage1["config"]["camera"]["stage"] == 1 and stage1["config"]["camera"]["backbone_lr_scale"] == 0.5
+    assert not any(k.startswith("planner.") for k in stage1["model"])
+    assert stage1["memory"]["planner"] is None and stage1["memory"]["detection"] is not None
+    init = ["--init", str(tmp_path / "s1" / CHECKPOINT)]
+    assert cli.main([*base, "--out", str(tmp_path / "s2"), "--stage", "2", *init]) == 0
+    stage2 = load_checkpoint(tmp_path / "s2" / CHECKPOINT)
+    assert stage2["config"]["camera"]["stage"] == 2 and any(k.startswith("planner.") for k in stage2["model"])
+    groups = stage2["optimizer"]["param_groups"]
+    assert groups[0]["initial_lr"] == pytest.approx(0.1 * groups[1]["initial_lr"])
+    assert cli.main(["train", "--config", "tiny-object", "--data", world, "--out", str(tmp_path / "o"), "--stage", "1"])
+    assert "two-stage training is for camera configs" in capsys.readouterr().err
+
+
+def test_camera_resume_is_exact(world: str, tmp_path) -> None:
+    torch.set_num_threads(1)
+    full = train(_cfg(4), world, tmp_path / "full", progress=False)
+    train(_cfg(4), world, tmp_path / "part", progress=False, stop_after=2)
+    rest = train(_cfg(4), world, tmp_path / "part", resume=True, progress=False)
+    assert [r["step"] for r in rest.losses] == [3, 4]
+    assert [r["total"] for r in rest.losses] == [r["total"] for r in full.losses[2:]]
+
+
+def test_evaluate_a_camera_checkpoint(world: str, tmp_path) -> None:
+    torch.set_num_threads(1)
+    train(_cfg(1), world, tmp_path / "run", progress=False)
+    metrics = evaluate(tmp_path / "run" / CHECKPOINT, world, tmp_path / "eval", progress=False)
+    assert "motion" in metrics and "map" in metrics
+    assert set(metrics["motion"]) >= {"minADE", "minFDE", "MR", "EPA"}
+    assert "mAP" in metrics["map"]
+    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert saved["config"] == "tiny-camera"
+    frames = np.load(tmp_path / "eval" / "planning.npz")["pred"]
+    assert frames.shape == (len(FrameDataset(world)), 6, 2) and np.isfinite(frames).all()
+
+
+def test_detection_through_the_devkit_on_converted_nuscenes(tmp_path) -> None:
+    """A (barely trained) camera model's decoded boxes go through detection_results and the devkit's DetectionEval."""
+    from nuscenes.nuscenes import NuScenes
+
+    from gamead.data import nuscenes as nu
+    from gamead.data import nuscenes_fixture as fx
+    from gamead.metrics import detection as det
+
+    torch.set_num_threads(1)
+    info = fx.make_nuscenes_fixture(tmp_path / "nuscenes")
+    nu.convert_nuscenes(info.root, info.version, tmp_path / "store", nu.ConvertConfig(RESOLUTION), progress=False)
+    model, cfg, _ = model_from_checkpoint(_checkpoint(tmp_path))
+    samples = CameraSamples(detection_top_k=50)
+    run_model(model, tmp_path / "store", batch_size=2, progress=False, cameras=True, on_batch=samples.add)
+    assert samples.detections and all(len(d.boxes) == 50 for d in samples.detections)
+    nusc = NuScenes(info.version, str(info.root), verbose=False)
+    results = det.detection_results(nusc, samples.detections, det.split_sample_tokens(nusc, info.split))
+    det.write_results(results, tmp_path / "results.json")
+    summary = det.evaluate_detection(nusc, tmp_path / "results.json", info.split, tmp_path / "eval")
+    assert 0.0 <= summary.mean_ap <= 1.0 and 0.0 <= summary.nd_score <= 1.0
+    assert cfg.mode == "camera"
+
+
+def _checkpoint(tmp_path) -> str:
+    """An untrained tiny camera checkpoint in the train loop's format (no data needed)."""
+    from gamead.model import build_model
+
+    cfg = _cfg(1)
+    model = build_model(cfg)
+    path = tmp_path / "ckpt.pt"
+    torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "step": 0}, path)
+    return str(path)
