@@ -148,6 +148,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="record store directory")
     p.add_argument("--out", required=True, help="directory for planning.npz and metrics.json")
     p.add_argument("--scenes", default=None, help="a text file of scene ids to evaluate (default: every scene)")
+    p.add_argument("--nuscenes", nargs=3, default=None, metavar=("DATAROOT", "VERSION", "SPLIT"),
+                   help="camera checkpoint on converted nuScenes: also detection (devkit)")  # fmt: skip
     p.add_argument("--convention", choices=["cumulative", "at-step"], default="cumulative")
     p.add_argument("--batch-size", type=int, default=8, help="scenes walked in parallel")
     p.set_defaults(func=_run_eval)
@@ -160,8 +162,11 @@ def _run_eval(args: argparse.Namespace) -> int:
     from gamead.metrics.planning import format_table
 
     scenes = Path(args.scenes).read_text().split() if args.scenes else None
-    result = evaluate(args.ckpt, args.data, args.out, scenes, args.convention, args.batch_size)
+    result = evaluate(args.ckpt, args.data, args.out, scenes, args.convention, args.batch_size, nuscenes=args.nuscenes)
     print(format_table(result))
+    for key in ("motion", "map", "detection"):  # camera checkpoints
+        if key in result:
+            print(f"{key}: " + ", ".join(f"{k}={v:.3f}" for k, v in result[key].items() if isinstance(v, float)))
     print(f"wrote {Path(args.out) / 'planning.npz'} and {Path(args.out) / 'metrics.json'}")
     return 0
 

@@ -102,8 +102,13 @@ def evaluate(
     convention: str = "cumulative",
     batch_size: int = 8,
     progress: bool = True,
+    nuscenes: tuple[str, str, str] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate checkpoint `ckpt` on the store `data`; write out/planning.npz and out/metrics.json; return metrics."""
+    """Evaluate checkpoint `ckpt` on the store `data`; write out/planning.npz and out/metrics.json; return metrics.
+
+    Camera checkpoints add motion and map metrics; with `nuscenes` = (dataroot, version, split) of the nuScenes data
+    the store was converted from, detection too, through the devkit (`evaluate_camera_detection`).
+    """
     from gamead.io import write_npz
     from gamead.metrics import planning
     from gamead.train import model_from_checkpoint
@@ -120,6 +125,8 @@ def evaluate(
     result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data)})
     if samples is not None:
         result.update(samples.metrics())
+        if nuscenes is not None:
+            result["detection"] = evaluate_camera_detection(samples.detections, *nuscenes, out)
     planning.write_json(result, out / METRICS_JSON)
     return result
 
@@ -178,3 +185,20 @@ class CameraSamples:
         from gamead.metrics.online_map import evaluate_map
 
         return {"motion": evaluate_motion(self.motion), "map": evaluate_map(self.map)}
+
+
+def evaluate_camera_detection(
+    detections: Sequence[Any], dataroot: str | os.PathLike, version: str, split: str, out: str | os.PathLike
+) -> dict[str, Any]:
+    """Decoded camera detections (metrics.detection.FrameDetections, canonical ego frame) through nuscenes-devkit:
+    global results JSON at out/detection_results.json, DetectionEval on `split` into out/detection/. Returns mAP,
+    NDS, per-class AP, TP errors and the classes present."""
+    from nuscenes.nuscenes import NuScenes
+
+    from gamead.metrics import detection as det
+
+    nusc = NuScenes(version, str(dataroot), verbose=False)
+    results = det.detection_results(nusc, detections, det.split_sample_tokens(nusc, split))
+    path = det.write_results(results, Path(out) / "detection_results.json")
+    summary = det.evaluate_detection(nusc, path, split, Path(out) / "detection")
+    return {f.name: getattr(summary, f.name) for f in dataclasses.fields(summary) if f.name != "raw"}

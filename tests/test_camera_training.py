@@ -17,8 +17,8 @@ from gamead.config import ExperimentConfig, get_config
 from gamead.data import anchors as anchors_mod
 from gamead.data import record
 from gamead.data.store import FrameDataset
-from gamead.evaluate import CameraSamples, evaluate, run_model
-from gamead.train import CHECKPOINT, load_checkpoint, model_from_checkpoint, train
+from gamead.evaluate import evaluate
+from gamead.train import CHECKPOINT, load_checkpoint, train
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -104,27 +104,24 @@ def test_evaluate_a_camera_checkpoint(world: str, tmp_path) -> None:
     assert frames.shape == (len(FrameDataset(world)), 6, 2) and np.isfinite(frames).all()
 
 
-def test_detection_through_the_devkit_on_converted_nuscenes(tmp_path) -> None:
-    """A (barely trained) camera model's decoded boxes go through detection_results and the devkit's DetectionEval."""
-    from nuscenes.nuscenes import NuScenes
-
+def test_detection_through_the_devkit_on_converted_nuscenes(tmp_path, capsys) -> None:
+    """`gamead eval --nuscenes` on a converted store: planning, motion, map, and the devkit's DetectionEval of the
+    decoded boxes (an untrained model: the pipeline is checked, not the score)."""
     from gamead.data import nuscenes as nu
     from gamead.data import nuscenes_fixture as fx
-    from gamead.metrics import detection as det
 
     torch.set_num_threads(1)
     info = fx.make_nuscenes_fixture(tmp_path / "nuscenes")
     nu.convert_nuscenes(info.root, info.version, tmp_path / "store", nu.ConvertConfig(RESOLUTION), progress=False)
-    model, cfg, _ = model_from_checkpoint(_checkpoint(tmp_path))
-    samples = CameraSamples(detection_top_k=50)
-    run_model(model, tmp_path / "store", batch_size=2, progress=False, cameras=True, on_batch=samples.add)
-    assert samples.detections and all(len(d.boxes) == 50 for d in samples.detections)
-    nusc = NuScenes(info.version, str(info.root), verbose=False)
-    results = det.detection_results(nusc, samples.detections, det.split_sample_tokens(nusc, info.split))
-    det.write_results(results, tmp_path / "results.json")
-    summary = det.evaluate_detection(nusc, tmp_path / "results.json", info.split, tmp_path / "eval")
-    assert 0.0 <= summary.mean_ap <= 1.0 and 0.0 <= summary.nd_score <= 1.0
-    assert cfg.mode == "camera"
+    args = ["eval", "--ckpt", _checkpoint(tmp_path), "--data", str(tmp_path / "store"), "--out", str(tmp_path / "ev")]
+    assert cli.main([*args, "--nuscenes", str(info.root), info.version, info.split]) == 0
+    metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    detection = metrics["detection"]
+    assert 0.0 <= detection["mean_ap"] <= 1.0 and 0.0 <= detection["nd_score"] <= 1.0
+    assert set(detection["present_classes"]) >= {"car", "pedestrian"}
+    results = json.loads((tmp_path / "ev" / "detection_results.json").read_text())["results"]
+    assert results and all(len(boxes) <= 500 for boxes in results.values())
+    assert "detection: mean_ap=" in capsys.readouterr().out
 
 
 def _checkpoint(tmp_path) -> str:
