@@ -114,6 +114,8 @@ def evaluate(
     from gamead.train import model_from_checkpoint
 
     model, cfg, state = model_from_checkpoint(ckpt)
+    if cfg.mode == "camera" and cfg.camera.stage == 1:
+        raise ValueError(f"{ckpt}: a stage-1 (perception-only) camera checkpoint has no planner; evaluate stage 2")
     device = "cuda" if torch.cuda.is_available() else "cpu"
     samples = CameraSamples() if cfg.mode == "camera" else None
     on_batch = samples.add if samples is not None else None

@@ -225,7 +225,8 @@ def matched_motion_targets(
         mask[i, q_idx] = batch.agent_future_mask[i, g_idx]
         matched[i, q_idx] = True
     idx = agent_query[..., None, None].expand(-1, -1, t, 2)  # (B, N, T, 2)
-    return future.gather(1, idx), mask.gather(1, idx[..., 0]), matched.gather(1, agent_query)
+    future, mask = future.gather(1, idx), mask.gather(1, idx[..., 0])  # (B, N, T, 2), (B, N, T)
+    return future, mask, matched.gather(1, agent_query)  # ..., (B, N)
 
 
 def compute_camera_losses(out: Any, batch: Batch, cfg: Any) -> CameraLossTerms:

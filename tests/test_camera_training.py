@@ -80,6 +80,8 @@ def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> Non
     assert groups[0]["initial_lr"] == pytest.approx(0.1 * groups[1]["initial_lr"])
     assert cli.main(["train", "--config", "tiny-object", "--data", world, "--out", str(tmp_path / "o"), "--stage", "1"])
     assert "two-stage training is for camera configs" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="stage-1"):
+        evaluate(tmp_path / "s1" / CHECKPOINT, world, tmp_path / "eval", progress=False)
 
 
 def test_camera_resume_is_exact(world: str, tmp_path) -> None:
