@@ -6,8 +6,9 @@ with their repeats interleaved, and prints the naive / fast ratio of the minimum
 FeatureTable; "shared" reuses a prebuilt table, as the 6 decoder layers of both heads do within one frame.
 
 Peak memory: each (path, batch) step runs once in its own subprocess (glibc's mmap threshold fixed, so freed blocks
-leave the resident set), and the peak resident memory it adds (ru_maxrss after the step minus the resident size once
-the inputs exist) is reported; on CUDA the peak comes from torch.cuda.max_memory_allocated instead.
+leave the resident set), and the peak resident memory it adds (VmHWM after the step, reset just before it, minus the
+resident size once the inputs exist) is reported; on CUDA it comes from torch.cuda.max_memory_allocated instead.
+(ru_maxrss would not do: a child inherits the parent's peak across fork and exec.)
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/deformable_speed.py --batch-sizes 1 2 4 --queries 900
 """
@@ -18,7 +19,6 @@ import argparse
 import json
 import math
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -67,7 +67,8 @@ def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], Non
     if args.backward:
         levels = [lvl.requires_grad_() for lvl in levels]
         weights.requires_grad_()
-    shared = FeatureTable.from_levels([lvl.detach() for lvl in levels]) if impl == "shared" else None
+    # built once, as in the model; its backward (into the levels) still runs every step
+    shared = FeatureTable.from_levels(levels) if impl == "shared" else None
 
     def step() -> None:
         if impl == "naive":
@@ -75,7 +76,7 @@ def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], Non
         else:
             out = sample_multiview(shared if shared is not None else FeatureTable.from_levels(levels), uv, weights)
         if args.backward:
-            out.sum().backward()
+            out.sum().backward(retain_graph=shared is not None)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
@@ -90,15 +91,28 @@ def peak_memory(impl: str, batch: int, args: argparse.Namespace) -> float:
         base = torch.cuda.memory_allocated()
         step()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
-    base = _resident_mib()
+    base = _status_mib("VmRSS")
+    _reset_peak()
     step()
-    return max(0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base)  # Linux: ru_maxrss in KiB
+    return max(0.0, _status_mib("VmHWM") - base)
 
 
-def _resident_mib() -> float:
-    """Current resident memory of this process (Linux /proc)."""
-    with open("/proc/self/statm") as handle:
-        return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+def _status_mib(field: str) -> float:
+    """A size field of /proc/self/status (VmRSS: resident now; VmHWM: peak resident of this process image)."""
+    with open("/proc/self/status") as handle:
+        for line in handle:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024  # kB
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+def _reset_peak() -> None:
+    """Reset VmHWM to the current resident size (Linux clear_refs "5"), so the peak counts only what follows."""
+    try:
+        with open("/proc/self/clear_refs", "w") as handle:
+            handle.write("5")
+    except OSError:
+        pass  # then VmHWM also includes making the inputs, which are filled in place to keep that low
 
 
 def time_all(batch: int, args: argparse.Namespace) -> dict[str, list[float]]:
@@ -179,7 +193,17 @@ def _print(results: list[dict], args: argparse.Namespace) -> None:
         f"P={args.points}, image {args.height}x{args.width}, 4 levels, backward={args.backward}, "
         f"threads={torch.get_num_threads()}, {args.repeats} interleaved repeats (min / median ms)"
     )
-    head = ["batch", "naive ms", "fast ms", "shared ms", "naive/fast", "naive/shared", "naive MiB", "fast MiB"]
+    head = [
+        "batch",
+        "naive ms",
+        "fast ms",
+        "shared ms",
+        "naive/fast",
+        "naive/shared",
+        "naive MiB",
+        "fast MiB",
+        "shared MiB",
+    ]
     print(" ".join(f"{h:>14}" for h in head))
     by = {(r["impl"], r["batch"]): r for r in results}
     for b in args.batch_sizes:
@@ -193,6 +217,7 @@ def _print(results: list[dict], args: argparse.Namespace) -> None:
             f"{n['ms_min'] / s['ms_min']:.2f}",
             f"{n['peak_mib']:.0f}",
             f"{f['peak_mib']:.0f}",
+            f"{s['peak_mib']:.0f}",
         ]
         print(" ".join(f"{c:>14}" for c in cells))
     print("ratios use the minimum over repeats (least disturbed by other load); MiB = peak added by one step")
