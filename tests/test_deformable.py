@@ -284,3 +284,21 @@ def test_gradients_match_grid_sample() -> None:
     assert grads[0][2].abs().sum() > 0
     for a, b_ in zip(*grads):
         torch.testing.assert_close(a, b_, atol=1e-4, rtol=1e-4)
+
+
+def test_recompute_gives_the_same_values_and_gradients() -> None:
+    torch.manual_seed(4)
+    b, q, p, c = 1, 5, 3, 8
+    lidar2img = camera_rig([0.0, math.pi])[None]
+    points = torch.randn(b, q, p, 3) * torch.tensor([6.0, 6.0, 0.3])
+    uv, valid = project_points(points, lidar2img, (H, W))
+    weights = torch.rand(b, 2, q, 2, p, 2) * valid[:, :, :, None, :, None]
+    results = []
+    for recompute in (False, True):
+        levels = [lvl.requires_grad_() for lvl in _levels(b, 2, c, seed=5)]
+        u, w_ = uv.clone().requires_grad_(), weights.clone().requires_grad_()
+        out = sample_multiview(FeatureTable.from_levels(levels), u, w_, max_elements=200, recompute=recompute)
+        (out * torch.linspace(-1, 1, c)).sum().backward()
+        results.append([out.detach(), levels[0].grad, levels[1].grad, u.grad, w_.grad])
+    for a, b_ in zip(*results):
+        torch.testing.assert_close(a, b_)

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from gamead.perception.instance_bank import AnchorIndex, anchor_size
 
@@ -43,8 +44,10 @@ class DeformableConfig:
         num_points: key points P per instance (from the key-point generator).
         camera_embed: add an embedding of each camera's projection matrix before the weight layer (Sparse4D).
         dropout: dropout on the output projection.
-        max_elements: largest sampled tensor (B * V * C * Q * P elements) built at once; bigger inputs are chunked
-            over queries. The default keeps every index inside int32.
+        max_elements: largest number of gathered entries (B * Q * G * V * L * P * 4) built at once; bigger inputs
+            are processed in chunks of queries (bounds the transient memory; indices are int64 in any case).
+        recompute: rebuild the gather in the backward pass instead of keeping it (see sample_multiview); for
+            large training batches, the map head above all.
     """
 
     embed_dims: int = 256
@@ -55,6 +58,7 @@ class DeformableConfig:
     camera_embed: bool = True
     dropout: float = 0.0
     max_elements: int = INT32_MAX
+    recompute: bool = False
 
     def __post_init__(self) -> None:
         if self.embed_dims % self.num_groups:
@@ -222,7 +226,11 @@ class FeatureTable:
 
 
 def sample_multiview(
-    table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor, max_elements: int = INT32_MAX
+    table: FeatureTable,
+    uv: torch.Tensor,
+    weights: torch.Tensor,
+    max_elements: int = INT32_MAX,
+    recompute: bool = False,
 ) -> torch.Tensor:
     """Weighted bilinear sampling of multi-camera, multi-level features (the fast path).
 
@@ -236,6 +244,9 @@ def sample_multiview(
         uv: (B, V, Q, P, 2) normalised image coordinates (see project_points).
         weights: (B, V, Q, L, P, G), already zero for invalid points.
         max_elements: largest number of gathered (row, weight) entries built at once.
+        recompute: while gradients are recorded, keep only uv and weights for the backward pass and rebuild the
+            gather index there (activation checkpointing per chunk), as the CUDA op of the reference saves only
+            its sampling locations and weights. Saves B * Q * G * V * L * P * 4 x 12 bytes per call.
 
     Returns:
         (B, Q, C): sum over cameras, levels and points of weight x bilinear sample, per channel group.
@@ -243,10 +254,20 @@ def sample_multiview(
     b, v, q, p = uv.shape[:4]
     per_query = b * v * table.num_levels * p * 4 * weights.shape[-1]
     chunk = max(1, max_elements // max(1, per_query))
+
+    def run(uv_part: torch.Tensor, weights_part: torch.Tensor) -> torch.Tensor:
+        if recompute and torch.is_grad_enabled():
+            return checkpoint(_sample_rows, table.rows, uv_part, weights_part, table, use_reentrant=False)
+        return _sample_chunk(table, uv_part, weights_part)
+
     if q <= chunk:
-        return _sample_chunk(table, uv, weights)
-    parts = [_sample_chunk(table, uv[:, :, i : i + chunk], weights[:, :, i : i + chunk]) for i in range(0, q, chunk)]
-    return torch.cat(parts, 1)
+        return run(uv, weights)
+    return torch.cat([run(uv[:, :, i : i + chunk], weights[:, :, i : i + chunk]) for i in range(0, q, chunk)], 1)
+
+
+def _sample_rows(rows: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, table: FeatureTable) -> torch.Tensor:
+    """_sample_chunk with the table's rows as an explicit tensor argument (what checkpoint tracks)."""
+    return _sample_chunk(dataclasses.replace(table, rows=rows), uv, weights)
 
 
 def _bilinear_taps(
@@ -346,7 +367,7 @@ class DeformableAggregation(nn.Module):
         uv, valid = project_points(key_points, lidar2img, image_size)
         weights = self.attention_weights(instance_feature + anchor_embed, lidar2img, image_size)
         weights = weights * valid[:, :, :, None, :, None].to(weights.dtype)  # (B, V, Q, L, P, G)
-        out = sample_multiview(features, uv, weights, self.config.max_elements)
+        out = sample_multiview(features, uv, weights, self.config.max_elements, self.config.recompute)
         return self.dropout(self.output_proj(out))
 
     def attention_weights(

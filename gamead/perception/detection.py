@@ -69,6 +69,8 @@ class SparseDecoderConfig:
         temporal: use the temporal attention and the instance bank's memory.
         max_elements: chunking bound of the deformable gather (see DeformableConfig); 2**24 entries keep one
             chunk's gather near 200 MB.
+        recompute: rebuild the deformable gather in the backward pass instead of keeping it (less memory when
+            training large batches; see deformable.sample_multiview).
     """
 
     embed_dims: int = 256
@@ -82,6 +84,7 @@ class SparseDecoderConfig:
     camera_embed: bool = True
     temporal: bool = True
     max_elements: int = 2**24
+    recompute: bool = False
 
     def deformable(self, num_points: int) -> DeformableConfig:
         return DeformableConfig(
@@ -93,6 +96,7 @@ class SparseDecoderConfig:
             camera_embed=self.camera_embed,
             dropout=self.dropout,
             max_elements=self.max_elements,
+            recompute=self.recompute,
         )
 
 
