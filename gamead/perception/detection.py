@@ -280,6 +280,7 @@ class SparseDecoder(nn.Module):
         self.refine = nn.ModuleList(refine() for _ in range(n))
 
     def begin(self, ctx: FrameContext, memory: InstanceMemory | None) -> DecoderState:
+        """The state before layer 0: the bank's anchors and zero features, and the warped memory (None: no memory)."""
         memory = memory if self.config.temporal else None
         queries = self.bank.get(ctx.timestamp, ctx.ego_pose, ctx.is_first, memory)
         b, q = queries.feature.shape[:2]
