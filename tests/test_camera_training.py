@@ -62,6 +62,7 @@ def test_camera_training_reduces_the_loss(world: str, tmp_path) -> None:
         assert np.mean(series[-6:]) < np.mean(series[:6]), key
 
 
+@pytest.mark.slow
 def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> None:
     torch.set_num_threads(1)
     config = tmp_path / "cam.json"
@@ -106,6 +107,7 @@ def test_evaluate_a_camera_checkpoint(world: str, tmp_path) -> None:
     assert frames.shape == (len(FrameDataset(world)), 6, 2) and np.isfinite(frames).all()
 
 
+@pytest.mark.slow
 def test_detection_through_the_devkit_on_converted_nuscenes(tmp_path, capsys) -> None:
     """`gamead eval --nuscenes` on a converted store: planning, motion, map, and the devkit's DetectionEval of the
     decoded boxes (an untrained model: the pipeline is checked, not the score)."""

@@ -18,6 +18,7 @@ training (REFERENCE section 1 "Training"): stage 1 builds the model without a pl
 stage 2 builds the whole model and is initialised from a stage-1 checkpoint (`initialise_weights`), with the backbone
 on a lower learning rate (`CameraGameAD.parameter_groups`).
 
+Settings: `gamead.config.CameraConfig` (flat, JSON round-trip); the builders below turn it into the component configs.
 Auxiliary dense depth is not implemented (the reference makes it optional).
 """
 
