@@ -122,6 +122,44 @@ def eval_variant(base: ExperimentConfig, name: str, seed: int, root: str, val: l
     }
 
 
+def eval_consistency_override(
+    base: ExperimentConfig, seed: int, root: str, val: list[str], runs: Path, weight: float
+) -> dict:
+    """The trained GameAD checkpoint evaluated with RCES's consistency weight replaced at test time (a diagnostic:
+    the fusion stays, only the term added to the mode choice changes)."""
+    import dataclasses
+
+    from gamead.evaluate import RESULTS_NPZ, run_model
+    from gamead.io import write_npz
+    from gamead.metrics import planning
+    from gamead.train import CHECKPOINT, model_from_checkpoint
+
+    name = f"gamead_rces_weight_{weight:g}"
+    run = runs / f"gamead-seed{seed}"
+    out = run / f"eval_{name}"
+    cached = out / "metrics.json"
+    metrics = json.loads(cached.read_text()) if cached.is_file() else {}
+    if metrics.get("step") != base.train.steps or metrics.get("val_scenes") != val:
+        model, _, state = model_from_checkpoint(run / CHECKPOINT)
+        model.planner.rces.cfg = dataclasses.replace(model.planner.rces.cfg, consistency_weight=weight)
+        rows = run_model(model, root, val, 8, progress=False)
+        write_npz(out / RESULTS_NPZ, **rows)
+        metrics = planning.evaluate_planning(planning.load_results(out / RESULTS_NPZ))
+        metrics.update({"step": int(state["step"]), "val_scenes": val})
+        write_json(metrics, cached)
+    losses = json.loads((run / "losses.json").read_text())
+    return {
+        "variant": name,
+        "seed": seed,
+        "modules": {"spa": True, "mrsa": True, "rces": True},
+        "metrics": {k: metrics[k] for k in COLUMNS},
+        "num_samples": metrics["num_samples"],
+        "first_loss": losses[0]["total"],
+        "final_loss_mean50": float(np.mean([r["total"] for r in losses[-50:]])),
+        "run": str(run),
+    }
+
+
 def dilution_frames(agents: int, scenes: int, seed: int) -> list:
     """Synthetic dilution scenes (bench/attention_dilution.py) as Frames: agent 0 is the head-on threat."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -214,10 +252,8 @@ def markdown(result: dict) -> str:
 
 def summarise(records: list[dict]) -> dict:
     out: dict[str, dict] = {}
-    for name in VARIANTS:
+    for name in dict.fromkeys(r["variant"] for r in records):
         rs = [r for r in records if r["variant"] == name]
-        if not rs:
-            continue
         out[name] = {
             "modules": rs[0]["modules"],
             "metrics": {c: float(np.mean([r["metrics"][c] for r in rs])) for c in COLUMNS},
@@ -248,6 +284,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="results", help="writes OUT/ablation.json and OUT/ablation.md")
     parser.add_argument("--dilution-agents", type=int, nargs="*", default=[8, 16, 32, 64])
     parser.add_argument("--dilution-scenes", type=int, default=100)
+    parser.add_argument(
+        "--test-consistency-weights",
+        type=float,
+        nargs="*",
+        default=[0.0],
+        help="also evaluate GameAD with these RCES consistency weights at test time (diagnostic)",
+    )
     parser.add_argument("--note", default="", help="a sentence for the markdown (what to read into it)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -271,6 +314,11 @@ def main(argv: list[str] | None = None) -> int:
             rec = eval_variant(base, name, seed, args.data, val_scenes, runs)
             print(f"{name} seed {seed}: " + ", ".join(f"{k}={rec['metrics'][k]:.3f}" for k in COLUMNS), flush=True)
             records.append(rec)
+        if "gamead" in args.variants:
+            for weight in args.test_consistency_weights:
+                rec = eval_consistency_override(base, seed, args.data, val_scenes, runs, weight)
+                print(f"{rec['variant']} seed {seed}: " + ", ".join(f"{k}={rec['metrics'][k]:.3f}" for k in COLUMNS))
+                records.append(rec)
     dilution = []
     if args.dilution_agents and {"gamead", "baseline"} <= set(args.variants):
         pair = {n: runs / f"{n}-seed{args.seeds[0]}" for n in ("gamead", "baseline")}
