@@ -239,3 +239,20 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
     assert planner.memory is None and planner.first
     with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
         planner_factory(str(tmp_path / "nope.pt"))
+
+
+def test_box_ttc_by_constant_velocity_projection():
+    car = AGENT_CLASSES.index("car")
+    ahead = _snap([0, 0, 0, 10, 0], [[20, 0]], [[0, 0]], [car])
+    # the gap from the ego's front (EGO_LENGTH / 2) to the car's rear (20 - 2.25) closes at 10 m/s: 1.57 s -> 1.6 s
+    assert cl.box_ttc(ahead, 50.0) == pytest.approx(1.6)
+    side = _snap([0, 0, 0, 10, 0], [[0, 3.5]], [[10, 0]], [car])  # next lane, same speed: never meets
+    assert cl.box_ttc(side, 50.0) == geometry.TTC_MAX
+    assert cl.min_ttc(side, 50.0) == geometry.TTC_MAX
+    oncoming = _snap([0, 0, 0, 10, 0], [[20, 3.5]], [[-10, 0]], [car])  # passes in the next lane
+    assert cl.box_ttc(oncoming, 50.0) == geometry.TTC_MAX
+    d = math.hypot(20.0, 3.5)  # the centre-point TTC calls it a threat: d / (20 x 20 / d + eps)
+    assert cl.min_ttc(oncoming, 50.0) == pytest.approx(d / (400.0 / d + geometry.TTC_EPS))
+    touching = _snap([0, 0, 0, 0, 0], [[3.0, 0]], [[0, 0]], [car])
+    assert cl.box_ttc(touching, 50.0) == 0.0
+    assert cl.box_ttc(_snap([0, 0, 0, 1, 0], np.zeros((0, 2)), np.zeros((0, 2)), []), 50.0) == geometry.TTC_MAX

@@ -29,6 +29,7 @@ def _trace(**overrides) -> cl.EpisodeTrace:
         off_road=np.zeros(k, dtype=bool),
         step_distance=np.array([0.0, 5.0, 5.0, 5.0, 5.0]),
         min_ttc=np.full(k, 8.0),
+        box_ttc=np.full(k, 8.0),
         risk=np.zeros((k, 6)),
         risk_mask=np.ones((k, 6), dtype=bool),
     )
@@ -41,15 +42,16 @@ def test_clean_run():
     assert s["success"] == 1.0 and s["collision"] == 0.0 and s["timeout"] == 0.0
     assert s["efficiency"] == pytest.approx(100.0)
     assert s["comfort"] == 100.0
-    assert s["min_ttc"] == 8.0 and s["pre"] == 0.0
+    assert s["min_ttc"] == 8.0 and s["min_box_ttc"] == 8.0 and s["pre"] == 0.0
 
 
 def test_crash_halfway():
-    s = cl.score_episode(_trace(route_completion=0.5, collided_with="vehicle", min_ttc=np.array([8, 4, 2, 1, 0.0])))
+    ttc = np.array([8, 4, 2, 1, 0.0])
+    s = cl.score_episode(_trace(route_completion=0.5, collided_with="vehicle", min_ttc=ttc, box_ttc=ttc + 0.5))
     assert s["driving_score"] == pytest.approx(50.0 * 0.6)
     assert s["success"] == 0.0 and s["collision"] == 1.0 and s["collision_vehicle"] == 1.0
     assert s["collision_static"] == 0.0 and s["collided_with"] == "vehicle"
-    assert s["min_ttc"] == 0.0
+    assert s["min_ttc"] == 0.0 and s["min_box_ttc"] == 0.5
     s = cl.score_episode(_trace(route_completion=0.5, collided_with="static"))
     assert s["driving_score"] == pytest.approx(50.0 * 0.65) and s["collision_static"] == 1.0
     s = cl.score_episode(_trace(route_completion=0.5, collided_with="pedestrian"))

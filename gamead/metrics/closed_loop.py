@@ -99,6 +99,7 @@ class EpisodeTrace:
         off_road: (K,) whether the ego was off every lane at each keyframe.
         step_distance: (K,) metres driven in the keyframe interval ending at each keyframe (0 for the first).
         min_ttc: (K,) min TTC over agents in range at each keyframe (TTC_MAX where there is none).
+        box_ttc: (K,) constant-velocity box-projection TTC at each keyframe (TTC_MAX where nothing meets).
         risk: (K, T) PRE's Phi along the driven path at each keyframe's next T steps.
         risk_mask: (K, T) bool, valid Phi entries.
     """
@@ -113,6 +114,7 @@ class EpisodeTrace:
     off_road: np.ndarray
     step_distance: np.ndarray
     min_ttc: np.ndarray
+    box_ttc: np.ndarray
     risk: np.ndarray
     risk_mask: np.ndarray
 
@@ -129,7 +131,7 @@ class EpisodeTrace:
         if self.ego_states.ndim != 2 or self.ego_states.shape[1] != 4:
             raise ValueError(f"EpisodeTrace.ego_states: expected (S, 4), got {self.ego_states.shape}")
         k = len(self.keyframe_speed)
-        for name in ("traffic_speed", "off_road", "step_distance", "min_ttc"):
+        for name in ("traffic_speed", "off_road", "step_distance", "min_ttc", "box_ttc"):
             if len(getattr(self, name)) != k:
                 raise ValueError(
                     f"EpisodeTrace.{name}: expected length {k} (keyframes), got {len(getattr(self, name))}"
@@ -245,6 +247,7 @@ def score_episode(trace: EpisodeTrace, cfg: ScoreConfig = ScoreConfig()) -> dict
         "efficiency": efficiency(trace, cfg),
         "comfort": comfort(trace.ego_states, trace.sim_dt, cfg.comfort),
         "min_ttc": float(np.min(trace.min_ttc)) if len(trace.min_ttc) else math.nan,
+        "min_box_ttc": float(np.min(trace.box_ttc)) if len(trace.box_ttc) else math.nan,
         "pre": pre_percent(trace),
         "keyframes": len(trace.keyframe_speed),
     }
@@ -265,6 +268,7 @@ SUMMARY_SCORES: tuple[tuple[str, str, float], ...] = (
     ("efficiency", "efficiency", 1.0),
     ("comfort", "comfort %", 1.0),
     ("min_ttc", "min TTC s", 1.0),
+    ("min_box_ttc", "min box TTC s", 1.0),
     ("pre", "PRE %", 1.0),
 )
 """(episode key, table label, scale): the scores `aggregate` summarises; 0/1 keys become rates in %."""

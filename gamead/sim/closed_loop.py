@@ -35,7 +35,7 @@ from gamead.metrics import closed_loop as scores
 from gamead.metrics.planning import PlanningMetricParams, risk_exposure
 from gamead.sim import controller as ctl
 from gamead.sim.planners import Planner, PlannerFactory, planner_factory, planner_tag
-from gamead.types import AGENT_CLASSES, KEYFRAME_DT, PLAN_STEPS
+from gamead.types import AGENT_CLASSES, EGO_LENGTH, EGO_WIDTH, KEYFRAME_DT, PLAN_STEPS
 
 DEFAULT_EGO = "exact"
 """The ego used when none is named (the World's own plan-following ego)."""
@@ -232,6 +232,29 @@ def min_ttc(snap: Snapshot, rng: float) -> float:
     return float(geometry.time_to_collision(p_rel, v_rel).min())
 
 
+def box_ttc(snap: Snapshot, rng: float, horizon: float = geometry.TTC_MAX, dt: float = 0.1) -> float:
+    """First time (s) the ego box meets an agent box when both keep their velocity and heading (nuPlan-style TTC).
+
+    Agents within the perception square of the ego; boxes EGO_LENGTH x EGO_WIDTH and the agents' sizes, tested with
+    geometry.boxes_intersect every `dt` seconds up to `horizon` (returned when nothing meets; 0 if already touching).
+    """
+    pose = snap.ego[[EgoIndex.X, EgoIndex.Y, EgoIndex.YAW]]
+    xy = geometry.to_frame(snap.agent_pose[:, :2], pose)
+    keep = (np.abs(xy[:, 0]) <= rng) & (np.abs(xy[:, 1]) <= rng)
+    if not keep.any():
+        return horizon
+    times = torch.arange(0.0, horizon + 1e-9, dt, dtype=torch.float64)  # (T,)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    ego_xy = f(snap.ego[[EgoIndex.X, EgoIndex.Y]]) + times[:, None] * f(snap.ego[[EgoIndex.VX, EgoIndex.VY]])
+    ego = torch.cat([ego_xy, f([EGO_LENGTH, EGO_WIDTH, pose[2]]).expand(len(times), 3)], -1)  # (T, 5)
+    agent_xy = f(snap.agent_pose[keep, :2])[None] + times[:, None, None] * f(snap.agent_velocity[keep])[None]
+    size = f(snap.agent_size[keep, :2]).expand(len(times), -1, -1)
+    yaw = f(snap.agent_pose[keep, 2:3]).expand(len(times), -1, -1)
+    agents = torch.cat([agent_xy, size, yaw], -1)  # (T, N, 5)
+    hit = geometry.boxes_intersect(ego[:, None], agents).any(-1)  # (T,)
+    return float(times[hit.nonzero()[0, 0]]) if hit.any() else horizon
+
+
 def driven_risk(log: Sequence[Snapshot], rng: float, params: PlanningMetricParams) -> tuple[np.ndarray, np.ndarray]:
     """PRE's Phi (K, T) along the driven path and its mask: at keyframe k, the ego's actual positions at k+1..k+T
     against every agent present then within the perception square of frame k (metrics.planning.risk_exposure)."""
@@ -303,6 +326,7 @@ def episode_trace(
         off_road=np.asarray(off_road, dtype=bool),
         step_distance=step,
         min_ttc=np.array([min_ttc(s, cfg.ttc_range) for s in log]),
+        box_ttc=np.array([box_ttc(s, cfg.ttc_range) for s in log]),
         risk=risk,
         risk_mask=risk_mask,
     )
