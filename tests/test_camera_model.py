@@ -200,9 +200,9 @@ def test_backbone_learning_rate_group() -> None:
     cfg = tiny_cfg(backbone_lr_scale=0.1)
     model = build_model(cfg)
     groups = model.parameter_groups(1e-3)
-    assert groups[0]["lr"] == pytest.approx(1e-4) and groups[1]["lr"] == 1e-3
+    assert groups[1]["lr"] == pytest.approx(1e-4) and groups[0]["lr"] == 1e-3
     trunk = set(map(id, model.encoder.image_encoder.backbone.parameters()))
-    assert {id(p) for p in groups[0]["params"]} == trunk
+    assert {id(p) for p in groups[1]["params"]} == trunk
     assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(model.parameters()))
 
 

@@ -78,7 +78,7 @@ def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> Non
     stage2 = load_checkpoint(tmp_path / "s2" / CHECKPOINT)
     assert stage2["config"]["camera"]["stage"] == 2 and any(k.startswith("planner.") for k in stage2["model"])
     groups = stage2["optimizer"]["param_groups"]
-    assert groups[0]["initial_lr"] == pytest.approx(0.1 * groups[1]["initial_lr"])
+    assert groups[1]["initial_lr"] == pytest.approx(0.1 * groups[0]["initial_lr"])
     assert cli.main(["train", "--config", "tiny-object", "--data", world, "--out", str(tmp_path / "o"), "--stage", "1"])
     assert "two-stage training is for camera configs" in capsys.readouterr().err
     with pytest.raises(ValueError, match="stage-1"):

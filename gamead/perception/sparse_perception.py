@@ -365,13 +365,14 @@ class CameraGameAD(nn.Module):
         return CameraMemory(perception, planner)
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
-        """AdamW groups: the ResNet trunk at lr x backbone_lr_scale, everything else (FPN included) at lr."""
+        """AdamW groups: everything but the ResNet trunk (FPN included) at lr first (so the loop's logged lr is
+        train.lr), then the trunk at lr x backbone_lr_scale."""
         trunk = {id(p) for p in self.encoder.image_encoder.backbone.parameters()}
         backbone = [p for p in self.parameters() if id(p) in trunk and p.requires_grad]
         rest = [p for p in self.parameters() if id(p) not in trunk and p.requires_grad]
         return [
-            {"params": backbone, "lr": lr * self.encoder.cfg.backbone_lr_scale},
             {"params": rest, "lr": lr},
+            {"params": backbone, "lr": lr * self.encoder.cfg.backbone_lr_scale},
         ]
 
 
