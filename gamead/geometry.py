@@ -199,3 +199,24 @@ def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
         return np.repeat(points[:1], num, axis=0)
     target = np.linspace(0.0, s[-1], num)
     return np.stack([np.interp(target, s, points[:, 0]), np.interp(target, s, points[:, 1])], -1)
+
+
+def box_gap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance in metres between BEV boxes a (..., 5) and b (..., 5) (broadcast); 0 where they intersect.
+
+    For two disjoint convex polygons the distance is reached between a corner of one and an edge of the other, so it
+    is the smallest corner-to-edge distance, both ways. (Added for the world expert's clearance cost.)
+    """
+    ca, cb = torch.broadcast_tensors(box_corners(a), box_corners(b))  # (..., 4, 2)
+    d = torch.minimum(_corner_edge_distance(ca, cb), _corner_edge_distance(cb, ca))
+    return torch.where(boxes_intersect(a, b), torch.zeros_like(d), d)
+
+
+def _corner_edge_distance(points: torch.Tensor, polygon: torch.Tensor) -> torch.Tensor:
+    """Smallest distance from the corners (..., 4, 2) to the edges of polygon (..., 4, 2) -> (...)."""
+    start = polygon
+    seg = torch.roll(polygon, -1, dims=-2) - start  # (..., 4 edges, 2)
+    rel = points[..., :, None, :] - start[..., None, :, :]  # (..., 4 corners, 4 edges, 2)
+    t = (rel * seg[..., None, :, :]).sum(-1) / (seg**2).sum(-1)[..., None, :].clamp_min(1e-12)
+    closest = start[..., None, :, :] + t.clamp(0.0, 1.0)[..., None] * seg[..., None, :, :]
+    return (points[..., :, None, :] - closest).norm(dim=-1).amin(dim=(-1, -2))

@@ -59,18 +59,26 @@ def test_interaction_finds_the_first_collision_half_steps():
     states = _ego_states(10.0)
     boxes = np.tile([7.5, 0.0, 5.0, 2.0, 0.0], (len(states), 1, 1))  # a parked car 7.5 m ahead
     vels = np.zeros((len(states), 1, 2))
-    hit, clear, risk = E._interaction(states, boxes, vels, CFG)
+    hit, shortfall, risk = E._interaction(states, boxes, vels, CFG)
     # at step 1 the ego front is at 2.5 + 2.04 < 5.0 (the car's rear); half-way to step 2 it is at 5.79 > 5.0
     assert hit == 1.5
-    assert clear is not None and clear <= hit
+    assert shortfall == pytest.approx(1.0 - 0.5 * 1.5 / CFG.steps)  # gap 0 at step 1.5: full shortfall, weighted
     assert 0.0 < risk <= 1.0
+
+
+def test_interaction_clearance_shortfall_known_value():
+    """A parked car whose rear is 0.5 m from the standing ego's front: shortfall (1 - 0.5 / 1)^2 = 0.25 at once."""
+    states = _ego_states(0.0)
+    boxes = np.tile([2.042 + 0.5 + 2.5, 0.0, 5.0, 2.0, 0.0], (len(states), 1, 1))
+    hit, shortfall, _ = E._interaction(states, boxes, np.zeros((len(states), 1, 2)), CFG)
+    assert hit is None and shortfall == pytest.approx(0.25, abs=1e-3)
 
 
 def test_interaction_clear_road():
     states = _ego_states(10.0)
     boxes = np.tile([7.5, 30.0, 5.0, 2.0, 0.0], (len(states), 1, 1))  # 30 m to the side
-    hit, clear, risk = E._interaction(states, boxes, np.zeros((len(states), 1, 2)), CFG)
-    assert hit is None and clear is None and risk < 1e-2
+    hit, shortfall, risk = E._interaction(states, boxes, np.zeros((len(states), 1, 2)), CFG)
+    assert hit is None and shortfall == 0.0 and risk < 1e-2
 
 
 def test_interaction_catches_a_fast_crossing_between_steps():
@@ -154,3 +162,25 @@ def test_episode_seeds_are_distinct_and_deterministic():
     seeds = {E.episode_seed(0, f, i) for f in W.FAMILIES for i in range(20)}
     assert len(seeds) == 80
     assert E.episode_seed(0, "merge", 3) == E.episode_seed(0, "merge", 3)
+
+
+def test_box_gap_hand_cases():
+    """geometry.box_gap (added for the expert): separated, touching-free, rotated and overlapping boxes."""
+    import torch
+
+    from gamead.geometry import box_gap
+
+    a = torch.tensor([0.0, 0.0, 4.0, 2.0, 0.0])  # x in [-2, 2], y in [-1, 1]
+    b = torch.tensor(
+        [
+            [7.0, 0.0, 4.0, 2.0, 0.0],
+            [0.0, 5.0, 4.0, 2.0, 0.0],
+            [1.0, 0.0, 4.0, 2.0, 0.3],
+            [5.0, 4.0, 2.0, 2.0, math.pi / 4],
+        ]
+    )
+    # the rotated square's edge x + y = 5 + 4 - sqrt(2) passes 3.2426 m from the corner (2, 1)
+    expected = [3.0, 3.0, 0.0, (9.0 - math.sqrt(2.0) - 3.0) / math.sqrt(2.0)]
+    np.testing.assert_allclose(box_gap(a, b).numpy(), expected, atol=1e-6)
+    assert box_gap(b, a).shape == (4,)
+    np.testing.assert_allclose(box_gap(b, a).numpy(), expected, atol=1e-6)  # symmetric

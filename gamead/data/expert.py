@@ -31,6 +31,8 @@ import torch
 from gamead import geometry
 from gamead.data import world as world_lib
 from gamead.data.world import Path, ScriptedVehicle, World
+from gamead.types import EGO_LENGTH as EGO_L
+from gamead.types import EGO_WIDTH as EGO_W
 from gamead.types import KEYFRAME_DT, PLAN_STEPS, BevBoxIndex
 
 
@@ -48,15 +50,18 @@ class ExpertConfig:
         lateral_acc: largest lateral acceleration in curves in m/s^2 (caps speed by curvature).
         lane_change_time: seconds over which a lane change blends into the target lane.
         radius: vehicles within this many metres of the ego are copied into the roll-outs.
-        margin_long: extra length (m, each end) of the ego's clearance box.
-        margin_lat: extra width (m, each side) of the ego's clearance box.
+        clearance: wanted gap in metres between the ego's box and every other box (geometry.box_gap).
         w_collision: cost of a collision (scaled up the earlier it happens).
-        w_margin: cost of a clearance-box violation (scaled up the earlier it happens).
+        w_clearance: weight of the worst clearance shortfall, ((clearance - gap) / clearance)^2, over the horizon
+            (steps weighted from 1 now down to 0.5 at the horizon).
         w_risk: weight of the maximum risk kernel over the horizon.
         w_progress: reward per metre of progress.
         w_acc: weight of the squared first acceleration.
         w_jerk: weight of the squared change of acceleration from the previous decision.
         w_lane_change: cost of switching the target lane.
+        w_conflict: cost of being (nearly) stopped with the ego's box on another road's lane (a conflict zone: an
+            intersection box, a roundabout ring at the entry), where traffic arriving after the horizon would hit it.
+        stopped_speed: speeds under this (m/s) count as stopped for w_conflict.
     """
 
     horizon: float = 4.0
@@ -68,15 +73,16 @@ class ExpertConfig:
     lateral_acc: float = 3.0
     lane_change_time: float = 3.0
     radius: float = 60.0
-    margin_long: float = 1.5
-    margin_lat: float = 0.4
+    clearance: float = 1.0
     w_collision: float = 1e4
-    w_margin: float = 60.0
+    w_clearance: float = 60.0
     w_risk: float = 40.0
     w_progress: float = 1.0
     w_acc: float = 0.5
     w_jerk: float = 0.3
     w_lane_change: float = 6.0
+    w_conflict: float = 400.0
+    stopped_speed: float = 1.0
 
     @property
     def steps(self) -> int:
@@ -96,6 +102,7 @@ class Candidate:
         states: (T+1, 4) x, y, heading, speed at t = 0, dt, ..., horizon.
         progress: metres driven along the path.
         first_acc: acceleration over the first roll-out step, m/s^2.
+        stops_in_conflict: the ego is stopped at some step with its box in a conflict zone.
         cost: total cost, filled in by scoring.
     """
 
@@ -103,6 +110,7 @@ class Candidate:
     states: np.ndarray
     progress: float
     first_acc: float
+    stops_in_conflict: bool = False
     cost: float = 0.0
 
 
@@ -116,12 +124,16 @@ class Expert:
         self.decisions = 0
         self.seconds = 0.0
         self._caps: dict[int, np.ndarray] = {}
+        self._conflicts: dict[int, np.ndarray] = {}
+        self.previous: Candidate | None = None
 
     def reset(self, world: World) -> None:
         """Start an episode: aim for the lane path the ego starts on."""
         self.target_path = 0
         self.prev_acc = 0.0
+        self.previous = None
         self._caps = {}
+        self._conflicts = {}
 
     def plan(self, world: World) -> np.ndarray:
         """The plan (PLAN_STEPS, 2) in the current ego frame: the cheapest candidate's positions at 0.5 ... 3 s."""
@@ -129,6 +141,7 @@ class Expert:
         best = self.choose(world, self.candidates(world))
         self.target_path = best.path
         self.prev_acc = best.first_acc
+        self.previous = best
         self.decisions += 1
         self.seconds += time.perf_counter() - start
         return plan_from_states(best.states, world.ego_pose(), self.config.per_keyframe)
@@ -166,7 +179,38 @@ class Expert:
             for v_target in targets:
                 out.append(self._candidate(world, index, v0, v_target, cfg.comfort_dec, leader))
         out.append(self._candidate(world, current, v0, 0.0, cfg.max_dec, None))
+        if self.previous is not None:
+            out.append(self._continuation(world, self.previous))
         return out
+
+    def _continuation(self, world: World, previous: Candidate) -> Candidate:
+        """The previous decision's trajectory from where the ego is now (one keyframe later), ending with a stop.
+
+        The roll-outs are exact for the ego that follows a candidate, so this keeps a plan that was safe for the
+        whole horizon available; without it every candidate of the next decision may start too late to be safe.
+        """
+        cfg = self.config
+        k = cfg.per_keyframe
+        tail = previous.states[k:]
+        x, y, heading, speed = tail[-1]
+        extra = []
+        for _ in range(k):
+            new_speed = max(speed - cfg.comfort_dec * cfg.rollout_dt, 0.0)
+            step = 0.5 * (speed + new_speed) * cfg.rollout_dt
+            x, y, speed = x + step * math.cos(heading), y + step * math.sin(heading), new_speed
+            extra.append((x, y, heading, speed))
+        states = np.concatenate([tail, np.array(extra)]) if extra else tail
+        path = world.paths[previous.path]
+        s0 = path.project(states[0, :2])[0]
+        s = np.array([path.project(p)[0] for p in states[:, :2]])
+        conflict = np.interp(s, path.s, self._conflict(world, previous.path)) > 0.5
+        return Candidate(
+            path=previous.path,
+            states=states,
+            progress=float(s[-1] - s0),
+            first_acc=float(states[1, 3] - states[0, 3]) / cfg.rollout_dt,
+            stops_in_conflict=bool((conflict & (states[:, 3] < cfg.stopped_speed)).any()),
+        )
 
     def _leader(self, world: World, index: int) -> tuple[float, float] | None:
         """(bumper gap in m, speed along the path) of the nearest road user ahead on a lane path, if any."""
@@ -252,7 +296,21 @@ class Expert:
         xy = centre + lateral[:, None] * normal
         heading = _headings(xy, float(world.ego.heading))
         states = np.concatenate([xy, heading[:, None], v[:, None]], 1)
-        return Candidate(path=index, states=states, progress=float(s[-1] - s0), first_acc=(v[1] - v[0]) / dt)
+        conflict = np.interp(s, path.s, self._conflict(world, index)) > 0.5
+        stopped_in_conflict = bool((conflict & (v < cfg.stopped_speed)).any())
+        return Candidate(
+            path=index,
+            states=states,
+            progress=float(s[-1] - s0),
+            first_acc=(v[1] - v[0]) / dt,
+            stops_in_conflict=stopped_in_conflict,
+        )
+
+    def _conflict(self, world: World, index: int) -> np.ndarray:
+        """(S,) 1.0 where the ego's box, centred on the path there, overlaps a lane of another road (cached)."""
+        if index not in self._conflicts:
+            self._conflicts[index] = conflict_zones(world, world.paths[index]).astype(np.float64)
+        return self._conflicts[index]
 
     def _lateral_slope(self, world: World, path: Path, s0: float) -> float:
         """d(lateral offset)/d(arc length) of the ego relative to a path now (highway-env sign: + is right)."""
@@ -296,6 +354,8 @@ class Expert:
         cost += cfg.w_acc * cand.first_acc**2 + cfg.w_jerk * (cand.first_acc - self.prev_acc) ** 2
         if cand.path != self.target_path:
             cost += cfg.w_lane_change
+        if cand.stops_in_conflict:
+            cost += cfg.w_conflict
         return cost
 
     def score(self, world: World, cand: Candidate) -> float:
@@ -305,13 +365,49 @@ class Expert:
         cost = self.optimistic_cost(cand)
         if boxes.shape[1] == 0:
             return cost
-        hit, clear, risk = _interaction(cand.states, boxes, vels, cfg)
-        steps = cfg.steps
+        hit, shortfall, risk = _interaction(cand.states, boxes, vels, cfg)
         if hit is not None:
-            cost += cfg.w_collision * (2.0 - hit / steps)
-        if clear is not None:
-            cost += cfg.w_margin * (2.0 - clear / steps)
-        return cost + cfg.w_risk * risk
+            cost += cfg.w_collision * (2.0 - hit / cfg.steps)
+        return cost + cfg.w_clearance * shortfall + cfg.w_risk * risk
+
+
+def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:
+    """(S,) bool per path point: an ego box there (along the path) comes within `margin` m of a lane that is not on
+    the path's roads (so that a stop outside the zone leaves room to the crossing traffic).
+
+    Lanes of the path's own roads (same from/to nodes) and their siblings (lanes leaving the same node, i.e. the
+    ego's own queue) do not count; lanes crossing or merging into the path do.
+    """
+    from shapely import STRtree
+    from shapely.geometry import Polygon
+
+    net = world.road.network
+    own = {lane[:2] for lane in path.lanes}
+    starts = {lane[0] for lane in path.lanes}
+    polygons = []
+    for a, to_dict in net.graph.items():
+        for b, lanes in to_dict.items():
+            if (a, b) in own or a in starts:
+                continue
+            for lane in lanes:
+                sample = np.append(np.arange(0.0, min(float(lane.length), 2000.0), 2.0), lane.length)
+                half = [lane.width_at(v) / 2.0 for v in sample]
+                left = [lane.position(v, -h) for v, h in zip(sample, half, strict=True)]
+                right = [lane.position(v, h) for v, h in zip(sample, half, strict=True)]
+                polygons.append(Polygon(np.array(left + right[::-1])).buffer(margin))
+    out = np.zeros(len(path.points), dtype=bool)
+    if not polygons:
+        return out
+    tree = STRtree(polygons)
+    tangent = path.tangent(path.s)
+    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+    boxes = np.stack(
+        [path.points[:, 0], path.points[:, 1], np.full(len(heading), EGO_L), np.full(len(heading), EGO_W), heading], -1
+    )
+    corners = geometry.box_corners(boxes)  # (S, 4, 2)
+    for i, c in enumerate(corners):
+        out[i] = len(tree.query(Polygon(c), predicate="intersects")) > 0
+    return out
 
 
 def _lateral_profile(ds: np.ndarray, offset: float, slope: float, speed: float, cfg: ExpertConfig) -> np.ndarray:
@@ -363,10 +459,12 @@ def _release_yielding(vehicles: Sequence) -> None:
 
 def _interaction(
     states: np.ndarray, boxes: np.ndarray, vels: np.ndarray, cfg: ExpertConfig
-) -> tuple[int | None, int | None, float]:
-    """(first colliding step, first clearance-violating step, max risk) of an ego trajectory against the others.
+) -> tuple[float | None, float, float]:
+    """(first colliding step, clearance shortfall, max risk) of an ego trajectory (T+1, 4) against boxes (T+1, N, 5).
 
-    Boxes are also checked half-way between roll-out steps (linear interpolation) so fast crossings cannot tunnel.
+    Boxes are also checked half-way between roll-out steps (linear interpolation) so fast crossings cannot tunnel;
+    the first colliding step is then a multiple of 0.5. The shortfall is max over steps of
+    w(t) ((clearance - gap) / clearance)^2 for gaps under `clearance`, w falling from 1 (now) to 0.5 (horizon).
     """
     ego = np.zeros((len(states), 5))
     ego[:, [BevBoxIndex.X, BevBoxIndex.Y]] = states[:, :2]
@@ -380,16 +478,15 @@ def _interaction(
     e = torch.as_tensor(all_ego)[:, None]  # (T', 1, 5)
     o = torch.as_tensor(all_boxes)  # (T', N, 5)
     hit_mask = geometry.boxes_intersect(e, o).any(-1).numpy()
-    grown = e.clone()
-    grown[..., BevBoxIndex.LENGTH] += 2 * cfg.margin_long
-    grown[..., BevBoxIndex.WIDTH] += 2 * cfg.margin_lat
-    clear_mask = geometry.boxes_intersect(grown, o).any(-1).numpy()
+    gap = geometry.box_gap(e, o).amin(-1).numpy()  # (T',)
+    weight = 1.0 - 0.5 * order / (len(ego) - 1)
+    shortfall = float((weight * np.clip(1.0 - gap / cfg.clearance, 0.0, None) ** 2).max())
     ego_vel = torch.as_tensor(states[:, 3:4] * np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], -1))
     risk = geometry.pairwise_risk(
         torch.as_tensor(states[:, None, :2]), ego_vel[:, None], torch.as_tensor(boxes[..., :2]), torch.as_tensor(vels)
     )
     first = lambda m: float(order[m].min()) if m.any() else None  # noqa: E731
-    return first(hit_mask), first(clear_mask), float(risk.max())
+    return first(hit_mask), shortfall, float(risk.max())
 
 
 def _midpoints(boxes: np.ndarray) -> np.ndarray:

@@ -114,6 +114,7 @@ class WorldConfig:
         map_piece_length: longest stored map polyline in metres; longer runs are cut into pieces.
         render_radius: lanes and boxes within this many metres of the ego go into a rendered scene.
         lanes: lanes of the straight roads (highway, merge).
+        wreck_keyframes: crashed traffic vehicles are removed after this many keyframes.
     """
 
     family: str
@@ -130,6 +131,7 @@ class WorldConfig:
     map_piece_length: float = 30.0
     render_radius: float = 80.0
     lanes: int = 3
+    wreck_keyframes: int = 4
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -149,7 +151,7 @@ class WorldConfig:
 
 _FAMILY_DEFAULTS: dict[str, dict] = {
     "intersection": dict(route_length=85.0, traffic=14, spawn_probability=0.6, ego_speed_limit=10.0),
-    "roundabout": dict(route_length=110.0, traffic=14, spawn_probability=0.35, ego_speed_limit=11.0),
+    "roundabout": dict(route_length=110.0, traffic=12, spawn_probability=0.25, ego_speed_limit=11.0),
     "merge": dict(route_length=330.0, traffic=24, spawn_probability=0.5, ego_speed_limit=28.0, lanes=2),
     "highway": dict(route_length=300.0, traffic=60, spawn_probability=0.0, ego_speed_limit=28.0, lanes=4),
 }
@@ -754,7 +756,18 @@ class World:
             vehicle.agent_class = CAR
 
     def _traffic_update(self) -> None:
+        """Family-specific entries and exits, then wrecks are cleared: a traffic vehicle that has been crashed for
+        `wreck_keyframes` keyframes leaves (highway-env's IDM traffic does crash into itself, e.g. at roundabout
+        entries, and wrecks would otherwise block the road for the rest of the episode)."""
         _TRAFFIC[self.config.family](self)
+        keep = []
+        for v in self.road.vehicles:
+            if v is not self.ego and v.crashed:
+                v.crashed_keyframes = getattr(v, "crashed_keyframes", 0) + 1
+                if v.crashed_keyframes > self.config.wreck_keyframes:
+                    continue
+            keep.append(v)
+        self.road.vehicles = keep
         for v in self.road.vehicles:
             self._register(v)
 
