@@ -184,3 +184,25 @@ def test_box_gap_hand_cases():
     np.testing.assert_allclose(box_gap(a, b).numpy(), expected, atol=1e-6)
     assert box_gap(b, a).shape == (4,)
     np.testing.assert_allclose(box_gap(b, a).numpy(), expected, atol=1e-6)  # symmetric
+
+
+def test_conflict_zones_cover_the_junction_not_the_approach():
+    world = _world("intersection")
+    path = world.paths[0]
+    zone = E.conflict_zones(world, path)
+    s_ego = path.project(world.ego.position)[0]
+    assert not zone[path.s <= s_ego].any()  # the ego starts on its own approach, away from crossing lanes
+    # the junction (where the route leaves the approach lane) is a conflict zone
+    approach = world.road.network.get_lane(path.lanes[0])
+    assert zone[(path.s > approach.length - 2.0) & (path.s < approach.length + 5.0)].any()
+
+
+def test_continuation_starts_where_the_ego_is():
+    world = _world("roundabout")
+    expert = E.Expert()
+    expert.reset(world)
+    world.step(expert.plan(world))
+    cont = expert._continuation(world, expert.previous)
+    np.testing.assert_allclose(cont.states[0, :2], world.ego.position, atol=1e-6)
+    assert cont.states.shape == expert.previous.states.shape
+    assert np.all(np.diff(cont.states[-CFG.per_keyframe - 1 :, 3]) <= 1e-12)  # the appended tail brakes

@@ -317,3 +317,15 @@ def test_route_lanes_are_consecutive_and_continuous(family):
         assert np.linalg.norm(net.get_lane(b).position(0.0, 0.0) - end) < 1.0
     gaps = np.linalg.norm(np.diff(world.route.points, axis=0), axis=1)
     assert gaps.max() < 1.5  # no jumps along the sampled route
+
+
+def test_wrecks_are_cleared_after_a_while():
+    world = W.World(W.family_config("highway", traffic=10, wreck_keyframes=2))
+    world.reset(8)
+    wreck = next(v for v in world.road.vehicles if v is not world.ego)
+    wreck.crashed = True
+    for _ in range(2):
+        world._traffic_update()
+        assert wreck in world.road.vehicles
+    world._traffic_update()
+    assert wreck not in world.road.vehicles and world.ego in world.road.vehicles

@@ -375,8 +375,9 @@ def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:
     """(S,) bool per path point: an ego box there (along the path) comes within `margin` m of a lane that is not on
     the path's roads (so that a stop outside the zone leaves room to the crossing traffic).
 
-    Lanes of the path's own roads (same from/to nodes) and their siblings (lanes leaving the same node, i.e. the
-    ego's own queue) do not count; lanes crossing or merging into the path do.
+    Lanes of the path's own roads (same from/to nodes), their siblings (lanes leaving the same node, i.e. the ego's
+    own queue) and oncoming lanes (heading within 30 degrees of opposite, e.g. the other side of the same arm) do not
+    count; lanes crossing or merging into the path do.
     """
     from shapely import STRtree
     from shapely.geometry import Polygon
@@ -384,7 +385,7 @@ def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:
     net = world.road.network
     own = {lane[:2] for lane in path.lanes}
     starts = {lane[0] for lane in path.lanes}
-    polygons = []
+    polygons, owners = [], []
     for a, to_dict in net.graph.items():
         for b, lanes in to_dict.items():
             if (a, b) in own or a in starts:
@@ -395,6 +396,7 @@ def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:
                 left = [lane.position(v, -h) for v, h in zip(sample, half, strict=True)]
                 right = [lane.position(v, h) for v, h in zip(sample, half, strict=True)]
                 polygons.append(Polygon(np.array(left + right[::-1])).buffer(margin))
+                owners.append(lane)
     out = np.zeros(len(path.points), dtype=bool)
     if not polygons:
         return out
@@ -406,7 +408,12 @@ def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:
     )
     corners = geometry.box_corners(boxes)  # (S, 4, 2)
     for i, c in enumerate(corners):
-        out[i] = len(tree.query(Polygon(c), predicate="intersects")) > 0
+        for j in tree.query(Polygon(c), predicate="intersects"):
+            lane = owners[int(j)]
+            lane_heading = lane.heading_at(lane.local_coordinates(path.points[i])[0])
+            if abs(float(geometry.wrap_angle(lane_heading - heading[i]))) < math.radians(150.0):
+                out[i] = True
+                break
     return out
 
 
