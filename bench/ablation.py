@@ -217,6 +217,14 @@ def _fmt(value: float) -> str:
     return "n/a" if value is None or (isinstance(value, float) and not math.isfinite(value)) else f"{value:.3f}"
 
 
+def _cell(agg: dict, column: str) -> str:
+    """mean, with the spread over seeds for the averaged columns."""
+    mean = _fmt(agg["metrics"][column])
+    if column.endswith("_avg") and len(agg["seeds"]) > 1:
+        return f"{mean} ± {agg['metrics_std'][column]:.2f}"
+    return mean
+
+
 def markdown(result: dict) -> str:
     lines = [
         "# Module ablation (object mode)",
@@ -226,7 +234,9 @@ def markdown(result: dict) -> str:
         f"`{result['preset']}`, {result['steps']} steps, batch {result['batch_size']}, lr {result['lr']}, "
         f"seeds {result['seeds']}.",
         "Cumulative convention (SparseDrive), GT command at test time; PRE with tau = 2 s, sigma = 5 m. "
-        "Mean over seeds; lower is better for every column.",
+        "Mean over seeds (± population std over seeds on the averaged columns); lower is better for every column. "
+        "`gamead_rces_weight_0`: the trained GameAD models evaluated with RCES's consistency term switched off at "
+        "test time (the history fusion stays).",
         "",
         "| variant | SPA | MRSA | RCES | " + " | ".join(COLUMNS) + " | final train loss |",
         "|---|---|---|---|" + "---|" * len(COLUMNS) + "---|",
@@ -234,7 +244,7 @@ def markdown(result: dict) -> str:
     for name, agg in result["summary"].items():
         mods = agg["modules"]
         flags = " | ".join("on" if mods[k] else "off" for k in ("spa", "mrsa", "rces"))
-        cells = " | ".join(_fmt(agg["metrics"][c]) for c in COLUMNS)
+        cells = " | ".join(_cell(agg, c) for c in COLUMNS)
         lines.append(f"| {name} | {flags} | {cells} | {_fmt(agg['final_loss_mean50'])} |")
     if result.get("dilution"):
         names = [k for k in result["dilution"][0] if k not in ("agents", "uniform") and "threat" not in k]
@@ -257,6 +267,7 @@ def summarise(records: list[dict]) -> dict:
         out[name] = {
             "modules": rs[0]["modules"],
             "metrics": {c: float(np.mean([r["metrics"][c] for r in rs])) for c in COLUMNS},
+            "metrics_std": {c: float(np.std([r["metrics"][c] for r in rs])) for c in COLUMNS},
             "final_loss_mean50": float(np.mean([r["final_loss_mean50"] for r in rs])),
             "seeds": [r["seed"] for r in rs],
         }
