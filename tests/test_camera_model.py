@@ -130,19 +130,23 @@ def test_tokens_follow_the_detection_head() -> None:
     assert out.planner.final.motion.shape[:2] == (2, 5)
 
 
+def _ego(model: torch.nn.Module, batch) -> torch.Tensor:
+    return model.encoder.with_tokens(model.encoder(batch)[0]).tokens.ego_feat
+
+
 def test_ego_feature_comes_from_the_front_camera_only() -> None:
     torch.manual_seed(0)
     cfg = tiny_cfg()
     model = build_model(cfg).eval()
     batch = camera_batch(0)
     with torch.no_grad():
-        base = model.encoder(batch)[0].tokens.ego_feat
+        base = _ego(model, batch)
         side = batch.images.clone()
         side[:, 1:] = 1.0 - side[:, 1:]
-        other_cams = model.encoder(dataclasses.replace(batch, images=side))[0].tokens.ego_feat
+        other_cams = _ego(model, dataclasses.replace(batch, images=side))
         front = batch.images.clone()
         front[:, 0] = 1.0 - front[:, 0]
-        other_front = model.encoder(dataclasses.replace(batch, images=front))[0].tokens.ego_feat
+        other_front = _ego(model, dataclasses.replace(batch, images=front))
     assert base.shape == (2, cfg.planner.embed_dim)
     assert torch.allclose(base, other_cams, atol=1e-6)
     assert not torch.allclose(base, other_front, atol=1e-4)
@@ -173,8 +177,9 @@ def test_stage_one_has_no_planner_and_perception_losses_only() -> None:
     loss = compute_camera_losses(out, batch, cfg)
     assert loss.plan_reg == 0 and loss.motion_cls == 0 and loss.det_cls > 0
     loss.total.backward()
+    assert out.perception.tokens is None  # the planner-input projections stay out of the graph (DDP)
     no_grad = [n for n, p in model.encoder.named_parameters() if p.grad is None]
-    assert no_grad and all(n.split(".")[0] in ("agent_proj", "map_proj", "ego_proj") for n in no_grad)  # planner input
+    assert no_grad and all(n.split(".")[0] in ("agent_proj", "map_proj", "ego_proj") for n in no_grad)
     with pytest.raises(ValueError, match="stage-1"):
         _ = out.plan
 

@@ -137,3 +137,31 @@ def _checkpoint(tmp_path) -> str:
     path = tmp_path / "ckpt.pt"
     torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "step": 0}, path)
     return str(path)
+
+
+def _ddp_worker(rank: int, world: str, out: str, port: int, stage: int) -> None:
+    import os
+
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))  # fmt: skip
+    torch.set_num_threads(1)
+    try:
+        train(_cfg(2, stage=stage).replace(train__batch_size=1), world, out, progress=False)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", [1, 2])
+def test_two_process_gloo_camera_smoke(world: str, tmp_path, stage: int) -> None:
+    """DDP (gloo, 2 ranks): stage 1 leaves the planner-input projections unused, stage 2 uses everything."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = str(tmp_path / "ddp")
+    torch.multiprocessing.spawn(_ddp_worker, args=(world, out, port, stage), nprocs=2, join=True)
+    state = load_checkpoint(tmp_path / "ddp" / CHECKPOINT)
+    assert state["step"] == 2 and state["config"]["camera"]["stage"] == stage
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())

@@ -173,16 +173,18 @@ class PerceptionOutput:
     Attributes:
         detection: the detection head's output (every layer, for the losses).
         map: the map head's output.
-        tokens: the planner's input (agents = the selected detection queries).
-        agent_query: (B, N) int64 index of the detection query behind each agent token.
         features: the FPN features (levels (B, V, C, H_l, W_l)).
+        tokens: the planner's input (agents = the selected detection queries); None until `with_tokens` (a stage-1
+            model never builds them, so that the projections stay out of its graph: DDP needs every parameter in the
+            graph to get a gradient).
+        agent_query: (B, N) int64 index of the detection query behind each agent token; None with tokens.
     """
 
     detection: HeadOutput
     map: HeadOutput
-    tokens: ObjectTokens
-    agent_query: torch.Tensor
     features: ImageFeatures
+    tokens: ObjectTokens | None = None
+    agent_query: torch.Tensor | None = None
 
 
 def _token_proj(inp: int, out: int) -> nn.Sequential:
@@ -196,7 +198,9 @@ def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 class SparsePerception(nn.Module):
-    """Images -> FPN -> detection + online map (+ RTA) -> ObjectTokens. `forward(batch, memory) -> (out, memory)`.
+    """Images -> FPN -> detection + online map (+ RTA); `with_tokens` adds the planner's ObjectTokens.
+
+    `forward(batch, memory) -> (PerceptionOutput, PerceptionMemory)`; `with_tokens(out) -> out` with tokens.
 
     Args:
         cfg: camera settings.
@@ -226,9 +230,13 @@ class SparsePerception(nn.Module):
         features = self.image_encoder(batch.images)
         ctx = FrameContext.from_batch(batch, FeatureTable.from_levels(features.levels))
         heads = run_anchored_heads(self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map)
-        tokens, agent_query = self._tokens(heads.detection, heads.map, self._ego_feature(features))
-        out = PerceptionOutput(heads.detection, heads.map, tokens, agent_query, features)
+        out = PerceptionOutput(heads.detection, heads.map, features)
         return out, PerceptionMemory(heads.detection_memory, heads.map_memory)
+
+    def with_tokens(self, out: PerceptionOutput) -> PerceptionOutput:
+        """The output with the planner's tokens (agents, map elements, ego feature) and each agent's query index."""
+        tokens, agent_query = self._tokens(out.detection, out.map, self._ego_feature(out.features))
+        return dataclasses.replace(out, tokens=tokens, agent_query=agent_query)
 
     def _ego_feature(self, features: ImageFeatures) -> torch.Tensor:
         """(B, token_dim) from the front camera's coarsest (stride-32) FPN map, mean-pooled."""
@@ -306,7 +314,7 @@ class CameraOutput:
     """A camera model's output.
 
     Attributes:
-        perception: detection / map outputs and the tokens.
+        perception: detection / map outputs (and the planner's tokens in stage 2).
         planner: the planner's output (None in stage 1).
     """
 
@@ -339,6 +347,7 @@ class CameraGameAD(nn.Module):
         planner_out, planner_memory = None, None
         if self.planner is not None:
             planner_memory = memory.planner if memory is not None else None
+            perception = self.encoder.with_tokens(perception)
             planner_out, planner_memory = self.planner(perception.tokens, batch, planner_memory)
         return CameraOutput(perception, planner_out), CameraMemory(perception_memory, planner_memory)
 
