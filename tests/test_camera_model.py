@@ -53,10 +53,12 @@ def _two_frames(model: torch.nn.Module, cfg: ExperimentConfig):
     return compute_camera_losses(out, batch2, cfg), out
 
 
-@pytest.mark.parametrize("variant", ["full", "baseline", "bidirectional"])
+@pytest.mark.parametrize("variant", ["full", "baseline", "bidirectional", "tiny-camera"])
 def test_every_parameter_gets_a_gradient(variant: str) -> None:
     torch.manual_seed(0)
     cfg = tiny_cfg(rta_bidirectional=variant == "bidirectional")
+    if variant == "tiny-camera":  # the preset itself: 100 / 20 queries, C = 64
+        cfg = get_config("tiny-camera")
     if variant == "baseline":
         cfg = cfg.replace(modules=cfg.modules.baseline())
     model = build_model(cfg)
