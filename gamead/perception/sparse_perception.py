@@ -246,6 +246,7 @@ class SparsePerception(nn.Module):
         return self.ego_proj(coarse[:, self.cfg.front_camera].mean((-2, -1)))  # (B, C) -> (B, token_dim)
 
     def _tokens(self, det: HeadOutput, mp: HeadOutput, ego: torch.Tensor) -> tuple[ObjectTokens, torch.Tensor]:
+        """ObjectTokens of the last layer's instances (module docstring) and the query index (B, N) of each agent."""
         last = det.last
         confidence = last.cls_logits.sigmoid().amax(-1) * last.quality[..., QualityIndex.CENTERNESS].sigmoid()
         confidence = confidence.detach()  # (B, Q)
