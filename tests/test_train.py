@@ -117,3 +117,15 @@ def test_two_process_gloo_smoke(world: str, tmp_path) -> None:
     state = load_checkpoint(tmp_path / "ddp" / CHECKPOINT)
     assert state["step"] == 3
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_cli_train_and_eval(world: str, tmp_path, capsys: pytest.CaptureFixture) -> None:
+    from gamead.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["train", "--data", world, "--out", str(out), "--steps", "2", "--batch-size", "2", "--baseline"]) == 0
+    state = load_checkpoint(out / CHECKPOINT)
+    assert state["step"] == 2 and not state["config"]["modules"]["mrsa"] and not state["config"]["modules"]["spa"]
+    assert main(["eval", "--ckpt", str(out / CHECKPOINT), "--data", world, "--out", str(tmp_path / "ev")]) == 0
+    assert "L2 (m)" in capsys.readouterr().out and (tmp_path / "ev" / "metrics.json").is_file()
+    assert main(["eval", "--ckpt", str(tmp_path / "missing.pt"), "--data", world, "--out", str(tmp_path)]) == 2
