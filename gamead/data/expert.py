@@ -59,9 +59,10 @@ class ExpertConfig:
         w_acc: weight of the squared first acceleration.
         w_jerk: weight of the squared change of acceleration from the previous decision.
         w_lane_change: cost of switching the target lane.
-        w_conflict: cost of being (nearly) stopped with the ego's box on another road's lane (a conflict zone: an
+        w_conflict: cost per horizon fraction of stalling (slow and not speeding up) with the ego's box on another
+            road's lane (a conflict zone: an
             intersection box, a roundabout ring at the entry), where traffic arriving after the horizon would hit it.
-        stopped_speed: speeds under this (m/s) count as stopped for w_conflict.
+        stall_speed: under this speed (m/s), a step whose acceleration is at most 0.5 m/s^2 is a stall.
     """
 
     horizon: float = 4.0
@@ -81,8 +82,8 @@ class ExpertConfig:
     w_acc: float = 0.5
     w_jerk: float = 0.3
     w_lane_change: float = 6.0
-    w_conflict: float = 400.0
-    stopped_speed: float = 1.0
+    w_conflict: float = 200.0
+    stall_speed: float = 3.0
 
     @property
     def steps(self) -> int:
@@ -102,7 +103,7 @@ class Candidate:
         states: (T+1, 4) x, y, heading, speed at t = 0, dt, ..., horizon.
         progress: metres driven along the path.
         first_acc: acceleration over the first roll-out step, m/s^2.
-        stops_in_conflict: the ego is stopped at some step with its box in a conflict zone.
+        stall_in_conflict: fraction of the steps on which the ego stalls with its box in a conflict zone.
         cost: total cost, filled in by scoring.
     """
 
@@ -110,7 +111,7 @@ class Candidate:
     states: np.ndarray
     progress: float
     first_acc: float
-    stops_in_conflict: bool = False
+    stall_in_conflict: float = 0.0
     cost: float = 0.0
 
 
@@ -209,7 +210,7 @@ class Expert:
             states=states,
             progress=float(s[-1] - s0),
             first_acc=float(states[1, 3] - states[0, 3]) / cfg.rollout_dt,
-            stops_in_conflict=bool((conflict & (states[:, 3] < cfg.stopped_speed)).any()),
+            stall_in_conflict=_stall_fraction(conflict, states[:, 3], cfg),
         )
 
     def _leader(self, world: World, index: int) -> tuple[float, float] | None:
@@ -297,13 +298,12 @@ class Expert:
         heading = _headings(xy, float(world.ego.heading))
         states = np.concatenate([xy, heading[:, None], v[:, None]], 1)
         conflict = np.interp(s, path.s, self._conflict(world, index)) > 0.5
-        stopped_in_conflict = bool((conflict & (v < cfg.stopped_speed)).any())
         return Candidate(
             path=index,
             states=states,
             progress=float(s[-1] - s0),
             first_acc=(v[1] - v[0]) / dt,
-            stops_in_conflict=stopped_in_conflict,
+            stall_in_conflict=_stall_fraction(conflict, v, cfg),
         )
 
     def _conflict(self, world: World, index: int) -> np.ndarray:
@@ -320,8 +320,12 @@ class Expert:
 
     # - roll-out and cost -
 
-    def rollout(self, world: World, cand: Candidate) -> tuple[np.ndarray, np.ndarray]:
-        """Others' BEV boxes (T+1, N, 5) and velocities (T+1, N, 2), highway-env frame, with the ego as a ghost."""
+    def rollout(self, world: World, cand: Candidate, release: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Others' BEV boxes (T+1, N, 5) and velocities (T+1, N, 2), highway-env frame, with the ego as a ghost.
+
+        The roll-out does not re-run highway-env's right-of-way rules (RegulatedRoad); vehicles yielding now either
+        resume at once (`release`, what YIELD_DURATION = 0 does unless the conflict persists) or keep yielding.
+        """
         cfg = self.config
         road = world.road
         near = [
@@ -337,7 +341,8 @@ class Expert:
         boxes = np.zeros((cfg.steps + 1, len(others), 5))
         vels = np.zeros((cfg.steps + 1, len(others), 2))
         _record(others, boxes[0], vels[0])
-        _release_yielding(clone.vehicles)
+        if release:
+            _release_yielding(clone.vehicles)
         for t in range(cfg.steps):
             for v in clone.vehicles:
                 v.act()
@@ -354,21 +359,38 @@ class Expert:
         cost += cfg.w_acc * cand.first_acc**2 + cfg.w_jerk * (cand.first_acc - self.prev_acc) ** 2
         if cand.path != self.target_path:
             cost += cfg.w_lane_change
-        if cand.stops_in_conflict:
-            cost += cfg.w_conflict
+        cost += cfg.w_conflict * cand.stall_in_conflict
         return cost
 
     def score(self, world: World, cand: Candidate) -> float:
-        """The candidate's cost (lower is better); see the module docstring."""
+        """The candidate's cost (lower is better); see the module docstring.
+
+        While some nearby vehicle is yielding, both of its choices (resume now, keep yielding) are rolled out and the
+        worse outcome counts: a yielding car may stop in the ego's path or drive on into it.
+        """
+        hypotheses = [True]
+        if any(getattr(v, "is_yielding", False) for v in world.road.vehicles):
+            hypotheses.append(False)
+        return self.optimistic_cost(cand) + max(self._interaction_cost(world, cand, h) for h in hypotheses)
+
+    def _interaction_cost(self, world: World, cand: Candidate, release: bool) -> float:
         cfg = self.config
-        boxes, vels = self.rollout(world, cand)
-        cost = self.optimistic_cost(cand)
+        boxes, vels = self.rollout(world, cand, release)
         if boxes.shape[1] == 0:
-            return cost
+            return 0.0
         hit, shortfall, risk = _interaction(cand.states, boxes, vels, cfg)
-        if hit is not None:
-            cost += cfg.w_collision * (2.0 - hit / cfg.steps)
+        cost = cfg.w_collision * (2.0 - hit / cfg.steps) if hit is not None else 0.0
         return cost + cfg.w_clearance * shortfall + cfg.w_risk * risk
+
+
+def _stall_fraction(conflict: np.ndarray, speed: np.ndarray, cfg: ExpertConfig) -> float:
+    """Fraction of steps (T+1,) in a conflict zone below stall_speed without accelerating by more than 0.5 m/s^2.
+
+    Crawling or stopping inside an intersection box or a roundabout entry invites deadlocks with yielding traffic
+    and hits from traffic that arrives after the horizon; starting off from a stop line is not a stall.
+    """
+    acc = np.append(np.diff(speed) / cfg.rollout_dt, 0.0)
+    return float((conflict & (speed < cfg.stall_speed) & (acc <= 0.5)).mean())
 
 
 def conflict_zones(world: World, path: Path, margin: float = 1.5) -> np.ndarray:

@@ -32,7 +32,7 @@ from collections.abc import Sequence
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np
-from highway_env.road.lane import AbstractLane, LineType, StraightLane
+from highway_env.road.lane import AbstractLane, LineType, SineLane, StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
@@ -151,7 +151,7 @@ class WorldConfig:
 
 _FAMILY_DEFAULTS: dict[str, dict] = {
     "intersection": dict(route_length=85.0, traffic=14, spawn_probability=0.6, ego_speed_limit=10.0),
-    "roundabout": dict(route_length=110.0, traffic=12, spawn_probability=0.25, ego_speed_limit=11.0),
+    "roundabout": dict(route_length=110.0, traffic=10, spawn_probability=0.06, ego_speed_limit=11.0),
     "merge": dict(route_length=330.0, traffic=24, spawn_probability=0.5, ego_speed_limit=28.0, lanes=2),
     "highway": dict(route_length=300.0, traffic=60, spawn_probability=0.0, ego_speed_limit=28.0, lanes=4),
 }
@@ -271,11 +271,15 @@ class Path:
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
 
     def curvature(self) -> np.ndarray:
-        """(S,) absolute curvature in 1/m from heading change per metre (smoothed over 3 m)."""
+        """(S,) absolute curvature in 1/m: heading change over a 9-point (about 8 m) window per metre.
+
+        The wide window irons out the small heading kinks where highway-env's lane pieces meet.
+        """
         heading = np.unwrap(np.arctan2(*np.gradient(self.points, axis=0)[:, ::-1].T))
-        ds = np.maximum(np.gradient(self.s), 1e-6)
-        kappa = np.abs(np.gradient(heading) / ds)
-        return np.convolve(kappa, np.ones(3) / 3, mode="same")
+        half = 4
+        idx = np.arange(len(heading))
+        lo, hi = np.clip(idx - half, 0, len(heading) - 1), np.clip(idx + half, 0, len(heading) - 1)
+        return np.abs(heading[hi] - heading[lo]) / np.maximum(self.s[hi] - self.s[lo], 1e-6)
 
 
 def build_path(network, lanes: Sequence[tuple], spacing: float = 1.0, max_lane_length: float = 2000.0) -> Path:
@@ -890,6 +894,13 @@ def _intersection_start(world: World):
 
 
 def _roundabout_start(world: World):
+    """Ego at the south entry, bound for a random exit. The ring and its entry/exit curves get a 10 m/s limit
+    (highway-env leaves them at 20 m/s: IDM traffic then laps a 20 m ring at 14-18 m/s and rarely leaves a gap)."""
+    for lane in world.road.network.lanes_list():
+        if not isinstance(lane, StraightLane) or isinstance(lane, SineLane):
+            lane.speed_limit = RING_SPEED_LIMIT
+    for v in world.road.vehicles:
+        v.target_speed = min(getattr(v, "target_speed", RING_SPEED_LIMIT), RING_SPEED_LIMIT)
     position, heading, speed = _take_env_ego(world)
     exit_node = ["exr", "nxr", "wxr"][int(world.rng.integers(3))]
     nodes = world.road.network.shortest_path("ser", exit_node)
@@ -931,6 +942,10 @@ def _highway_start(world: World):
     lane_id = pick.lane_index[2]
     nodes = ["0", "1"]
     return (pick.position.copy(), float(pick.heading), float(pick.speed)), nodes, lane_id
+
+
+RING_SPEED_LIMIT = 10.0
+"""Speed limit (m/s) of the roundabout's ring and curved entries and exits."""
 
 
 def _spawn_ramp(world: World, s: float) -> None:
