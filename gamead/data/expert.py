@@ -2,15 +2,20 @@
 
 At every keyframe the expert builds candidate ego trajectories: for each lane path it may follow (its route, and on
 multi-lane roads the neighbouring lanes, reached by a smooth lane change) and each target speed, a speed profile that
-respects comfort limits, curvature (lateral acceleration) and the path's end. Each candidate is rolled forward on a
-copy of the nearby traffic in which the ego is a scripted ghost, so the other vehicles react to it through their own
-IDM/MOBIL models (privileged: it reads their routes, targets and timers). A candidate's cost adds
+respects comfort limits, curvature (lateral acceleration), the path's end and an IDM gap to the leader; plus an
+emergency stop and the previous decision's trajectory continued. Each candidate is rolled forward on a copy of the
+nearby traffic in which the ego is a scripted ghost, so the other vehicles react to it through their own IDM/MOBIL
+models (privileged: it reads their routes, targets and timers); while some vehicle yields at an intersection, both of
+its choices are rolled out and the worse counts. A candidate's cost adds
 
-    collision (box overlap, earliest first), clearance-margin violation, the maximum ego-agent risk
-    exp(-TTC / tau) exp(-d / sigma) (geometry.pairwise_risk, the kernel of the paper's PRE), minus progress,
-    plus comfort (acceleration and its change) and a lane-change cost.
+    collision (box overlap, earliest first), the worst clearance shortfall (geometry.box_gap under 1 m), the maximum
+    ego-agent risk exp(-TTC / tau) exp(-d / sigma) (geometry.pairwise_risk, the kernel of the paper's PRE), stalling
+    inside a conflict zone (a crossing or merging lane), minus progress, plus comfort (acceleration and its change)
+    and a lane-change cost.
 
-The cheapest candidate's first 3 s become the plan (PLAN_STEPS waypoints in the ego frame) that `World.step` executes.
+Candidates are rolled out cheapest-bound first and pruned once their roll-out-free cost cannot win (branch and
+bound, same choice as scoring all). The cheapest candidate's first 3 s become the plan (PLAN_STEPS waypoints in the
+ego frame) that `World.step` executes.
 
 Run `python -m gamead.data.expert --episodes 30` to measure collision and route-completion rates per family.
 """
