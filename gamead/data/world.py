@@ -12,6 +12,14 @@ then moved into the canonical ego frame of its keyframe with geometry.to_frame (
 
 Timing: the simulation runs at `sim_hz` (10 Hz default); a keyframe is every KEYFRAME_DT = 0.5 s (2 Hz).
 
+Families (defaults in `_FAMILY_DEFAULTS`): intersection = highway-env's 4-way junction with its right-of-way rules,
+14 initial vehicles and spawning, ego from the south to a random exit; roundabout = the 2-lane generic roundabout
+(ring limited to 10 m/s), 10 vehicles plus entries, ego from the south entry to a random exit; merge = the ego on the
+on-ramp of a 2-lane road with IDM traffic at 25-45 m gaps; highway = 4 lanes, 60 vehicles (>= 40 within 250 m of
+the ego). About 15 % of traffic are trucks (7.5-10 m boxes). Traffic wrecks are cleared after 4 keyframes.
+Speed-ups that keep highway-env's outcomes: a spatial lane index (LaneGrid), a collision scan pre-filtered by the
+same spherical test highway-env starts with (physics_step), and an IDM neighbour search limited to 150 m.
+
 Map elements (REFERENCE section 1, "Data conversion"): every painted lane line of highway-env becomes a polyline;
 striped lines are "divider", continuous lines (road edges) are "boundary". They are sampled every 0.5 m, cropped to the
 perception patch x in [-30, 30], y in [-15, 15] of the ego frame (SparseDrive's 60 x 30 m), cut into pieces of at most
