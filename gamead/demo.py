@@ -50,11 +50,11 @@ class DemoConfig:
     """
 
     family: str = "intersection"
-    train_scenes: int = 16
-    val_scenes: int = 4
+    train_scenes: int = 40
+    val_scenes: int = 8
     preset: str = "tiny-object"
-    steps: int = 400
-    closed_loop_episodes: int = 6
+    steps: int = 2000
+    closed_loop_episodes: int = 20
     closed_loop_seed: int = 100_000
     workers: int = 2
     seed: int = 0
@@ -211,7 +211,7 @@ def pictures(
 
     models = {name: model_from_checkpoint(path)[0].eval() for name, path in checkpoints.items()}
     dataset = FrameDataset(data, scenes=val_ids, cameras=False)
-    busiest = np.argsort([-dataset[i].num_agents for i in range(len(dataset))], kind="stable")[:count]
+    busiest = np.argsort([-_nearby_agents(dataset[i]) for i in range(len(dataset))], kind="stable")[:count]
     written = []
     for rank, index in enumerate(sorted(busiest.tolist())):
         frame = dataset[index]
@@ -248,8 +248,13 @@ def _draw_variant(ax, frame, name: str, out) -> None:
         motion=out.final.motion[0, :n].numpy(),
         motion_scores=out.final.motion_score[0, :n].numpy(),
         highlight=attn / max(float(attn.max(initial=0.0)), 1e-9),
-        title=f"{name}: {frame.scene_id} t={frame.frame_index} (red: chosen mode's attention)",
+        title=f"{name}: {frame.scene_id} t={frame.frame_index}\nred: the chosen mode's attention",
     )
+
+
+def _nearby_agents(frame, extent: float = 30.0) -> int:
+    """Agents within `extent` metres (|x| and |y|) of the ego: what a BEV picture shows."""
+    return int((np.abs(frame.agent_boxes[:, :2]) <= extent).all(1).sum())
 
 
 def _per_mode(values: torch.Tensor, out, frame) -> np.ndarray:
