@@ -27,8 +27,11 @@ test: venv
 test-fast: venv
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
+# Speed benchmarks, each with its in-run baseline. (bench/ablation.py trains models: run it by hand, see --help.)
+BENCHES := metrics_speed render_speed deformable_speed planner_latency model_latency attention_dilution
+
 bench: venv
-	@for script in bench/*.py; do echo "== $$script"; $(PY) $$script || exit 1; done
+	@for name in $(BENCHES); do echo "== bench/$$name.py"; $(PY) bench/$$name.py || exit 1; done
 
 lint: venv
 	$(VENV)/bin/ruff check gamead tests bench
