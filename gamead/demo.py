@@ -119,7 +119,7 @@ def train_variants(
 def reference_rows(data: Path, val_ids: Sequence[str], planner: str) -> dict[str, np.ndarray]:
     """Planning-results rows of a data-free planner on the validation scenes: "expert" (the GT drive) or "cv"."""
     from gamead.data.store import FrameDataset, collate_indexed
-    from gamead.evaluate import _rows
+    from gamead.evaluate import result_rows
     from gamead.types import KEYFRAME_DT, PLAN_STEPS, EgoStatusIndex
 
     dataset = FrameDataset(data, scenes=val_ids, cameras=False)
@@ -130,7 +130,7 @@ def reference_rows(data: Path, val_ids: Sequence[str], planner: str) -> dict[str
         velocity = batch.ego_status[:, [EgoStatusIndex.VEL_X, EgoStatusIndex.VEL_Y]]  # (B, 2)
         steps = KEYFRAME_DT * torch.arange(1, PLAN_STEPS + 1, dtype=torch.float32)
         plan = velocity[:, None] * steps[None, :, None]  # (B, T, 2)
-    return _rows(batch, plan, list(range(len(dataset))))
+    return result_rows(batch, plan, list(range(len(dataset))))
 
 
 def open_loop(data: Path, out: Path, val_ids: Sequence[str], checkpoints: Mapping[str, Path]) -> dict[str, dict]:

@@ -36,8 +36,11 @@ def _pad_axis(arrays: list[np.ndarray], axis: int) -> np.ndarray:
     return np.concatenate(out, 0)
 
 
-def _rows(batch: Batch, plan: torch.Tensor, keep: list[int]) -> dict[str, np.ndarray]:
-    """The results-format rows of the kept batch slots."""
+def result_rows(batch: Batch, plan: torch.Tensor, keep: list[int]) -> dict[str, np.ndarray]:
+    """Planning-results rows (gamead.metrics.planning format, plus frame_index) of the kept batch slots.
+
+    `plan` (B, T, 2) is any planner's plan for the batch; the GT, boxes and poses come from the batch.
+    """
     k = torch.as_tensor(keep, dtype=torch.long)
     return {
         "pred": plan.detach().float().cpu()[k].numpy().astype(np.float64),
@@ -82,7 +85,7 @@ def run_model(
         if keep and on_batch is not None:
             on_batch(batch, out, keep)
         if keep:
-            parts.append(_rows(batch, out.plan, keep))
+            parts.append(result_rows(batch, out.plan, keep))
             order += [items[slot][0] for slot in keep]
     rank = np.argsort(np.asarray(order), kind="stable")
     merged = {}
