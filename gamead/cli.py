@@ -326,6 +326,30 @@ def _run_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="side-by-side GIF of planners driving the same closed-loop episode seed")
+    p.add_argument("--planner", action="append", required=True,
+                   help="CKPT (checkpoint .pt), expert, cv or idm; repeat: one column each, left to right")  # fmt: skip
+    p.add_argument("--name", action="append", default=None, help="column title, one per --planner (repeatable)")
+    p.add_argument("--family", required=True, help="world family: intersection, roundabout, merge, highway")
+    p.add_argument("--seed", type=int, default=0, help="the episode seed every planner drives")
+    p.add_argument("--ego", choices=["exact", "pid"], default="pid", help="exact plan following or PID + bicycle")
+    p.add_argument("--episode-keyframes", type=int, default=None, help="override the world's episode length")
+    p.add_argument("--fps", type=int, default=4, help="GIF frames (keyframes) per second; 2 is real time")
+    p.add_argument("--out", required=True, help="FILE.gif to write")
+    p.set_defaults(func=_run_replay)
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from gamead.sim.replay import replay
+
+    overrides = {} if args.episode_keyframes is None else {"episode_keyframes": args.episode_keyframes}
+    path = replay(args.planner, args.family, args.seed, args.out, ego=args.ego, names=args.name,
+                  world_overrides=overrides, fps=args.fps, report=print)  # fmt: skip
+    print(f"wrote {path}")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
@@ -338,6 +362,7 @@ _VERBS = [
     _add_record,
     _add_demo,
     _add_closed_loop,
+    _add_replay,
     # -- verbs end --
 ]
 
