@@ -119,7 +119,7 @@ def record_episode(
     record = run_episode(world, planner, cfg.seed, cfg)
     last = world.observation()
     panels = planner.panels
-    note = panels[-1].note if panels else ""
+    note = "episode over: no plan at the last keyframe"
     panels.append(PanelFrame(frame=last, keyframe=len(panels), speed=ego_speed(last), note=note,
                              ended=ending(record)))  # fmt: skip
     return panels, record

@@ -63,6 +63,7 @@ def test_a_finished_episode_freezes_on_its_last_keyframe_while_the_other_goes_on
     long, _ = _episode("expert", 4)
     assert [p.keyframe for p in short] == [0, 1, 2] and len(long) == 5
     assert short[-1].plan is None and short[-1].ended == "time-out" and record["keyframes"] == 3
+    assert "episode over" in short[-1].note
     assert all(p.ended == "" and p.plan is not None for p in short[:-1])
     frames = _frames(write_replay([short, long], ["cv", "expert"], tmp_path / "r.gif", fps=2))
     assert len(frames) == 5
