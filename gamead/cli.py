@@ -305,6 +305,8 @@ def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-attempts", type=int, default=3, help="attempts per seed: a rerun retries failed episodes")
     p.add_argument("--restart", action="store_true",
                    help="OUT holds another run's episodes under this name: move them aside, start again")  # fmt: skip
+    p.add_argument("--no-rescore", action="store_true",
+                   help="a checkpoint drives its best-scoring mode without collision-aware rescoring")  # fmt: skip
     p.set_defaults(func=_run_closed_loop)
 
 
@@ -315,7 +317,7 @@ def _run_closed_loop(args: argparse.Namespace) -> int:
     cfg = closed_loop.ClosedLoopConfig(
         planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
         ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
-        max_attempts=args.max_attempts,
+        max_attempts=args.max_attempts, rescore=not args.no_rescore,
     )  # fmt: skip
     summary = closed_loop.run_closed_loop(cfg, restart=args.restart)
     print(closed_loop.summaries_table([summary]))
@@ -350,6 +352,65 @@ def _run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_study(sub: argparse._SubParsersAction) -> None:
+    from gamead.study import VARIANTS, StudyConfig
+
+    d = StudyConfig(data="")
+    p = sub.add_parser("study", help="GameAD vs the baseline and each module off: paired open/closed loop (resumable)")
+    p.add_argument("--data", required=True, help="record store of every family (gamead record --family all ...)")
+    p.add_argument("--out", default=d.out, help="run directory: models, evaluations, episodes, timings")
+    p.add_argument("--results", default=d.results, help="writes RESULTS/study.md, study.json, study_curves.png")
+    p.add_argument("--preset", default=d.preset)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--chunk", type=int, default=d.chunk, help="steps between held-out loss evaluations")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--train-per-family", type=int, default=d.train_per_family)
+    p.add_argument("--val-per-family", type=int, default=d.val_per_family)
+    p.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(VARIANTS))
+    p.add_argument("--main-seeds", type=int, nargs="+", default=list(d.main_seeds))
+    p.add_argument("--other-seeds", type=int, nargs="+", default=list(d.other_seeds))
+    p.add_argument("--families", nargs="+", default=None, help="closed-loop families (default: the store's)")
+    p.add_argument("--test-seed", type=int, default=d.test_seed)
+    p.add_argument("--main-episodes", type=int, default=d.main_episodes)
+    p.add_argument("--other-episodes", type=int, default=d.other_episodes)
+    p.add_argument("--norescore-episodes", type=int, default=d.norescore_episodes)
+    p.add_argument("--val-seed", type=int, default=d.val_seed)
+    p.add_argument("--val-episodes", type=int, default=d.val_episodes)
+    p.add_argument("--episode-keyframes", type=int, default=None, help="closed-loop episode length (default 40)")
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--stop-after", type=float, default=None, help="minutes: start no new task after this")
+    p.add_argument("--report-only", action="store_true", help="rewrite the report from what is on disk; run nothing")
+    p.set_defaults(func=_run_study)
+
+
+def _run_study(args: argparse.Namespace) -> int:
+    import shlex
+
+    from gamead import study
+
+    cfg = study.StudyConfig(
+        data=args.data, out=args.out, results=args.results, preset=args.preset, steps=args.steps, chunk=args.chunk,
+        batch_size=args.batch_size, train_per_family=args.train_per_family, val_per_family=args.val_per_family,
+        variants=tuple(dict.fromkeys(args.variants)), main_seeds=tuple(args.main_seeds),
+        other_seeds=tuple(args.other_seeds), families=tuple(args.families) if args.families else None,
+        test_seed=args.test_seed, main_episodes=args.main_episodes, other_episodes=args.other_episodes,
+        norescore_episodes=args.norescore_episodes, val_seed=args.val_seed, val_episodes=args.val_episodes,
+        episode_keyframes=args.episode_keyframes, workers=args.workers,
+    )  # fmt: skip
+    command = "gamead " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["study"] else ""
+    if args.report_only:
+        splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+        study.write_report(cfg, list(cfg.families or study.store_families(splits["train"])), command)
+    else:
+        stop = None if args.stop_after is None else 60.0 * args.stop_after
+        report = study.run_study(cfg, command, stop_after=stop)
+        if report.get("failed"):
+            raise EpisodesFailed(f"study: {len(report['failed'])} task(s) failed: " + "; ".join(
+                f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+    print(f"wrote {cfg.results}/study.md and study.json")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
@@ -363,6 +424,7 @@ _VERBS = [
     _add_demo,
     _add_closed_loop,
     _add_replay,
+    _add_study,
     # -- verbs end --
 ]
 

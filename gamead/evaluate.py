@@ -98,6 +98,33 @@ def run_model(
     return merged
 
 
+@torch.no_grad()
+def heldout_loss(
+    model: GameAD, cfg: Any, data: str | os.PathLike, scenes: Sequence[str], batch_size: int = 8
+) -> dict[str, float]:
+    """Every loss term of `model` (training config `cfg`) on held-out `scenes`, in eval mode, frame-weighted means.
+
+    The scenes are walked in time order with the memory carried, as in training; a frame the sampler repeats to pad
+    the last batches counts again (a handful per evaluation, identical for every model on the same scenes).
+    """
+    from gamead.data.loader import FrameDataset, SequenceSampler, collate_indexed
+    from gamead.losses import compute_losses
+
+    dataset = FrameDataset(data, scenes=scenes, cameras=model.needs_images)
+    if len(dataset) == 0:
+        raise ValueError(f"{data}: the held-out scenes hold no frames: {list(scenes)[:5]}")
+    sampler = SequenceSampler(dataset, min(batch_size, len(dataset.scenes)), shuffle=False)
+    model = model.eval()
+    memory, sums, count = None, {}, 0
+    for items in sampler:
+        batch = collate_indexed([(dataset[i], first) for i, first in items])
+        out, memory = model(batch, memory)
+        for key, value in compute_losses(out, batch, cfg).scalars().items():
+            sums[key] = sums.get(key, 0.0) + value * len(items)
+        count += len(items)
+    return {key: total / count for key, total in sums.items()}
+
+
 def evaluate(
     ckpt: str | os.PathLike,
     data: str | os.PathLike,

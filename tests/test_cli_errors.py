@@ -123,6 +123,13 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
      r"1 of 1 episodes failed \(seeds 0; first error: ValueError: checkpoint planner: expected a finite .* got non-"),
     ("closed-loop bad shard", lambda t: [*CL, "--planner", "cv", "--out", str(t), "--shard", "2/2"], 2,
      r"--shard: expected i/n"),
+    # --- study ---
+    ("study empty store", lambda t: ["study", "--data", str(t), "--out", str(t / "o")], 2,
+     r"--data .*: holds no complete scenes"),
+    ("study without the baseline", lambda t: ["study", "--data", str(t), "--variants", "gamead"], 2,
+     r"--variants: the study compares against 'baseline'; include it"),
+    ("study validation seeds overlap the test seeds",
+     lambda t: ["study", "--data", str(t), "--val-seed", "40010"], 2, r"--val-seed 40010: validation episode seeds"),
     # --- nuScenes ---
     ("convert-nuscenes without tables", lambda t: ["convert-nuscenes", "--dataroot", str(t), "--out", str(t / "o")],
      2, r"--dataroot .*: expected a nuScenes root holding v1\.0-trainval/"),

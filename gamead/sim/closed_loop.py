@@ -40,7 +40,14 @@ from gamead.io import atomic_open, finite, write_json
 from gamead.metrics import closed_loop as scores
 from gamead.metrics.planning import PlanningMetricParams
 from gamead.sim import controller as ctl
-from gamead.sim.planners import Planner, PlannerFactory, planner_factory, planner_identity, planner_tag
+from gamead.sim.planners import (
+    BUILTIN_PLANNERS,
+    Planner,
+    PlannerFactory,
+    planner_factory,
+    planner_identity,
+    planner_tag,
+)
 from gamead.world.ego import EgoFollower, ExactFollower
 from gamead.world.families import FAMILIES, family_config
 from gamead.world.labels import EgoIndex
@@ -71,6 +78,8 @@ class ClosedLoopConfig:
         bootstrap_resamples: resamples of the bootstrap confidence intervals.
         bootstrap_seed: seed of the bootstrap.
         max_attempts: attempts per seed; a rerun retries a failed episode until it has this many records.
+        rescore: a checkpoint planner's collision-aware rescoring (PlannerConfig.rescore); False drives the
+            best-scoring mode as it is (issue 12: every number with rescoring on and off). Ignored by the builtins.
     """
 
     planner: str
@@ -87,6 +96,7 @@ class ClosedLoopConfig:
     bootstrap_resamples: int = 1000
     bootstrap_seed: int = 0
     max_attempts: int = 3
+    rescore: bool = True
 
     def __post_init__(self) -> None:
         if self.ego not in ctl.EGO_MODELS:
@@ -107,7 +117,8 @@ class ClosedLoopConfig:
     def stem(self) -> str:
         """<tag>_<family>[_<ego>]: the run's name in file names."""
         ego = "" if self.ego == DEFAULT_EGO else f"_{self.ego}"
-        return f"{planner_tag(self.planner)}_{self.family}{ego}"
+        rescore = "" if self.rescore or self.planner in BUILTIN_PLANNERS else "_norescore"
+        return f"{planner_tag(self.planner)}{rescore}_{self.family}{ego}"
 
     @property
     def episode_file(self) -> Path:
@@ -246,7 +257,7 @@ def run_identity(cfg: ClosedLoopConfig) -> dict[str, Any]:
     world_cfg = family_config(cfg.family, **dict(cfg.world_overrides))
     return finite({
         "schema": EPISODE_SCHEMA,
-        "planner": planner_identity(cfg.planner),
+        "planner": planner_identity(cfg.planner, cfg.rescore),
         "family": cfg.family,
         "ego": cfg.ego,
         "controller": dataclasses.asdict(cfg.controller) if cfg.ego == "pid" else None,
@@ -454,7 +465,7 @@ def run_closed_loop(
         todo = pending_seeds(cfg, history)
         if todo:
             world = make_world(cfg)
-            factory = factory or planner_factory(cfg.planner)
+            factory = factory or planner_factory(cfg.planner, cfg.rescore)
             planner = factory(world)
             bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
             for seed in bar:

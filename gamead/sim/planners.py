@@ -232,9 +232,10 @@ def planner_tag(spec: str) -> str:
     return path.parent.name if path.stem == "checkpoint" and path.parent.name not in ("", ".", "..") else path.stem
 
 
-def planner_identity(spec: str) -> dict[str, Any]:
+def planner_identity(spec: str, rescore: bool = True) -> dict[str, Any]:
     """What determines a planner's behaviour, JSON-ready: a builtin's name and configuration, or the sha256 of a
-    checkpoint file's bytes (so a checkpoint retrained in place is a different planner)."""
+    checkpoint file's bytes (so a checkpoint retrained in place is a different planner), with `rescore: False` when
+    its collision-aware rescoring is switched off (absent when on, so older run keys stay valid)."""
     if spec == "expert":
         from gamead.world.expert import ExpertConfig
 
@@ -246,7 +247,8 @@ def planner_identity(spec: str) -> dict[str, Any]:
     path = Path(spec)
     if not path.is_file():
         raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS} or a checkpoint file")
-    return {"name": "checkpoint", "sha256": file_sha256(path)}
+    identity = {"name": "checkpoint", "sha256": file_sha256(path)}
+    return identity if rescore else {**identity, "rescore": False}
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
@@ -260,8 +262,9 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def planner_factory(spec: str) -> PlannerFactory:
-    """World -> Planner for "expert", "cv", "idm" or a checkpoint path (loaded once, here)."""
+def planner_factory(spec: str, rescore: bool = True) -> PlannerFactory:
+    """World -> Planner for "expert", "cv", "idm" or a checkpoint path (loaded once, here); `rescore` sets a
+    checkpoint planner's collision-aware rescoring (PlannerConfig.rescore)."""
     if spec == "expert":
         return ExpertPlanner
     if spec == "cv":
@@ -276,6 +279,7 @@ def planner_factory(spec: str) -> PlannerFactory:
     model, cfg, _ = model_from_checkpoint(path)
     if model.planner is None:
         raise ValueError(f"{path}: a stage-1 (perception-only) camera checkpoint has no planner; drive a stage-2 one")
+    model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
     if not model.needs_images:
         return lambda world: CheckpointPlanner(model)
     size = (cfg.camera.image_width, cfg.camera.image_height)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from types import SimpleNamespace
@@ -197,3 +198,29 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
     assert planner.memory is None and planner.first
     with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
         planner_factory(str(tmp_path / "nope.pt"))
+
+
+def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
+    """`rescore=False` (issue 12 point 7) names its own files and run key, and reaches the loaded model."""
+    import torch
+
+    from gamead.config import tiny_object
+    from gamead.io import save_torch
+    from gamead.model import build_model
+    from gamead.sim.planners import planner_factory
+
+    torch.manual_seed(0)
+    cfg = tiny_object()
+    save_torch({"model": build_model(cfg).state_dict(), "config": cfg.to_dict(), "step": 0}, tmp_path / "tiny.pt")
+    on = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
+    off = dataclasses.replace(on, rescore=False)
+    assert off.episode_file.name == f"episodes_tiny_norescore_{FAMILY}.jsonl" != on.episode_file.name
+    assert cl.run_key(cl.run_identity(on)) != cl.run_key(cl.run_identity(off))
+    assert "rescore" not in cl.run_identity(on)["planner"]  # older run keys stay valid
+    cl.run_closed_loop(off, progress=False)
+    assert [e["status"] for e in _lines(off.episode_file)] == ["ok"] and not on.episode_file.exists()
+    world = World(family_config(FAMILY, **SHORT))
+    assert planner_factory(str(tmp_path / "tiny.pt"), rescore=False)(world).model.planner.cfg.rescore is False
+    assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.rescore is True
+    # a builtin planner has no rescoring: the flag leaves its files alone
+    assert dataclasses.replace(_cfg(tmp_path, planner="cv"), rescore=False).stem == f"cv_{FAMILY}"

@@ -1,0 +1,219 @@
+"""`gamead study`: the split, the plan, the paired statistics on hand-made episodes, and a whole tiny study that a
+rerun finds finished."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import binomtest
+
+from gamead import study
+from gamead.checkpoint import CHECKPOINT
+from gamead.cli import main
+from gamead.config import get_config
+from gamead.data import store
+from gamead.evaluate import heldout_loss
+from gamead.sim.closed_loop import append_episode
+from gamead.study import BASELINE, StudyConfig, Task
+from gamead.testing.fakes import random_scene, random_store
+from gamead.train import train
+
+
+def _named_store(root, families=("intersection", "highway"), per_family=5, frames=6) -> str:
+    rng = np.random.default_rng(0)
+    for family in families:
+        for i in range(per_family):
+            sid = f"{family}-{i:06d}"
+            store.write_scene(root, sid, random_scene(rng, sid, frames, 6, 4))
+    return str(root)
+
+
+# --- statistics -------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("b, c", [(0, 0), (5, 0), (1, 1), (10, 2), (3, 9), (40, 25)])
+def test_mcnemar_exact_matches_the_binomial_test(b: int, c: int) -> None:
+    expected = 1.0 if b + c == 0 else binomtest(min(b, c), b + c, 0.5).pvalue
+    assert study.mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-9)
+
+
+def test_mcnemar_known_values() -> None:
+    assert study.mcnemar_exact(5, 0) == pytest.approx(2 / 32)
+    assert study.mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert study.mcnemar_exact(7, 7) == 1.0
+
+
+def test_paired_bootstrap_of_a_constant_difference_is_that_constant() -> None:
+    mean, low, high = study.paired_bootstrap({0: np.full(30, -5.0), 1: np.full(10, -5.0)})
+    assert mean == low == high == -5.0
+
+
+def test_paired_bootstrap_empty_is_nan() -> None:
+    assert all(math.isnan(v) for v in study.paired_bootstrap({0: np.array([])}))
+    assert all(math.isnan(v) for v in study.paired_bootstrap({}))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=1, max_size=20), min_size=1, max_size=3),
+    st.floats(-50, 50),
+)
+def test_paired_bootstrap_shifts_with_the_differences(groups: list[list[float]], shift: float) -> None:
+    diffs = {i: np.asarray(g) for i, g in enumerate(groups)}
+    mean, low, high = study.paired_bootstrap(diffs, resamples=200)
+    m2, l2, h2 = study.paired_bootstrap({i: g + shift for i, g in diffs.items()}, resamples=200)
+    assert (m2, l2, h2) == pytest.approx((mean + shift, low + shift, high + shift), abs=1e-9)
+    assert low <= high
+
+
+def test_seed_spread_widens_the_interval() -> None:
+    """Two training seeds that disagree: the CI over seeds and episodes is wider than the episodes of either."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(-10, 1, 200), rng.normal(10, 1, 200)
+    _, low, high = study.paired_bootstrap({0: a, 1: b})
+    _, la, ha = study.paired_bootstrap({0: a})
+    assert high - low > 5 * (ha - la) and low < 0 < high
+
+
+# --- split, config, plan ----------------------------------------------------------------------------------------------
+
+
+def test_split_by_index_within_each_family(tmp_path) -> None:
+    data = _named_store(tmp_path / "d", per_family=5, frames=2)
+    splits = study.split_scenes(data, 3, 1)
+    assert splits["train"] == [f"{f}-{i:06d}" for f in ("highway", "intersection") for i in range(3)]
+    assert splits["val"] == ["highway-000003", "intersection-000003"]
+    assert splits["test"] == ["highway-000004", "intersection-000004"]
+    assert study.store_families(splits["train"]) == ["highway", "intersection"]
+
+
+def test_split_rejects_unnamed_scenes_and_empty_splits(tmp_path) -> None:
+    with pytest.raises(ValueError, match="not named <family>-<index>"):
+        study.split_scenes(random_store(tmp_path / "r", 2, num_frames=2), 1, 1)
+    with pytest.raises(ValueError, match="no test scenes"):
+        study.split_scenes(_named_store(tmp_path / "d", per_family=3, frames=2), 2, 1)
+    with pytest.raises(ValueError, match="no complete scenes"):
+        study.split_scenes(tmp_path / "empty", 1, 1)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"variants": ("gamead",)}, "include it"),
+        ({"other_seeds": (5,)}, "must be among --main-seeds"),
+        ({"val_seed": 40_050}, "overlap the test seeds"),
+        ({"steps": 0}, "study.steps"),
+        ({"main_episodes": -1}, "study.main_episodes"),
+        ({"variants": ("gamead", "baseline", "nope")}, "unknown"),
+    ],
+)
+def test_config_refuses(changes: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        StudyConfig(data="x", **changes)
+
+
+def test_plan_order_and_dependencies() -> None:
+    cfg = StudyConfig(data="x", main_seeds=(0, 1), other_seeds=(0,))
+    tasks = study.plan(cfg, ["intersection", "city"])
+    names = [t.name for t in tasks]
+    assert len(names) == len(set(names))
+    assert names[:2] == ["train gamead-seed0", "train baseline-seed0"]
+    assert names[2:4] == ["closed_loop gamead-seed0 test intersection", "closed_loop baseline-seed0 test intersection"]
+    trains = {t.name: i for i, t in enumerate(tasks) if t.kind == "train"}
+    for i, t in enumerate(tasks):
+        if t.kind != "train":
+            assert trains[t.needs] < i, t.name
+    assert {t.seed for t in tasks if t.variant == "no_spa"} == {0}
+    assert {t.seed for t in tasks if t.variant == "gamead"} == {0, 1}
+    # the main comparison at every seed comes before any ablation or candidate
+    first_other = min(i for i, t in enumerate(tasks) if study.VARIANTS[t.variant].group != "main")
+    assert all(t.variant in ("gamead", BASELINE) for t in tasks[:first_other])
+    assert max(i for i, t in enumerate(tasks) if t.seed == 1 and t.split == "test" and t.rescore) < first_other
+    episodes = {t.episodes for t in tasks if t.kind == "closed_loop" and t.split == "test" and t.variant == "no_mrsa"}
+    assert episodes == {cfg.other_episodes}
+    val = [t for t in tasks if t.split == "val" and t.kind == "closed_loop"]
+    assert {t.variant for t in val} == {"gamead"} | {n for n, v in study.VARIANTS.items() if v.group == "choice"}
+
+
+# --- paired comparison on hand-made episodes --------------------------------------------------------------------------
+
+
+def _episodes(cfg: StudyConfig, variant: str, seed: int, family: str, collisions: list[int], rc: list[float]) -> None:
+    task = Task("closed_loop", variant, seed, "test", family, len(collisions), cfg.test_seed)
+    run = study.closed_loop_config(cfg, task)
+    run.identity_file.parent.mkdir(parents=True, exist_ok=True)
+    run.identity_file.write_text("{}")
+    for j, (col, r) in enumerate(zip(collisions, rc, strict=True)):
+        append_episode(run.episode_file, {"seed": cfg.test_seed + j, "status": "ok", "collision": float(col),
+                                          "route_completion": r, "driving_score": r, "success": 0.0, "pre": 1.0,
+                                          "collided_with": "vehicle" if col else None})  # fmt: skip
+
+
+def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
+    cfg = StudyConfig(data="x", out=str(tmp_path), main_seeds=(0,), main_episodes=4)
+    _episodes(cfg, "gamead", 0, "intersection", [1, 0, 0, 1], [50, 100, 100, 40])
+    _episodes(cfg, BASELINE, 0, "intersection", [1, 1, 1, 0], [50, 60, 70, 100])
+    row = study.compare(cfg, "gamead", ["intersection"], "test", 4, cfg.test_seed)
+    assert row["episodes"] == 4 and row["scores"]["collision"] == pytest.approx(50.0)
+    assert row["diff"]["collision"]["mean"] == pytest.approx(-25.0)  # (0 - 100 - 100 + 100) / 4
+    assert row["diff"]["route_completion"]["mean"] == pytest.approx((0 + 40 + 30 - 60) / 4)
+    assert row["mcnemar"] == {"only_variant": 1, "only_baseline": 2, "p": pytest.approx(1.0)}
+    assert row["collided_with"] == {"vehicle": 2}
+    # episodes outside the run's seed range are not counted
+    short = study.compare(cfg, "gamead", ["intersection"], "test", 2, cfg.test_seed)
+    assert short["episodes"] == 2 and short["diff"]["collision"]["mean"] == pytest.approx(-50.0)
+
+
+def test_failed_episode_counts_zero_and_no_collision() -> None:
+    failed = {"status": "failed", "error": "boom"}
+    assert study._score(failed, "driving_score") == 0.0 and study._score(failed, "collision") == 0.0
+    assert math.isnan(study._score(failed, "pre"))
+
+
+# --- the held-out loss and a whole tiny study -------------------------------------------------------------------------
+
+
+def test_heldout_loss_falls_with_training(tmp_path) -> None:
+    data = random_store(tmp_path / "d", 3, num_frames=6)
+    cfg = get_config("tiny-object").replace(train__steps=40, train__batch_size=3, train__checkpoint_every=40,
+                                            train__lr=3e-3)  # fmt: skip
+    from gamead.checkpoint import model_from_checkpoint
+
+    train(cfg.replace(train__steps=1), data, tmp_path / "r1", progress=False)
+    train(cfg, data, tmp_path / "r40", progress=False)
+    first = heldout_loss(*model_from_checkpoint(tmp_path / "r1" / CHECKPOINT)[:2], data, ["s0", "s1", "s2"], 3)
+    last = heldout_loss(*model_from_checkpoint(tmp_path / "r40" / CHECKPOINT)[:2], data, ["s0", "s1", "s2"], 3)
+    assert set(first) == set(last) and "total" in first and all(math.isfinite(v) for v in last.values())
+    assert last["total"] < first["total"]
+    with pytest.raises(ValueError, match="hold no frames"):
+        heldout_loss(*model_from_checkpoint(tmp_path / "r1" / CHECKPOINT)[:2], data, [], 3)
+
+
+@pytest.mark.slow
+def test_tiny_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
+    from gamead.data.record import record_dataset
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    data = tmp_path / "world"
+    record_dataset("intersection", 3, data, workers=1, seed=0, world_overrides={"episode_keyframes": 4},
+                   progress=False)  # fmt: skip
+    argv = ["study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
+            "--preset", "tiny-object", "--steps", "4", "--chunk", "2", "--batch-size", "2", "--train-per-family", "1",
+            "--val-per-family", "1", "--variants", "gamead", "baseline", "--main-seeds", "0", "--main-episodes", "2",
+            "--norescore-episodes", "0", "--val-episodes", "0", "--episode-keyframes", "3",
+            "--workers", "2"]  # fmt: skip
+    assert main(argv) == 0
+    report = json.loads((tmp_path / "results" / "study.json").read_text())
+    row = report["closed_loop"]["gamead"]
+    assert row["episodes"] == 2 and row["diff"]["collision"]["pairs"] == 2
+    assert [s for s, _ in report["curves"]["gamead-seed0"]["val"]] == [2, 4]
+    assert (tmp_path / "results" / "study.md").read_text().startswith("# GameAD against its SparseDrive baseline")
+    timings = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
+    assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
+    assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings
+    assert main([*argv[:-2], "--workers", "0"]) == 2  # refused before any work, no traceback
