@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
+from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
 
 # --- variants -------------------------------------------------------------------------------------------------------
 
@@ -421,6 +422,7 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     families = list(cfg.families or store_families(splits["train"]))
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     tasks = plan(cfg, families)
+    _append_start(cfg, command)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     started = time.perf_counter()
     done: set[str] = set()
@@ -463,6 +465,16 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     return report
 
 
+def _append_start(cfg: StudyConfig, command: str) -> None:
+    """Log each start of the study (commit, command, time) to OUT/starts.jsonl: a resumed study names every commit
+    whose code ran part of it."""
+    path = cfg.root / "starts.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        record = {"commit": _commit(), "command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        handle.write(json.dumps(record) + "\n")
+
+
 REPORT_EVERY = 120.0
 """Seconds between report rewrites while tasks finish (the report reads every result; it is rewritten at the end)."""
 
@@ -477,35 +489,6 @@ def _append_timing(cfg: StudyConfig, result: Mapping[str, Any]) -> None:
 
 
 # --- statistics -----------------------------------------------------------------------------------------------------
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value from the discordant pair counts b (only the first collides) and c (only the
-    second): 2 x P(X <= min(b, c)) for X ~ Binomial(b + c, 1/2), capped at 1; 1.0 without discordant pairs."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    k = min(b, c)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
-    return min(1.0, 2.0 * tail)
-
-
-def paired_bootstrap(
-    diffs: Mapping[int, np.ndarray], resamples: int = 2000, seed: int = 0, level: float = 0.95
-) -> tuple[float, float, float]:
-    """(mean, low, high) of a paired difference, bootstrapped over training seeds and, within each drawn seed, over
-    its episodes (`diffs` = {training seed: per-episode differences}). One seed: the episode bootstrap alone."""
-    groups = [np.asarray(v, dtype=np.float64) for v in diffs.values() if len(v)]
-    if not groups:
-        return math.nan, math.nan, math.nan
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples)
-    for r in range(resamples):
-        picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
-        means[r] = np.mean([g[rng.integers(0, g.size, g.size)].mean() for g in picked])
-    alpha = (1.0 - level) / 2.0
-    point = float(np.mean([g.mean() for g in groups]))
-    return point, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
 CLOSED_SCORES: tuple[tuple[str, str, float], ...] = (
@@ -675,8 +658,12 @@ def gather(cfg: StudyConfig, families: Sequence[str], command: str) -> dict[str,
     if path.is_file():
         timings = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    starts = []
+    if (cfg.root / "starts.jsonl").is_file():
+        starts = [json.loads(line) for line in (cfg.root / "starts.jsonl").read_text().splitlines() if line.strip()]
     return {
         "commit": _commit(),
+        "starts": starts,
         "command": command,
         "config": dataclasses.asdict(cfg),
         "families": list(families),
@@ -734,7 +721,10 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
     lines = [
         "# GameAD against its SparseDrive baseline: the paired study (issue 12)",
         "",
-        f"Commit `{data['commit']}`; command `{data['command'] or '(library call)'}`.",
+        f"Report written at commit `{data['commit']}`; command `{data['command'] or '(library call)'}`. The study's "
+        "runs so far (each resumes the last): "
+        + ("; ".join(f"{s['started']} at `{s['commit']}`" for s in data["starts"]) or "none")
+        + ".",
         f"Data `{cfg.data}`: families {', '.join(data['families'])}; {data['scenes']['train']} training, "
         f"{data['scenes']['val']} validation and {data['scenes']['test']} test scenes (split by scene index within "
         f"each family: the first {cfg.train_per_family} train, the next {cfg.val_per_family} validate). Preset "

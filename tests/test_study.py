@@ -18,6 +18,7 @@ from gamead.cli import main
 from gamead.config import get_config
 from gamead.data import store
 from gamead.evaluate import heldout_loss
+from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
 from gamead.sim.closed_loop import append_episode
 from gamead.study import BASELINE, StudyConfig, Task
 from gamead.testing.fakes import random_scene, random_store
@@ -39,23 +40,23 @@ def _named_store(root, families=("intersection", "highway"), per_family=5, frame
 @pytest.mark.parametrize("b, c", [(0, 0), (5, 0), (1, 1), (10, 2), (3, 9), (40, 25)])
 def test_mcnemar_exact_matches_the_binomial_test(b: int, c: int) -> None:
     expected = 1.0 if b + c == 0 else binomtest(min(b, c), b + c, 0.5).pvalue
-    assert study.mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-9)
+    assert mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-9)
 
 
 def test_mcnemar_known_values() -> None:
-    assert study.mcnemar_exact(5, 0) == pytest.approx(2 / 32)
-    assert study.mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
-    assert study.mcnemar_exact(7, 7) == 1.0
+    assert mcnemar_exact(5, 0) == pytest.approx(2 / 32)
+    assert mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert mcnemar_exact(7, 7) == 1.0
 
 
 def test_paired_bootstrap_of_a_constant_difference_is_that_constant() -> None:
-    mean, low, high = study.paired_bootstrap({0: np.full(30, -5.0), 1: np.full(10, -5.0)})
+    mean, low, high = paired_bootstrap({0: np.full(30, -5.0), 1: np.full(10, -5.0)})
     assert mean == low == high == -5.0
 
 
 def test_paired_bootstrap_empty_is_nan() -> None:
-    assert all(math.isnan(v) for v in study.paired_bootstrap({0: np.array([])}))
-    assert all(math.isnan(v) for v in study.paired_bootstrap({}))
+    assert all(math.isnan(v) for v in paired_bootstrap({0: np.array([])}))
+    assert all(math.isnan(v) for v in paired_bootstrap({}))
 
 
 @settings(max_examples=25, deadline=None)
@@ -65,8 +66,8 @@ def test_paired_bootstrap_empty_is_nan() -> None:
 )
 def test_paired_bootstrap_shifts_with_the_differences(groups: list[list[float]], shift: float) -> None:
     diffs = {i: np.asarray(g) for i, g in enumerate(groups)}
-    mean, low, high = study.paired_bootstrap(diffs, resamples=200)
-    m2, l2, h2 = study.paired_bootstrap({i: g + shift for i, g in diffs.items()}, resamples=200)
+    mean, low, high = paired_bootstrap(diffs, resamples=200)
+    m2, l2, h2 = paired_bootstrap({i: g + shift for i, g in diffs.items()}, resamples=200)
     assert (m2, l2, h2) == pytest.approx((mean + shift, low + shift, high + shift), abs=1e-9)
     assert low <= high
 
@@ -75,8 +76,8 @@ def test_seed_spread_widens_the_interval() -> None:
     """Two training seeds that disagree: the CI over seeds and episodes is wider than the episodes of either."""
     rng = np.random.default_rng(0)
     a, b = rng.normal(-10, 1, 200), rng.normal(10, 1, 200)
-    _, low, high = study.paired_bootstrap({0: a, 1: b})
-    _, la, ha = study.paired_bootstrap({0: a})
+    _, low, high = paired_bootstrap({0: a, 1: b})
+    _, la, ha = paired_bootstrap({0: a})
     assert high - low > 5 * (ha - la) and low < 0 < high
 
 

@@ -395,6 +395,35 @@ def bootstrap_ci(
     return float(x.mean()), float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pair counts b (only the first collides) and c (only the
+    second): 2 x P(X <= min(b, c)) for X ~ Binomial(b + c, 1/2), capped at 1; 1.0 without discordant pairs."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_bootstrap(
+    diffs: Mapping[int, np.ndarray], resamples: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float, float]:
+    """(mean, low, high) of a paired difference, bootstrapped over training seeds and, within each drawn seed, over
+    its episodes (`diffs` = {training seed: per-episode differences}). One seed: the episode bootstrap alone."""
+    groups = [np.asarray(v, dtype=np.float64) for v in diffs.values() if len(v)]
+    if not groups:
+        return math.nan, math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    for r in range(resamples):
+        picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
+        means[r] = np.mean([g[rng.integers(0, g.size, g.size)].mean() for g in picked])
+    alpha = (1.0 - level) / 2.0
+    point = float(np.mean([g.mean() for g in groups]))
+    return point, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
+
+
 FAILED_SCORE_ZERO: tuple[str, ...] = ("driving_score", "success")
 """Scores in which a failed episode (simulator or planner error) counts, as 0: Bench2Drive scores a crashed route as a
 failed route. The other scores average the episodes that ran."""
