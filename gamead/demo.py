@@ -240,19 +240,62 @@ def open_loop(data: Path, out: Path, val_ids: Sequence[str], checkpoints: Mappin
     return results
 
 
+def _closed_loop_run(out: Path, name: str, spec: str, cfg: DemoConfig):
+    from gamead.sim.closed_loop import ClosedLoopConfig
+
+    return ClosedLoopConfig(planner=spec, family=cfg.family, out=str(out / name), episodes=cfg.closed_loop_episodes,
+                            seed=cfg.closed_loop_seed, world_overrides=cfg.world_overrides)  # fmt: skip
+
+
+PAIRED_SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
+"""(episode key, label, scale) of the paired GameAD - SparseDrive differences."""
+
+
+def paired_difference(out: Path, checkpoints: Mapping[str, Path], cfg: DemoConfig) -> dict[str, Any]:
+    """GameAD minus SparseDrive on the same closed-loop seeds: per score the mean difference with its bootstrap 95 %
+    CI over the paired episodes, and the exact McNemar test on collisions (b: only GameAD collides, c: only the
+    baseline). A failed episode counts 0 (DS, RC) and as no collision, as in the study."""
+    from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
+    from gamead.sim.closed_loop import finished_episodes
+
+    mine, base = (finished_episodes(_closed_loop_run(out, n, str(checkpoints[n]), cfg)) for n in VARIANTS)
+    seeds = sorted(set(mine) & set(base))
+
+    def score(record: Mapping[str, Any], key: str) -> float:
+        return float(record[key]) if record.get("status") == "ok" else 0.0
+
+    result: dict[str, Any] = {"pairs": len(seeds), "scores": {}}
+    for key, label, scale in PAIRED_SCORES:
+        diffs = np.asarray([scale * (score(mine[s], key) - score(base[s], key)) for s in seeds])
+        mean, low, high = paired_bootstrap({0: diffs})
+        result["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
+    b = sum(score(mine[s], "collision") > score(base[s], "collision") for s in seeds)
+    c = sum(score(mine[s], "collision") < score(base[s], "collision") for s in seeds)
+    result["mcnemar"] = {"only_gamead": int(b), "only_baseline": int(c), "p": mcnemar_exact(b, c)}
+    return result
+
+
+def paired_table(paired: Mapping[str, Any]) -> str:
+    """The paired GameAD - SparseDrive row in markdown."""
+    head = ["paired (same seeds)", "episodes"] + [f"Δ{row['label']} [95 % CI]" for row in paired["scores"].values()]
+    head.append("McNemar b / c, p")
+    cells = ["GameAD − SparseDrive", str(paired["pairs"])]
+    cells += [_ci(dict(row, n=paired["pairs"])) for row in paired["scores"].values()]
+    mc = paired["mcnemar"]
+    cells.append(f"{mc['only_gamead']} / {mc['only_baseline']}, {mc['p']:.3g}")
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head), "| " + " | ".join(cells) + " |"])
+
+
 def closed_loop(out: Path, checkpoints: Mapping[str, Path], cfg: DemoConfig, progress: bool) -> dict[str, dict]:
     """Closed-loop episodes of the expert and both variants on the same seeds. Each run resumes its JSONL when it
     holds episodes of the same planner and world (run key); episodes of a model since extended or retrained are moved
     aside (`*.stale-*`) and driven again."""
-    from gamead.sim.closed_loop import ClosedLoopConfig, run_closed_loop
+    from gamead.sim.closed_loop import run_closed_loop
 
     planners = {"expert": "expert", "cv": "cv", **{k: str(v) for k, v in checkpoints.items()}}
     summaries = {}
     for name, spec in planners.items():
-        run = ClosedLoopConfig(planner=spec, family=cfg.family, out=str(out / name),
-                               episodes=cfg.closed_loop_episodes, seed=cfg.closed_loop_seed,
-                               world_overrides=cfg.world_overrides)  # fmt: skip
-        summaries[name] = run_closed_loop(run, progress=progress, restart=True)
+        summaries[name] = run_closed_loop(_closed_loop_run(out, name, spec, cfg), progress=progress, restart=True)
     return summaries
 
 
@@ -393,7 +436,8 @@ def write_report(
         "",
         "Open loop on the held-out scenes, cumulative convention (SparseDrive/VAD), GT command, PRE with tau = 2 s and "
         "sigma = 5 m. `expert` replays the GT drive (L2 = 0 by definition). Closed loop (CL): mean and bootstrap "
-        "95 % confidence interval over episodes.",
+        "95 % confidence interval over episodes; the paired row is GameAD minus the baseline on the same episode seeds "
+        "(bootstrap 95 % CI over the pairs; exact McNemar test on collisions, b = only GameAD collides).",
         "",
         table,
         "",
@@ -435,11 +479,12 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, retrain: bool = Fal
     figures = pictures(data, report, val_ids, checkpoints, cfg.pictures)
     curves = training_curves(runs, report)
     figures += [curves] if curves else []
-    table = comparison_table(open_results, closed)
+    paired = paired_difference(out / "closed_loop", checkpoints, cfg)
+    table = comparison_table(open_results, closed) + "\n\n" + paired_table(paired)
     seconds = time.perf_counter() - start
     path = write_report(report, table, cfg, trained, figures, seconds)
     results = {"config": dataclasses.asdict(cfg), "trained": trained, "open_loop": open_results,
-               "closed_loop": closed, "seconds": seconds}  # fmt: skip
+               "closed_loop": closed, "paired": paired, "seconds": seconds}  # fmt: skip
     write_json(results, out / "results.json")
     done()
     print("\n" + table + f"\n\nreport: {path}  ({len(figures)} pictures)")

@@ -28,6 +28,11 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys):
     assert saved["closed_loop"]["expert"]["episodes"] == 1
     assert {name: run["step"] for name, run in saved["trained"].items()} == {"GameAD": 4, "SparseDrive": 4}
     assert "GameAD trained for 4 steps (preset `tiny-object`, seed 0)" in (report / "report.md").read_text()
+    # the paired row: GameAD minus the baseline on the same seeds, here one pair, so the difference of the two means
+    assert "| GameAD − SparseDrive | 1 |" in printed and saved["paired"]["pairs"] == 1
+    for key in ("collision", "driving_score", "route_completion"):
+        gamead, base = (saved["closed_loop"][n]["scores"][key]["mean"] for n in ("GameAD", "SparseDrive"))
+        assert saved["paired"]["scores"][key]["mean"] == pytest.approx(gamead - base)
     # a second run reuses the data, the checkpoints and the finished episodes
     again = run_demo(tmp_path, TOY, progress=False)
     assert "reused 3" in capsys.readouterr().out
