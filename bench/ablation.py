@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch
 
 from gamead.config import ExperimentConfig, get_config
 from gamead.io import atomic_open, write_json
+from gamead.study import training_view
 
 VARIANTS: dict[str, tuple[str, ...]] = {
     "gamead": (),
@@ -57,29 +57,6 @@ def split_scenes(root: str, val_frac: float, train_count: int | None = None) -> 
         raise ValueError(f"{root}: need at least 2 complete scenes to hold some out, got {len(scenes)}")
     n_val = max(1, round(val_frac * len(scenes)))
     return scenes[:-n_val], scenes[-n_val:]
-
-
-def training_view(root: str, scenes: list[str], view: Path) -> Path:
-    """A store directory holding only `scenes` (symlinks), so anchors and training never read held-out scenes."""
-    view.mkdir(parents=True, exist_ok=True)
-    src = Path(root).resolve()
-    for name in ("dataset.json",):
-        if (src / name).is_file() and not (view / name).exists():
-            (view / name).write_bytes((src / name).read_bytes())
-    for scene in scenes:
-        link = view / scene
-        if not link.exists():
-            os.symlink(src / scene, link, target_is_directory=True)
-    return view
-
-
-def cached_anchors(train_root: Path) -> None:
-    """k-means anchors of the training scenes, once, at TRAIN_ROOT/anchors.npz (where gamead.train looks)."""
-    from gamead.data.anchors import compute_anchors, save_anchors
-
-    path = train_root / "anchors.npz"
-    if not path.is_file():
-        save_anchors(compute_anchors(train_root, progress=False), path)
 
 
 def variant_config(base: ExperimentConfig, name: str, seed: int) -> ExperimentConfig:
@@ -313,8 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     train_scenes, _ = split_scenes(args.data, args.val_frac, args.train_scenes)
     runs = Path(args.runs)
-    train_root = training_view(args.data, train_scenes, runs / "train_store")
-    cached_anchors(train_root)
+    train_root = training_view(args.data, train_scenes, runs / "train_store")  # with training-only anchors
     for seed in args.seeds:  # phase 1: train every variant (a recorder may still be adding held-out scenes)
         for name in args.variants:
             seconds = train_variant(base, name, seed, train_root, runs)
