@@ -122,6 +122,58 @@ def _run_make_nuscenes_fixture(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_convert_bench2drive(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("convert-bench2drive", help="convert Bench2Drive clips into the record store")
+    p.add_argument("--dataroot", required=True, help="folder holding <clip>/anno/, <clip>/camera/ and maps/")
+    p.add_argument("--out", required=True, help="record store directory (resumable: finished clips are skipped)")
+    p.add_argument("--workers", type=int, default=1, help="clip-level worker processes")
+    p.add_argument("--clips", default=None, help="text file naming the clips to convert, one per line (default: all)")
+    p.add_argument("--image-size", type=int, nargs=2, default=[352, 128], metavar=("W", "H"))
+    p.add_argument("--no-cameras", action="store_true", help="store no images (object-mode records)")
+    p.add_argument(
+        "--command",
+        choices=["route", "future"],
+        default="route",
+        help="route: the annotated CARLA command (default); future: from the GT ego future, as for nuScenes",
+    )
+    p.set_defaults(func=_run_convert_bench2drive)
+
+
+def _run_convert_bench2drive(args: argparse.Namespace) -> int:
+    from gamead.data import bench2drive
+
+    if args.workers < 1:
+        raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+    clips = bench2drive.find_clips(args.dataroot)
+    names = bench2drive.read_clip_list(args.clips, clips) if args.clips else None
+    config = bench2drive.ConvertConfig(
+        image_size=None if args.no_cameras else tuple(args.image_size), command=args.command, workers=args.workers
+    )
+    result = bench2drive.convert_bench2drive(args.dataroot, args.out, config, clips=names)
+    scenes = sum(len(ids) for ids in result.converted.values())
+    print(f"converted {len(result.converted)} clips ({scenes} scenes) into {args.out}; {len(result.skipped)} skipped")
+    if result.failed:
+        raise bench2drive.ClipsFailed(result.summary())
+    return 0
+
+
+def _add_make_bench2drive_fixture(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("make-bench2drive-fixture", help="generate a small Bench2Drive-layout dataset (tests)")
+    p.add_argument("--out", required=True, help="directory to write (becomes a Bench2Drive dataroot)")
+    p.add_argument("--no-faults", action="store_true", help="leave out the missing-frame and corrupt-annotation clips")
+    p.set_defaults(func=_run_make_bench2drive_fixture)
+
+
+def _run_make_bench2drive_fixture(args: argparse.Namespace) -> int:
+    from gamead.testing import bench2drive_fixture
+
+    faults = not args.no_faults
+    config = bench2drive_fixture.FixtureConfig(missing_frame=faults, corrupt=faults)
+    info = bench2drive_fixture.make_bench2drive_fixture(args.out, config)
+    print(f"wrote {len(info.clips)} clips ({', '.join(info.clips)}) into {info.root}")
+    return 0
+
+
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train GameAD (or the baseline), object or camera mode, on a record store")
     p.add_argument("--config", default="tiny-object", help="preset name or config .json (default tiny-object)")
@@ -380,6 +432,8 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=d.workers)
     p.add_argument("--stop-after", type=float, default=None, help="minutes: start no new task after this")
     p.add_argument("--report-only", action="store_true", help="rewrite the report from what is on disk; run nothing")
+    p.add_argument("--replays", type=int, default=0,
+                   help="then replay this many test episodes where only one of GameAD and the baseline collides")  # fmt: skip
     p.set_defaults(func=_run_study)
 
 
@@ -398,15 +452,19 @@ def _run_study(args: argparse.Namespace) -> int:
         episode_keyframes=args.episode_keyframes, workers=args.workers,
     )  # fmt: skip
     command = "gamead " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["study"] else ""
+    splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    families = list(cfg.families or study.store_families(splits["train"]))
     if args.report_only:
-        splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
-        study.write_report(cfg, list(cfg.families or study.store_families(splits["train"])), command)
+        study.write_report(cfg, families, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after
         report = study.run_study(cfg, command, stop_after=stop)
         if report.get("failed"):
             raise EpisodesFailed(f"study: {len(report['failed'])} task(s) failed: " + "; ".join(
                 f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+    if args.replays > 0:
+        study.make_replays(cfg, families, args.replays)
+        study.write_report(cfg, families, command)
     print(f"wrote {cfg.results}/study.md and study.json")
     return 0
 
@@ -417,6 +475,8 @@ _VERBS = [
     _add_anchors,
     _add_convert_nuscenes,
     _add_make_nuscenes_fixture,
+    _add_convert_bench2drive,
+    _add_make_bench2drive_fixture,
     _add_eval_nuscenes_detection,
     _add_train,
     _add_eval,
@@ -444,6 +504,7 @@ _OUTPUT_DIRS = {
     "train": ("out", "--out"), "eval": ("out", "--out"), "record": ("out", "--out"), "demo": ("out", "--out"),
     "closed-loop": ("out", "--out"), "convert-nuscenes": ("out", "--out"),
     "eval-nuscenes-detection": ("out", "--out"), "make-nuscenes-fixture": ("out", "OUT"),
+    "convert-bench2drive": ("out", "--out"), "make-bench2drive-fixture": ("out", "--out"),
 }  # fmt: skip
 _OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out")}
 
@@ -452,6 +513,7 @@ _KEPT = {
     "train": "the last checkpoint in {out} is kept; rerun with --resume to continue from it",
     "record": "finished scenes in {out} are kept; rerun the same command to record the rest",
     "convert-nuscenes": "converted scenes in {out} are kept; rerun the same command to convert the rest",
+    "convert-bench2drive": "converted clips in {out} are kept; rerun the same command to convert the rest",
     "closed-loop": "finished episodes in {out} are kept; rerun the same command to run the rest",
     "demo": "finished stages in {out} are kept; rerun the same command to go on",
 }
