@@ -432,6 +432,8 @@ def _add_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=d.workers)
     p.add_argument("--stop-after", type=float, default=None, help="minutes: start no new task after this")
     p.add_argument("--report-only", action="store_true", help="rewrite the report from what is on disk; run nothing")
+    p.add_argument("--replays", type=int, default=0,
+                   help="then replay N test episodes where only one of GameAD and the baseline collides")  # fmt: skip
     p.set_defaults(func=_run_study)
 
 
@@ -450,15 +452,19 @@ def _run_study(args: argparse.Namespace) -> int:
         episode_keyframes=args.episode_keyframes, workers=args.workers,
     )  # fmt: skip
     command = "gamead " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["study"] else ""
+    splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    families = list(cfg.families or study.store_families(splits["train"]))
     if args.report_only:
-        splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
-        study.write_report(cfg, list(cfg.families or study.store_families(splits["train"])), command)
+        study.write_report(cfg, families, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after
         report = study.run_study(cfg, command, stop_after=stop)
         if report.get("failed"):
             raise EpisodesFailed(f"study: {len(report['failed'])} task(s) failed: " + "; ".join(
                 f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+    if args.replays > 0:
+        study.make_replays(cfg, families, args.replays)
+        study.write_report(cfg, families, command)
     print(f"wrote {cfg.results}/study.md and study.json")
     return 0
 

@@ -465,6 +465,52 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     return report
 
 
+def discordant_seeds(cfg: StudyConfig, families: Sequence[str], count: int) -> list[dict[str, Any]]:
+    """Up to `count` test episodes (first main training seed) where exactly one of GameAD and the baseline collides,
+    taken round-robin over families and over which of the two collided, in seed order."""
+    seed = cfg.main_seeds[0]
+    pools: list[list[dict[str, Any]]] = []
+    for family in families:
+        mine, base = (episodes_of(cfg, Task("closed_loop", v, seed, "test", family, cfg.main_episodes, cfg.test_seed))
+                      for v in ("gamead", BASELINE))  # fmt: skip
+        common = sorted(set(mine) & set(base))
+        collided = {k: (_score(mine[k], "collision") == 1.0, _score(base[k], "collision") == 1.0) for k in common}
+        pools.append([{"family": family, "seed": k[1], "collided": "gamead"} for k in common
+                      if collided[k] == (True, False)])  # fmt: skip
+        pools.append([{"family": family, "seed": k[1], "collided": BASELINE} for k in common
+                      if collided[k] == (False, True)])  # fmt: skip
+    picked: list[dict[str, Any]] = []
+    while len(picked) < count and any(pools):
+        for pool in pools:
+            if pool and len(picked) < count:
+                picked.append(pool.pop(0))
+    return picked
+
+
+def make_replays(cfg: StudyConfig, families: Sequence[str], count: int) -> list[dict[str, Any]]:
+    """Side-by-side replays (gamead.sim.replay) of discordant test episodes into RESULTS/study_replays/; an existing
+    GIF is kept. Returns what was written, also listed in RESULTS/study_replays/index.json for the report."""
+    from gamead.checkpoint import CHECKPOINT
+    from gamead.sim.replay import replay
+
+    seed = cfg.main_seeds[0]
+    folder = Path(cfg.results) / REPLAYS
+    done = []
+    overrides = {} if cfg.episode_keyframes is None else {"episode_keyframes": cfg.episode_keyframes}
+    for item in discordant_seeds(cfg, families, count):
+        gif = folder / f"{item['family']}_{item['seed']}.gif"
+        if not gif.is_file():
+            ckpts = [str(run_dir(cfg, v, seed) / CHECKPOINT) for v in ("gamead", BASELINE)]
+            replay(ckpts, item["family"], item["seed"], gif, ego=cfg.ego, names=["GameAD", "SparseDrive"],
+                   world_overrides=overrides)  # fmt: skip
+        done.append({**item, "file": f"{REPLAYS}/{gif.name}"})
+    write_json(done, folder / "index.json")
+    return done
+
+
+REPLAYS = "study_replays"
+
+
 def _append_start(cfg: StudyConfig, command: str) -> None:
     """Log each start of the study (commit, command, time) to OUT/starts.jsonl: a resumed study names every commit
     whose code ran part of it."""
@@ -675,7 +721,13 @@ def gather(cfg: StudyConfig, families: Sequence[str], command: str) -> dict[str,
         "open_loop": open_loop,
         "curves": {f"{v}-seed{s}": loss_curves(cfg, v, s) for v in cfg.variants for s in cfg.seeds_of(v)},
         "timings": timings,
+        "replays": _replay_index(cfg),
     }
+
+
+def _replay_index(cfg: StudyConfig) -> list[dict[str, Any]]:
+    path = Path(cfg.results) / REPLAYS / "index.json"
+    return json.loads(path.read_text()) if path.is_file() else []
 
 
 def _val_scores(cfg: StudyConfig, variant: str, families: Sequence[str]) -> dict[str, Any]:
@@ -801,6 +853,17 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
         lines.append(f"| {name} | {VARIANTS[name].about} | {row['episodes']} | {_f(s['collision'])} | "
                      f"{_f(s['driving_score'])} | {_f(s['route_completion'])} | {_f(ol.get('cumulative:L2_avg'), 3)} | "
                      f"{_f(ol.get('cumulative:col_avg'), 3)} |")  # fmt: skip
+    if data["replays"]:
+        lines += [
+            "",
+            "## Replays of discordant episodes",
+            "",
+            f"Test episodes (training seed {cfg.main_seeds[0]}) where exactly one of the two collides; each GIF "
+            "shows both drives side by side (BEV, chosen and other plans, attention on agents, MRSA risk).",
+            "",
+        ]
+        lines += [f"- [{r['family']} seed {r['seed']}: only {r['collided']} collides]({r['file']})"
+                  for r in data["replays"]]  # fmt: skip
     lines += ["", "## Training", ""]
     if curves is not None:
         lines += [f"![train and held-out loss]({curves.name})", ""]

@@ -218,3 +218,19 @@ def test_tiny_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
     assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings
     assert main([*argv[:-2], "--workers", "0"]) == 2  # refused before any work, no traceback
+
+
+def test_discordant_seeds_alternate_families_and_who_collided(tmp_path) -> None:
+    cfg = StudyConfig(data="x", out=str(tmp_path), results=str(tmp_path / "res"), main_seeds=(0,), main_episodes=4)
+    _episodes(cfg, "gamead", 0, "intersection", [1, 0, 1, 0], [0, 0, 0, 0])
+    _episodes(cfg, BASELINE, 0, "intersection", [0, 1, 1, 1], [0, 0, 0, 0])
+    _episodes(cfg, "gamead", 0, "city", [0, 0, 0, 1], [0, 0, 0, 0])
+    _episodes(cfg, BASELINE, 0, "city", [0, 0, 0, 0], [0, 0, 0, 0])
+    picked = study.discordant_seeds(cfg, ["intersection", "city"], 4)
+    s0 = cfg.test_seed
+    assert picked == [{"family": "intersection", "seed": s0, "collided": "gamead"},
+                      {"family": "intersection", "seed": s0 + 1, "collided": BASELINE},
+                      {"family": "city", "seed": s0 + 3, "collided": "gamead"},
+                      {"family": "intersection", "seed": s0 + 3, "collided": BASELINE}]  # fmt: skip
+    assert len(study.discordant_seeds(cfg, ["intersection", "city"], 2)) == 2
+    assert study.discordant_seeds(cfg, ["merge"], 3) == []
