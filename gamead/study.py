@@ -676,10 +676,13 @@ CHOICE_RULE = ("lowest validation closed-loop collision rate among the defaults 
 
 
 def _commit() -> str:
+    """The commit of the gamead code that runs (its own checkout, which need not be the working directory's)."""
+    here = str(Path(__file__).resolve().parent)
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip()  # fmt: skip
+        out = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             check=True)  # fmt: skip
+        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no", "--", "."],
+                               capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
         return out.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
