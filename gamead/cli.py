@@ -359,6 +359,9 @@ def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
                    help="OUT holds another run's episodes under this name: move them aside, start again")  # fmt: skip
     p.add_argument("--no-rescore", action="store_true",
                    help="a checkpoint drives its best-scoring mode without collision-aware rescoring")  # fmt: skip
+    p.add_argument("--through", choices=["native", "bench2drive"], default="native",
+                   help="bench2drive: the checkpoint drives as the Bench2Drive leaderboard agent, our world playing "
+                   "CARLA (20 Hz sensors, VehicleControl through a bicycle; docs/bench2drive.md)")  # fmt: skip
     p.set_defaults(func=_run_closed_loop)
 
 
@@ -366,12 +369,21 @@ def _run_closed_loop(args: argparse.Namespace) -> int:
     from gamead.sim import closed_loop
 
     overrides = {} if args.episode_keyframes is None else {"episode_keyframes": args.episode_keyframes}
+    hooks: dict = {}
+    through_config: dict = {}
+    if args.through == "bench2drive":
+        from gamead.bench2drive.bridge import closed_loop_hooks
+
+        if args.ego != "exact":
+            raise ValueError("--through bench2drive: the agent's VehicleControl drives the bridge's bicycle (no --ego)")
+        through_config, hooks["world_factory"], hooks["factory"] = closed_loop_hooks(args.planner)
     cfg = closed_loop.ClosedLoopConfig(
         planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
         ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
-        max_attempts=args.max_attempts, rescore=not args.no_rescore,
+        max_attempts=args.max_attempts, rescore=not args.no_rescore, through=args.through,
+        through_config=through_config,
     )  # fmt: skip
-    summary = closed_loop.run_closed_loop(cfg, restart=args.restart)
+    summary = closed_loop.run_closed_loop(cfg, restart=args.restart, **hooks)
     print(closed_loop.summaries_table([summary]))
     print(f"wrote {cfg.episode_file} and {cfg.summary_file}")
     failed = closed_loop.failure_message(summary)

@@ -5,17 +5,18 @@ plan; the ego drives it for one keyframe (exactly, or through Bench2Drive's PID 
 `controller.py`) while highway-env's IDM/MOBIL traffic reacts; the World stops at a collision, at route completion
 or when its keyframes run out (time-out). The drive is scored by gamead.metrics.closed_loop.
 
-Runs stream one JSON line per episode to `OUT/episodes_<tag>_<family>[_<ego>][.shard<i>of<n>].jsonl` (flushed and
-fsynced per line), so a crash loses nothing and a re-run skips the episodes already there. A re-run reuses episodes
-only of the very same computation: every record carries the run key, a fingerprint of `run_identity` (the planner's
-checkpoint content hash or builtin configuration, family, ego, world configuration, score parameters), kept with the
-identity in `OUT/episodes_<tag>_<family>[_<ego>].run.json`; a different key stops the run with RunMismatch (or, with
-`restart`, moves the old files aside). A process holds an exclusive lock on its episode file while it runs, so a
-second process on the same out and shard stops at once (RunLocked). An episode whose simulator or planner raises is
-recorded with status "failed" and its error, the run goes on, a re-run retries it (up to `max_attempts` records per
-seed), and a failed episode scores 0 in DS and success. The summary (mean and bootstrap 95 % CI per score over every
-finished episode of the run, all shards) goes to `OUT/closed_loop_<tag>_<family>[_<ego>].json` (atomic). `<ego>` is
-left out for the default ego; `<tag>` is planners.planner_tag.
+Runs stream one JSON line per episode to `OUT/episodes_<tag>_<family>[_<ego>][_<through>][.shard<i>of<n>].jsonl`
+(flushed and fsynced per line), so a crash loses nothing and a re-run skips the episodes already there. A re-run reuses
+episodes only of the very same computation: every record carries the run key, a fingerprint of `run_identity` (the
+planner's checkpoint content hash or builtin configuration, family, ego, world configuration, score parameters, the
+driver when not native), kept with the identity in `OUT/episodes_<stem>.run.json`; a different key stops the run with
+RunMismatch (or, with `restart`, moves the old files aside). A process holds an exclusive lock on its episode file while
+it runs, so a second process on the same out and shard stops at once (RunLocked). An episode whose simulator or planner
+raises is recorded with status "failed" and its error, the run goes on, a re-run retries it (up to `max_attempts`
+records per seed), and a failed episode scores 0 in DS and success. The summary (mean and bootstrap 95 % CI per score
+over every finished episode of the run, all shards) goes to `OUT/closed_loop_<tag>_<family>[_<ego>].json` (atomic).
+`<ego>` is left out for the default ego, `<through>` for the native driver (ClosedLoopConfig.through); `<tag>` is
+planners.planner_tag.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import json
 import os
 import time
 import traceback
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,8 @@ EPISODE_SCHEMA = 2
 """Version of the episode record; part of every run identity (records of another schema are never reused)."""
 DEFAULT_EGO = "exact"
 """The ego used when none is named (the World's own plan-following ego)."""
+NATIVE = "native"
+"""ClosedLoopConfig.through of the native closed loop (the planner's plan drives the ego model directly)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +83,11 @@ class ClosedLoopConfig:
         max_attempts: attempts per seed; a rerun retries a failed episode until it has this many records.
         rescore: a checkpoint planner's collision-aware rescoring (PlannerConfig.rescore); False drives the
             best-scoring mode as it is (issue 12: every number with rescoring on and off). Ignored by the builtins.
+        through: who drives the ego: "native" (the planner's plan through the ego model above) or the name of
+            another driver whose World the caller builds (run_closed_loop's `world_factory`; "bench2drive":
+            gamead.bench2drive.bridge plays CARLA for the leaderboard agent). Part of the file names and the run
+            identity when not native.
+        through_config: what configures that driver (JSON-ready); part of the run identity when not native.
     """
 
     planner: str
@@ -97,6 +105,8 @@ class ClosedLoopConfig:
     bootstrap_seed: int = 0
     max_attempts: int = 3
     rescore: bool = True
+    through: str = NATIVE
+    through_config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.ego not in ctl.EGO_MODELS:
@@ -112,13 +122,16 @@ class ClosedLoopConfig:
             raise ValueError(f"--seed: expected a seed >= 0 (episode seeds are seed, seed + 1, ...), got {self.seed}")
         if self.max_attempts < 1:
             raise ValueError(f"--max-attempts: expected >= 1, got {self.max_attempts}")
+        if not self.through.isidentifier():
+            raise ValueError(f"--through: expected a driver name such as {NATIVE!r}, got {self.through!r}")
 
     @property
     def stem(self) -> str:
         """<tag>_<family>[_<ego>]: the run's name in file names."""
         ego = "" if self.ego == DEFAULT_EGO else f"_{self.ego}"
         rescore = "" if self.rescore or self.planner in BUILTIN_PLANNERS else "_norescore"
-        return f"{planner_tag(self.planner)}{rescore}_{self.family}{ego}"
+        through = "" if self.through == NATIVE else f"_{self.through}"
+        return f"{planner_tag(self.planner)}{rescore}_{self.family}{ego}{through}"
 
     @property
     def episode_file(self) -> Path:
@@ -255,7 +268,9 @@ def run_identity(cfg: ClosedLoopConfig) -> dict[str, Any]:
     """Everything that determines an episode's record besides its seed, JSON-ready: the planner (a checkpoint's
     content hash), family, ego and controller, the full world configuration, the score parameters and the schema."""
     world_cfg = family_config(cfg.family, **dict(cfg.world_overrides))
+    through = {} if cfg.through == NATIVE else {"through": cfg.through, "through_config": dict(cfg.through_config)}
     return finite({
+        **through,
         "schema": EPISODE_SCHEMA,
         "planner": planner_identity(cfg.planner, cfg.rescore),
         "family": cfg.family,
@@ -438,6 +453,8 @@ def pending_seeds(cfg: ClosedLoopConfig, history: Mapping[int, Sequence[Mapping[
 def safe_episode(world: World, planner: Planner, seed: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
     """run_episode, with any exception recorded as a failed episode (status "failed", the error and its origin)."""
     meta = {"seed": seed, "family": cfg.family, "planner": planner_tag(cfg.planner), "ego": cfg.ego}
+    if cfg.through != NATIVE:
+        meta["through"] = cfg.through
     try:
         return {**meta, "status": "ok", **run_episode(world, planner, seed, cfg)}
     except Exception as err:  # a failing episode is data; the run goes on
@@ -447,9 +464,16 @@ def safe_episode(world: World, planner: Planner, seed: int, cfg: ClosedLoopConfi
 
 
 def run_closed_loop(
-    cfg: ClosedLoopConfig, progress: bool = True, factory: PlannerFactory | None = None, restart: bool = False
+    cfg: ClosedLoopConfig,
+    progress: bool = True,
+    factory: PlannerFactory | None = None,
+    restart: bool = False,
+    world_factory: Callable[[ClosedLoopConfig], World] | None = None,
 ) -> dict[str, Any]:
     """Run this shard's unfinished episodes (streamed to JSONL), then write and return the run's summary.
+
+    `world_factory` builds the run's World instead of make_world (a driver other than native: cfg.through), and
+    `factory` its planner.
 
     The run holds an exclusive lock on its episode file, checks that cfg.out holds only episodes of this very run
     (check_identity; `restart` moves others aside), retries failed episodes up to cfg.max_attempts, and stamps every
@@ -464,7 +488,7 @@ def run_closed_loop(
         history = check_identity(cfg, identity, restart)
         todo = pending_seeds(cfg, history)
         if todo:
-            world = make_world(cfg)
+            world = (world_factory or make_world)(cfg)
             factory = factory or planner_factory(cfg.planner, cfg.rescore)
             planner = factory(world)
             bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
@@ -492,6 +516,7 @@ def write_summary(cfg: ClosedLoopConfig, identity: Mapping[str, Any] | None = No
         planner=cfg.planner,
         family=cfg.family,
         ego=cfg.ego,
+        through=cfg.through,
         seeds=[cfg.seed, cfg.seed + cfg.episodes - 1],
         expected=cfg.episodes,
         missing=len(wanted - set(history)),
