@@ -36,8 +36,9 @@ import numpy as np
 
 from gamead.data.nuscenes import _patch, _pieces, resize_crop
 from gamead.data.nuscenes_poses import flat_transform, pose2d, rotate_velocity
+from gamead.data.tracks import agent_arrays, ego_track, future_track
 from gamead.errors import GameadError
-from gamead.geometry import resample_polyline, to_frame, wrap_angle
+from gamead.geometry import resample_polyline, wrap_angle
 from gamead.types import (
     AGENT_CLASSES,
     CAMERA_NAMES,
@@ -46,7 +47,6 @@ from gamead.types import (
     KEYFRAME_DT,
     MAP_CLASSES,
     MAP_POINTS,
-    MOTION_STEPS,
     PLAN_STEPS,
     BevBoxIndex,
     BoxIndex,
@@ -484,13 +484,6 @@ def _velocities(boxes: list[dict[int, _Box]], k: int) -> dict[int, np.ndarray]:
     return out
 
 
-def _ego_track(poses: np.ndarray, k: int, offsets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Canonical origins at keyframes k + offsets (in frame k) and their mask; outside the part: nearest, masked."""
-    idx = np.asarray([k + o for o in offsets])
-    mask = (idx >= 0) & (idx < len(poses))
-    return to_frame(poses[np.clip(idx, 0, len(poses) - 1), :2], poses[k]), mask
-
-
 def _box_row(box: _Box, pose: np.ndarray, g2c: np.ndarray) -> np.ndarray:
     out = np.zeros(len(BoxIndex))
     out[[BoxIndex.X, BoxIndex.Y, BoxIndex.Z]] = g2c[:3, :3] @ box.centre + g2c[:3, 3]
@@ -508,24 +501,15 @@ def _agents(boxes: list[dict[int, _Box]], vel: list[dict[int, np.ndarray]], pose
         cls.append(box.label)
         track.append(tid)
         points.append(box.points)
-        traj, mask = np.zeros((MOTION_STEPS, 2)), np.zeros(MOTION_STEPS, dtype=bool)
-        for j in range(MOTION_STEPS):
-            later = boxes[k + j + 1].get(tid) if k + j + 1 < len(boxes) else None
-            if later is not None:
-                traj[j] = to_frame(later.centre[:2], poses[k])
-                mask[j] = True
+        traj, mask = future_track(lambda j, tid=tid: _centre(boxes, k + j + 1, tid), poses[k])
         future.append(traj)
         fmask.append(mask)
-    n = len(rows)
-    return {
-        "agent_boxes": np.stack(rows) if n else np.zeros((0, len(BoxIndex))),
-        "agent_velocity": np.stack(velocity) if n else np.zeros((0, 2)),
-        "agent_class": np.asarray(cls, dtype=np.int64),
-        "agent_track_id": np.asarray(track, dtype=np.int64),
-        "agent_num_points": np.asarray(points, dtype=np.int64),
-        "agent_future": np.stack(future) if n else np.zeros((0, MOTION_STEPS, 2)),
-        "agent_future_mask": np.stack(fmask) if n else np.zeros((0, MOTION_STEPS), dtype=bool),
-    }
+    return agent_arrays(rows, velocity, cls, track, points, future, fmask)
+
+
+def _centre(boxes: list[dict[int, _Box]], k: int, tid: int) -> np.ndarray | None:
+    box = boxes[k].get(tid) if k < len(boxes) else None
+    return None if box is None else box.centre[:2]
 
 
 def _future_boxes(boxes, vel, poses, c2g, k: int, min_points: int) -> dict[str, np.ndarray]:
@@ -577,8 +561,8 @@ def convert_part(
     vel = [_velocities(boxes, k) for k in range(len(boxes))]
     frames = []
     for k, (tick, anno) in enumerate(zip(ticks, annos, strict=True)):
-        future, future_mask = _ego_track(poses, k, range(1, PLAN_STEPS + 1))
-        history, history_mask = _ego_track(poses, k, range(-HISTORY_STEPS, 0))
+        future, future_mask = ego_track(poses, k, range(1, PLAN_STEPS + 1))
+        history, history_mask = ego_track(poses, k, range(-HISTORY_STEPS, 0))
         polylines, map_class = _empty_map() if town_map is None else town_map.polylines(poses[k], config.map_patch)
         cameras = None
         if config.image_size is not None:

@@ -41,7 +41,8 @@ import cv2
 import numpy as np
 
 from gamead.data.nuscenes_poses import canonical_from_lidar, global_box_to_canonical, pose2d, rotate_velocity, transform
-from gamead.geometry import resample_polyline, to_frame
+from gamead.data.tracks import agent_arrays, ego_track, future_track
+from gamead.geometry import resample_polyline
 from gamead.types import (
     AGENT_CLASSES,
     CAMERA_NAMES,
@@ -49,7 +50,6 @@ from gamead.types import (
     HISTORY_STEPS,
     MAP_CLASSES,
     MAP_POINTS,
-    MOTION_STEPS,
     PLAN_STEPS,
     BevBoxIndex,
     BoxIndex,
@@ -361,18 +361,6 @@ def _index_scene(nusc: Any, scene_name: str) -> _SceneIndex:
     return _SceneIndex(samples, c2g, np.stack([pose2d(m) for m in c2g]), anns, by_instance)
 
 
-def _ego_track(poses: np.ndarray, k: int, offsets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (len(offsets), 2) of the canonical origin at keyframes k + offsets, in frame k, and their mask.
-
-    Offsets outside the scene repeat the nearest valid position (the last one for the future, the first for the
-    past) and are masked False.
-    """
-    idx = np.asarray([k + o for o in offsets])
-    mask = (idx >= 0) & (idx < len(poses))
-    clipped = np.clip(idx, 0, len(poses) - 1)
-    return to_frame(poses[clipped, :2], poses[k]), mask
-
-
 def _agents(nusc: Any, index: _SceneIndex, k: int) -> dict[str, np.ndarray]:
     """Agent fields of keyframe k (detection classes only)."""
     c2g, pose = index.c2g[k], index.poses[k]
@@ -387,25 +375,15 @@ def _agents(nusc: Any, index: _SceneIndex, k: int) -> dict[str, np.ndarray]:
         cls.append(label)
         track.append(nusc.getind("instance", ann["instance_token"]))
         points.append(ann["num_lidar_pts"])
-        traj, mask = np.zeros((MOTION_STEPS, 2)), np.zeros(MOTION_STEPS, dtype=bool)
         seen = index.by_instance[ann["instance_token"]]
-        for j in range(MOTION_STEPS):
-            later = seen.get(k + j + 1)
-            if later is not None:
-                traj[j] = to_frame(np.asarray(later["translation"][:2], dtype=np.float64), pose)
-                mask[j] = True
+        traj, mask = future_track(lambda j, seen=seen: _translation(seen.get(k + j + 1)), pose)
         future.append(traj)
         fmask.append(mask)
-    n = len(boxes)
-    return {
-        "agent_boxes": np.stack(boxes) if n else np.zeros((0, len(BoxIndex))),
-        "agent_velocity": np.stack(vel) if n else np.zeros((0, 2)),
-        "agent_class": np.asarray(cls, dtype=np.int64),
-        "agent_track_id": np.asarray(track, dtype=np.int64),
-        "agent_num_points": np.asarray(points, dtype=np.int64),
-        "agent_future": np.stack(future) if n else np.zeros((0, MOTION_STEPS, 2)),
-        "agent_future_mask": np.stack(fmask) if n else np.zeros((0, MOTION_STEPS), dtype=bool),
-    }
+    return agent_arrays(boxes, vel, cls, track, points, future, fmask)
+
+
+def _translation(ann: dict | None) -> np.ndarray | None:
+    return None if ann is None else np.asarray(ann["translation"][:2], dtype=np.float64)
 
 
 def _future_boxes(nusc: Any, index: _SceneIndex, k: int, min_points: int) -> dict[str, np.ndarray]:
@@ -447,8 +425,8 @@ def convert_scene(
     status = ego_status_series(can_bus, scene_name, [s["timestamp"] for s in index.samples])
     frames = []
     for k, sample in enumerate(index.samples):
-        future, future_mask = _ego_track(index.poses, k, range(1, PLAN_STEPS + 1))
-        history, history_mask = _ego_track(index.poses, k, range(-HISTORY_STEPS, 0))
+        future, future_mask = ego_track(index.poses, k, range(1, PLAN_STEPS + 1))
+        history, history_mask = ego_track(index.poses, k, range(-HISTORY_STEPS, 0))
         if geometry is None:
             polylines, map_class = np.zeros((0, MAP_POINTS, 2)), np.zeros(0, dtype=np.int64)
         else:
