@@ -36,7 +36,7 @@ import numpy as np
 
 from gamead.data.nuscenes import _patch, _pieces, resize_crop
 from gamead.data.nuscenes_poses import flat_transform, pose2d, rotate_velocity
-from gamead.data.tracks import agent_arrays, ego_track, future_track
+from gamead.data.tracks import agent_arrays, ego_track, future_box_arrays, future_track
 from gamead.errors import GameadError
 from gamead.geometry import resample_polyline, wrap_angle
 from gamead.types import (
@@ -48,7 +48,6 @@ from gamead.types import (
     MAP_CLASSES,
     MAP_POINTS,
     PLAN_STEPS,
-    BevBoxIndex,
     BoxIndex,
     CameraSet,
     Command,
@@ -526,16 +525,7 @@ def _future_boxes(boxes, vel, poses, c2g, k: int, min_points: int) -> dict[str, 
                 bev.append(row[[BoxIndex.X, BoxIndex.Y, BoxIndex.LENGTH, BoxIndex.WIDTH, BoxIndex.YAW]])
                 v.append(rotate_velocity(vel[k + t][tid], poses[k][2]))
         steps.append((bev, v))
-    f = max(len(b) for b, _ in steps)
-    out_boxes = np.zeros((PLAN_STEPS, f, len(BevBoxIndex)))
-    out_vel = np.zeros((PLAN_STEPS, f, 2))
-    mask = np.zeros((PLAN_STEPS, f), dtype=bool)
-    for t, (bev, v) in enumerate(steps):
-        if bev:
-            out_boxes[t, : len(bev)] = np.stack(bev)
-            out_vel[t, : len(bev)] = np.stack(v)
-            mask[t, : len(bev)] = True
-    return {"future_boxes": out_boxes, "future_box_mask": mask, "future_box_velocity": out_vel}
+    return future_box_arrays(steps)
 
 
 def _command(anno: dict, future: np.ndarray, mask: np.ndarray, config: ConvertConfig, path: Path) -> Command:

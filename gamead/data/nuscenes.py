@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from gamead.data.nuscenes_poses import canonical_from_lidar, global_box_to_canonical, pose2d, rotate_velocity, transform
-from gamead.data.tracks import agent_arrays, ego_track, future_track
+from gamead.data.tracks import agent_arrays, ego_track, future_box_arrays, future_track
 from gamead.geometry import resample_polyline
 from gamead.types import (
     AGENT_CLASSES,
@@ -51,7 +51,6 @@ from gamead.types import (
     MAP_CLASSES,
     MAP_POINTS,
     PLAN_STEPS,
-    BevBoxIndex,
     BoxIndex,
     CameraSet,
     EgoStatusIndex,
@@ -401,16 +400,7 @@ def _future_boxes(nusc: Any, index: _SceneIndex, k: int, min_points: int) -> dic
                 v = np.nan_to_num(nusc.box_velocity(ann["token"])[:2], nan=0.0)
                 vel.append(rotate_velocity(v, pose[2]))
         steps.append((bev, vel))
-    f = max(len(b) for b, _ in steps)
-    boxes = np.zeros((PLAN_STEPS, f, len(BevBoxIndex)))
-    velocity = np.zeros((PLAN_STEPS, f, 2))
-    mask = np.zeros((PLAN_STEPS, f), dtype=bool)
-    for t, (bev, vel) in enumerate(steps):
-        if bev:
-            boxes[t, : len(bev)] = np.stack(bev)
-            velocity[t, : len(bev)] = np.stack(vel)
-            mask[t, : len(bev)] = True
-    return {"future_boxes": boxes, "future_box_mask": mask, "future_box_velocity": velocity}
+    return future_box_arrays(steps)
 
 
 def convert_scene(

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from gamead.geometry import to_frame
-from gamead.types import MOTION_STEPS, BoxIndex
+from gamead.types import MOTION_STEPS, PLAN_STEPS, BevBoxIndex, BoxIndex
 
 
 def ego_track(poses: np.ndarray, k: int, offsets: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -49,3 +49,18 @@ def agent_arrays(
         "agent_future": np.stack(future) if n else np.zeros((0, MOTION_STEPS, 2)),
         "agent_future_mask": np.stack(future_mask) if n else np.zeros((0, MOTION_STEPS), dtype=bool),
     }
+
+
+def future_box_arrays(steps: Sequence[tuple[Sequence[np.ndarray], Sequence[np.ndarray]]]) -> dict[str, np.ndarray]:
+    """The Frame's future_boxes fields from PLAN_STEPS (BEV boxes (BevBoxIndex layout), velocities) lists, one per
+    future plan step, padded to the most boxes of any step."""
+    f = max((len(b) for b, _ in steps), default=0)
+    boxes = np.zeros((PLAN_STEPS, f, len(BevBoxIndex)))
+    velocity = np.zeros((PLAN_STEPS, f, 2))
+    mask = np.zeros((PLAN_STEPS, f), dtype=bool)
+    for t, (bev, vel) in enumerate(steps):
+        if len(bev):
+            boxes[t, : len(bev)] = np.stack(bev)
+            velocity[t, : len(bev)] = np.stack(vel)
+            mask[t, : len(bev)] = True
+    return {"future_boxes": boxes, "future_box_mask": mask, "future_box_velocity": velocity}
