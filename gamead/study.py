@@ -655,9 +655,12 @@ def loss_curves(cfg: StudyConfig, variant: str, seed: int) -> dict[str, list]:
         for end in range(cfg.chunk, len(losses) + 1, cfg.chunk):
             window = [r["total"] for r in losses[end - cfg.chunk : end]]
             train_curve.append([losses[end - 1]["step"], float(np.mean(window))])
+    plan_l1 = []
     if (run / VAL_LOSSES).is_file():
-        val_curve = [[r["step"], r["total"]] for r in json.loads((run / VAL_LOSSES).read_text())]
-    return {"train": train_curve, "val": val_curve}
+        rows = json.loads((run / VAL_LOSSES).read_text())
+        val_curve = [[r["step"], r["total"]] for r in rows]
+        plan_l1 = [[r["step"], r["plan_reg"]] for r in rows if "plan_reg" in r]
+    return {"train": train_curve, "val": val_curve, "val_plan_reg": plan_l1}
 
 
 def choose_defaults(rows: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
@@ -870,14 +873,20 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
     lines += ["", "## Training", ""]
     if curves is not None:
         lines += [f"![train and held-out loss]({curves.name})", ""]
-    lines += ["| run | final train loss (last chunk) | held-out loss: first → last (steps) |", "|---|---|---|"]
+    lines += ["The total loss holds each variant's own terms (GameAD adds SPA's anchor loss), so compare totals "
+              "within a variant; the plan L1 (`plan_reg`, winner-takes-all on the GT command's modes) is the same "
+              "term for all.", "",
+              "| run | final train loss (last chunk) | held-out loss: first → last (steps) | held-out plan L1: first "
+              "→ last |", "|---|---|---|---|"]  # fmt: skip
     for run, curve in data["curves"].items():
         if not curve["train"] and not curve["val"]:
             continue
         tr = _f(curve["train"][-1][1], 3) if curve["train"] else "-"
         val = curve["val"]
         vl = f"{val[0][1]:.3f} → {val[-1][1]:.3f} ({val[0][0]}..{val[-1][0]})" if val else "-"
-        lines.append(f"| {run} | {tr} | {vl} |")
+        pl = curve.get("val_plan_reg") or []
+        l1 = f"{pl[0][1]:.3f} → {pl[-1][1]:.3f}" if pl else "-"
+        lines.append(f"| {run} | {tr} | {vl} | {l1} |")
     lines += ["", "## Wall time of each part (2 cores, `workers` processes of one thread each)", ""]
     by_kind: dict[str, float] = {}
     for t in data["timings"]:
