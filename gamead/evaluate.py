@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from gamead.model import GameAD
+from gamead.device import autocast
+from gamead.model import GameAD, place_model
 from gamead.outputs import Outputs
 from gamead.types import Batch
 
@@ -61,11 +62,13 @@ def result_rows(batch: Batch, plan: torch.Tensor, keep: list[int]) -> dict[str, 
 def run_model(
     model: GameAD, data: str | os.PathLike, scenes: Sequence[str] | None = None, batch_size: int = 8,
     device: str = "cpu", progress: bool = True, on_batch: Callable[[Batch, Outputs, list[int]], None] | None = None,
+    amp: bool = False,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order.
 
     The store is loaded with its images when the model reads them. `on_batch(batch, out, keep)` sees every batch's
-    output and the slots recorded from it (perception samples are collected this way, `CameraSamples.add`).
+    output and the slots recorded from it (perception samples are collected this way, `CameraSamples.add`). `amp`:
+    bf16 autocast on CUDA (gamead.device.autocast; nothing on CPU); the recorded arrays are float64 either way.
     """
     from tqdm import tqdm
 
@@ -77,7 +80,8 @@ def run_model(
     memory, seen, parts, order = None, set(), [], []
     for items in tqdm(sampler, desc="eval", unit="batch", disable=not progress):
         batch = collate_indexed([(dataset[i], first) for i, first in items])
-        out, memory = model(batch.to(device), memory)
+        with autocast(device, amp):
+            out, memory = model(batch.to(device), memory)
         keep = []
         for slot, (i, _) in enumerate(items):
             if i not in seen:  # two slots may repeat a frame within one batch (end-of-epoch padding)
@@ -152,8 +156,9 @@ def evaluate(
         raise ValueError(f"{ckpt}: a stage-1 (perception-only) camera checkpoint has no planner; evaluate stage 2")
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    model = place_model(model, cfg, device)
     samples = CameraSamples()
-    rows = run_model(model, data, scenes, batch_size, device, progress, samples.add)
+    rows = run_model(model, data, scenes, batch_size, device, progress, samples.add, amp=cfg.train.amp)
     out = Path(out)
     write_npz(out / RESULTS_NPZ, **rows)
     inputs = planning.load_results(out / RESULTS_NPZ)

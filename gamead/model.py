@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from gamead.config import ExperimentConfig
+from gamead.device import apply_channels_last
 from gamead.outputs import Memory, Outputs
 from gamead.perception.sparse_perception import SparsePerception
 from gamead.planning.motion_planner import MotionPlanner
@@ -82,6 +83,16 @@ class GameAD(nn.Module):
         if self.planner is not None:
             groups[0]["params"] += [p for p in self.planner.parameters() if p.requires_grad]
         return groups
+
+
+def place_model(model: GameAD, cfg: ExperimentConfig, device: str | torch.device) -> GameAD:
+    """Move `model` to `device` and set its memory layout there: in camera mode on CUDA with
+    `camera.backbone.channels_last`, the image encoder's weights become channels_last (gamead/device.py); on CPU
+    only the move. Returns the model (moved in place, as nn.Module.to does)."""
+    model = model.to(device)
+    if cfg.mode == "camera":
+        apply_channels_last(model.encoder.image_encoder, device, cfg.camera.backbone.channels_last)
+    return model
 
 
 def anchor_arrays(anchors: Any | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -41,9 +41,10 @@ from gamead.checkpoint import (
     load_checkpoint,
 )
 from gamead.config import ExperimentConfig, TrainConfig
+from gamead.device import autocast, compile_model
 from gamead.io import save_torch, write_json
 from gamead.losses import compute_losses
-from gamead.model import GameAD, build_model
+from gamead.model import GameAD, build_model, place_model
 from gamead.outputs import Memory
 from gamead.types import Batch
 
@@ -145,11 +146,6 @@ def stream_batches(
 # --- the loop -----------------------------------------------------------------------------------------------------
 
 
-def _autocast(device: str, enabled: bool) -> Any:
-    cuda = device.startswith("cuda")
-    return torch.autocast("cuda" if cuda else "cpu", dtype=torch.bfloat16, enabled=enabled and cuda)
-
-
 def train(
     cfg: ExperimentConfig,
     data: str | os.PathLike,
@@ -186,7 +182,8 @@ def train(
     torch.manual_seed(tc.seed)
     if anchors is None and state is None:
         anchors = load_or_compute_anchors(cfg, data, progress)
-    model = build_model(cfg, ArrayAnchors(state["model"]) if state is not None else anchors).to(dist.device)
+    model = build_model(cfg, ArrayAnchors(state["model"]) if state is not None else anchors)
+    model = place_model(model, cfg, dist.device)  # channels_last backbone on CUDA (camera.backbone.channels_last)
     if state is None:
         initialise_weights(model, init)
     optimizer = torch.optim.AdamW(model.parameter_groups(tc.lr), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -200,7 +197,7 @@ def train(
         step, epoch, position, memory = _restore(state, model, optimizer, scheduler, dist)
         if change:
             _follow_schedule(optimizer, scheduler, factor)
-    net = _wrap_ddp(model, dist)
+    net = compile_model(_wrap_ddp(model, dist), dist.device, tc.compile)  # train.compile; shares model's weights
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)
         write_json(cfg.to_dict(), out / CONFIG_JSON)
@@ -439,7 +436,7 @@ def _step(
     dist: Dist,
 ) -> tuple[dict[str, float], Memory]:
     """One optimisation step; returns the scalar terms and the detached memory for the next batch."""
-    with _autocast(dist.device, cfg.train.amp):
+    with autocast(dist.device, cfg.train.amp):
         out, memory = net(batch, memory)
         terms = compute_losses(out, batch, cfg)
     if not torch.isfinite(terms.total):

@@ -33,6 +33,8 @@ class BackboneConfig:
         weights: torchvision / timm ResNet checkpoint loaded at the start of a fresh run ("" = none).
         lr_scale: the ResNet trunk's learning rate as a fraction of train.lr (SparseDrive: 0.5 in training stage 1,
             0.1 in stage 2; `with_stage` sets it).
+        channels_last: on CUDA, keep the ResNet + FPN weights and the images in channels_last (NHWC) memory layout,
+            which cuDNN's tensor-core convolutions want (gamead/device.py); a no-op on CPU. Numerically the same.
     """
 
     depth: int = 18
@@ -43,6 +45,7 @@ class BackboneConfig:
     normalize: bool = True
     weights: str = ""
     lr_scale: float = 0.1
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
         if self.depth not in RESNET_DEPTHS:

@@ -131,7 +131,9 @@ class TrainConfig:
         warmup_ratio: learning-rate factor at step 0 of the warm-up.
         min_lr_ratio: cosine floor as a fraction of lr.
         grad_clip: gradient-norm clip.
-        amp: autocast on CUDA (always off on CPU).
+        amp: bf16 autocast on CUDA, in training and in `gamead eval` (always off on CPU).
+        compile: torch.compile the model for training (gamead/device.py `compile_model`; off by default: the first
+            steps pay the compilation, and a build that cannot compile is refused with an error naming this field).
         checkpoint_every: steps between atomic checkpoints (the last step always writes one).
         log_every: steps between TensorBoard scalars.
         seed: seed for the model, the sampler and the noise.
@@ -147,6 +149,7 @@ class TrainConfig:
     min_lr_ratio: float = 0.0
     grad_clip: float = 25.0
     amp: bool = True
+    compile: bool = False
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0

@@ -20,6 +20,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from gamead.config import BackboneConfig
+from gamead.device import memory_format_of
 from gamead.outputs import ImageFeatures
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -196,6 +197,9 @@ class FPN(nn.Module):
 class ImageEncoder(nn.Module):
     """Multi-camera images -> multi-scale FPN features: ResNet trunk + FPN, cameras folded into the batch.
 
+    The images take the memory layout of the first conv's weight: channels_last once `gamead.device.
+    apply_channels_last` converted the weights (CUDA), plain contiguous otherwise (then the call copies nothing).
+
     Args:
         config: the ResNet's settings.
         embed_dim: output channels of every FPN level (C; 256 in the paper).
@@ -218,6 +222,7 @@ class ImageEncoder(nn.Module):
         x = images.flatten(0, 1)  # (B*V, 3, H, W)
         if self.config.normalize:
             x = (x - self.mean) / self.std
+        x = x.contiguous(memory_format=memory_format_of(self.backbone.conv1.weight))  # NHWC where the weights are
         levels = self.neck(self.backbone(x))
         levels = [f.unflatten(0, (b, v)) for f in levels]  # (B, V, C, H_l, W_l)
         return ImageFeatures(levels=levels, strides=stage_strides(self.config.out_stages))
