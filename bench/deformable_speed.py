@@ -68,13 +68,14 @@ def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], Non
         levels = [lvl.requires_grad_() for lvl in levels]
         weights.requires_grad_()
     # built once, as in the model; its backward (into the levels) still runs every step
-    shared = FeatureTable.from_levels(levels) if impl == "shared" else None
+    shared = FeatureTable.from_levels(levels, args.groups) if impl == "shared" else None
 
     def step() -> None:
         if impl == "naive":
             out = sample_per_camera(levels, uv, weights)
         else:
-            out = sample_multiview(shared if shared is not None else FeatureTable.from_levels(levels), uv, weights)
+            table = shared if shared is not None else FeatureTable.from_levels(levels, args.groups)
+            out = sample_multiview(table, uv, weights)
         if args.backward:
             out.sum().backward(retain_graph=shared is not None)
         if device.startswith("cuda"):

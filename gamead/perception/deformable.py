@@ -7,12 +7,12 @@ Weights come from Linear(instance feature + anchor embedding + camera embedding)
 cameras x levels x points within each channel group. Features are sampled bilinearly (grid_sample's convention: zero
 padding, align_corners=False); points behind a camera or outside (0, 1) contribute nothing.
 
-The fast path (`sample_multiview`) gathers the 4 bilinear neighbours of every point from a channels-last table of
-pixel rows built once per frame (`FeatureTable`) and sums them with F.embedding_bag, weighted by attention weight x
-bilinear coefficient: the same arithmetic as grid_sample (checked against it and against an explicit loop in the
-tests) without materialising a (B, V, C, Q, P) tensor per level. Indices are int64, so there is no int32 limit, and
-`max_elements` bounds memory by chunking the queries. `sample_per_camera` (one grid_sample per camera and level) is
-the naive baseline of bench/deformable_speed.py.
+The fast path (`sample_multiview`) gathers the 4 bilinear neighbours of every point from channels-last tables of
+pixel rows built once per frame (`FeatureTable`, one table per channel group) and sums them with F.embedding_bag,
+weighted by attention weight x bilinear coefficient: the same arithmetic as grid_sample (checked against it and
+against an explicit loop in the tests) without materialising a (B, V, C, Q, P) tensor per level. One row index serves
+every group (int32 where the table fits, int64 beyond), and `max_elements` bounds memory by chunking the queries.
+`sample_per_camera` (one grid_sample per camera and level) is the naive baseline of bench/deformable_speed.py.
 """
 
 from __future__ import annotations
@@ -185,12 +185,15 @@ def project_points(
 
 @dataclasses.dataclass
 class FeatureTable:
-    """Multi-camera, multi-level features as one channels-last table of pixel rows, built once per frame.
+    """Multi-camera, multi-level features as channels-last tables of pixel rows, one per channel group, built once
+    per frame.
 
-    Every layer of every head samples the same frame, so the (B, V, C, H, W) -> rows copy is paid once.
+    Every layer of every head samples the same frame, so the (B, V, C, H, W) -> rows copy is paid once. The rows are
+    stored group-major, (G, N, C / G), so that the gather of group g reads one contiguous (N, C / G) table with
+    indices shared by every group (no per-group copy of the index; see sample_multiview).
 
     Attributes:
-        rows: (B * V * sum_l H_l * W_l, C), level-major, then batch, camera, row, column.
+        rows: (G, N, C / G) with N = B * V * sum_l H_l * W_l; row order level-major, then batch, camera, row, column.
         batch: B.  cameras: V.  channels: C.
         shapes: (H_l, W_l) of each level.
         offsets: first row of each level.
@@ -204,25 +207,38 @@ class FeatureTable:
     offsets: tuple[int, ...]
 
     @classmethod
-    def from_levels(cls, levels: Sequence[torch.Tensor]) -> FeatureTable:
-        """levels: per level (B, V, C, H_l, W_l), finest first."""
+    def from_levels(cls, levels: Sequence[torch.Tensor], groups: int = 1) -> FeatureTable:
+        """levels: per level (B, V, C, H_l, W_l), finest first; `groups` G divides C (the aggregation's num_groups:
+        weights with G' groups need G' to be a multiple of G, and G' = G reads the least memory)."""
         if not levels or any(lvl.ndim != 5 for lvl in levels):
             raise ValueError("FeatureTable.from_levels: expected a non-empty list of (B, V, C, H, W) feature maps")
         b, v, c = levels[0].shape[:3]
         if any(tuple(lvl.shape[:3]) != (b, v, c) for lvl in levels):
             shapes = [tuple(x.shape) for x in levels]
             raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {shapes}")
-        rows = [lvl.permute(0, 1, 3, 4, 2).reshape(-1, c) for lvl in levels]  # (B*V*H_l*W_l, C)
-        offsets, total = [], 0
-        for r in rows:
-            offsets.append(total)
-            total += r.shape[0]
+        if groups < 1 or c % groups:
+            raise ValueError(f"FeatureTable.from_levels: groups {groups} must be >= 1 and divide the channels {c}")
+        sizes = [b * v * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
+        offsets = tuple(sum(sizes[:i]) for i in range(len(sizes)))
+        grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
+        if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
+            # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
+            # would clone the whole gradient once per level)
+            rows = torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1)  # (G, N, C/G)
+        else:  # inference: each level straight into its slice, no per-level copy (half the peak)
+            rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # (G, N, C/G)
+            for x, first, size in zip(grouped, offsets, sizes):
+                rows[:, first : first + size].view(x.shape).copy_(x)  # (G, B, V, H_l, W_l, C/G)
         shapes = tuple((int(lvl.shape[-2]), int(lvl.shape[-1])) for lvl in levels)
-        return cls(torch.cat(rows, 0), b, v, c, shapes, tuple(offsets))
+        return cls(rows, b, v, c, shapes, offsets)
 
     @property
     def num_levels(self) -> int:
         return len(self.shapes)
+
+    @property
+    def groups(self) -> int:
+        return self.rows.shape[0]
 
 
 def sample_multiview(
@@ -235,23 +251,30 @@ def sample_multiview(
     """Weighted bilinear sampling of multi-camera, multi-level features (the fast path).
 
     Bilinear interpolation with zero padding and align_corners=False (grid_sample's convention), written as one
-    weighted sum of gathered pixel rows per (batch, query, group): F.embedding_bag over the 4 neighbours of every
-    projected point in every camera and level, each weighted by attention weight x bilinear coefficient. Indices are
-    int64, so there is no int32 limit; `max_elements` bounds the gathered entries by chunking the queries.
+    weighted sum of gathered pixel rows per (batch, query, group): per table group, F.embedding_bag over the 4
+    neighbours of every projected point in every camera and level, each weighted by attention weight x bilinear
+    coefficient. The (B, Q, V, L, P, 4) row index is shared by the groups; it is int32 when the table's rows fit,
+    else int64. `max_elements` bounds the gathered entries by chunking the queries.
 
     Args:
-        table: the frame's FeatureTable (C channels).
+        table: the frame's FeatureTable (C channels, G_t groups).
         uv: (B, V, Q, P, 2) normalised image coordinates (see project_points).
-        weights: (B, V, Q, L, P, G), already zero for invalid points.
+        weights: (B, V, Q, L, P, G), already zero for invalid points; G a multiple of the table's groups (G = G_t
+            gathers each row index once per group; G_t = 1 once per group into a G-times longer index).
         max_elements: largest number of gathered (row, weight) entries built at once.
         recompute: while gradients are recorded, keep only uv and weights for the backward pass and rebuild the
             gather index there (activation checkpointing per chunk), as the CUDA op of the reference saves only
-            its sampling locations and weights. Saves B * Q * G * V * L * P * 4 x 12 bytes per call.
+            its sampling locations and weights.
 
     Returns:
         (B, Q, C): sum over cameras, levels and points of weight x bilinear sample, per channel group.
     """
     b, v, q, p = uv.shape[:4]
+    if weights.shape[-1] % table.groups:
+        raise ValueError(
+            f"sample_multiview: weights have {weights.shape[-1]} groups, not a multiple of the table's "
+            f"{table.groups} (FeatureTable.from_levels(levels, groups=...))"
+        )
     per_query = b * v * table.num_levels * p * 4 * weights.shape[-1]
     chunk = max(1, max_elements // max(1, per_query))
 
@@ -273,7 +296,8 @@ def _sample_rows(rows: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, ta
 def _bilinear_taps(
     uv: torch.Tensor, shape: tuple[int, int], first_row: int, cameras: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """uv (B, Q, V, P, 2) -> rows and coefficients (B, Q, V, P, 4) of the 4 neighbours; outside pixels weigh 0."""
+    """uv (B, Q, V, P, 2) -> rows (cameras' dtype) and coefficients (B, Q, V, P, 4) of the 4 neighbours; outside
+    pixels weigh 0."""
     h, w = shape
     x = uv[..., 0] * w - 0.5  # pixel centres at integer + 0.5 (align_corners=False)
     y = uv[..., 1] * h - 0.5
@@ -283,29 +307,42 @@ def _bilinear_taps(
     ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
     coef = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
     inside = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
-    rows = first_row + (cameras * h + ys.clamp(0, h - 1).long()) * w + xs.clamp(0, w - 1).long()
+    ys = ys.clamp(0, h - 1).to(cameras.dtype)
+    xs = xs.clamp(0, w - 1).to(cameras.dtype)
+    rows = first_row + (cameras * h + ys) * w + xs
     return rows, coef * inside.to(coef.dtype)
 
 
 def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """The gather for one chunk of queries. Every large tensor is built directly in the (B, Q, G, V, L, P, 4) layout
-    embedding_bag reads, so none is permuted (copied) afterwards."""
+    """The gather for one chunk of queries: per table group one embedding_bag over the shared row index. Every large
+    tensor is built directly in the (B, Q, [k,] V, L, P, 4) layout embedding_bag reads, so none is permuted (copied)
+    afterwards; k = G / G_t weight groups per table group (1 for a table grouped like the weights)."""
     b, v, q = uv.shape[:3]
-    c, g = table.channels, weights.shape[-1]
+    gt, g = table.groups, weights.shape[-1]
+    k, width = g // gt, table.channels // g
+    n = table.rows.shape[1] * k  # rows of one table group seen as (N * k, C/G)
+    dtype = torch.int32 if n <= INT32_MAX else torch.int64
     uv = uv.permute(0, 2, 1, 3, 4)  # (B, Q, V, P, 2)
-    cameras = torch.arange(b * v, device=uv.device).view(b, 1, v, 1, 1)  # flat (batch, camera) index
+    cameras = torch.arange(b * v, device=uv.device, dtype=dtype).view(b, 1, v, 1, 1)  # flat (batch, camera) index
     taps = [_bilinear_taps(uv, shape, first, cameras) for shape, first in zip(table.shapes, table.offsets)]
     rows = torch.stack([r for r, _ in taps], 3)  # (B, Q, V, L, P, 4)
-    coef = torch.stack([k for _, k in taps], 3)  # (B, Q, V, L, P, 4)
-    groups = torch.arange(g, device=uv.device).view(1, 1, g, 1, 1, 1, 1)
-    index = rows[:, :, None] * g + groups  # (B, Q, G, V, L, P, 4): row of group g in the (rows*G, C/G) view
-    group_weights = weights.permute(0, 2, 5, 1, 3, 4).contiguous()  # (B, Q, G, V, L, P), small
-    per_tap = coef[:, :, None] * group_weights[..., None]  # (B, Q, G, V, L, P, 4)
-    group_rows = table.rows.view(-1, c // g)  # (rows*G, C/G)
-    out = F.embedding_bag(
-        index.reshape(b * q * g, -1), group_rows, per_sample_weights=per_tap.reshape(b * q * g, -1), mode="sum"
-    )  # (B*Q*G, C/G)
-    return out.view(b, q, c)  # (B, Q, C)
+    coef = torch.stack([c for _, c in taps], 3)  # (B, Q, V, L, P, 4)
+    del taps
+    if k > 1:  # row r of sub-group j in the (N*k, C/G) view of a table group: r * k + j
+        rows = rows[:, :, None] * k + torch.arange(k, device=uv.device, dtype=dtype).view(1, 1, k, 1, 1, 1, 1)
+        coef = coef[:, :, None]  # (B, Q, 1, V, L, P, 4)
+    index = rows.reshape(b * q * k, -1)  # (B*Q*k, V*L*P*4), a view
+    group_weights = weights.permute(0, 2, 5, 1, 3, 4)  # (B, Q, G, V, L, P), a view
+    outs = []
+    for t, group_rows in enumerate(table.rows.unbind(0)):  # (N, C/G_t) each; unbind's backward stacks once
+        w_t = group_weights[:, :, t * k : (t + 1) * k]  # (B, Q, k, V, L, P)
+        per_tap = coef * (w_t[..., None] if k > 1 else w_t[:, :, 0, ..., None])  # (B, Q, [k,] V, L, P, 4)
+        per_tap = per_tap.to(group_rows.dtype)  # a bf16 table under autocast: embedding_bag wants one dtype
+        out = F.embedding_bag(
+            index, group_rows.reshape(n, width), per_sample_weights=per_tap.reshape(b * q * k, -1), mode="sum"
+        )  # (B*Q*k, C/G)
+        outs.append(out.view(b, q, k * width))  # (B, Q, C/G_t)
+    return outs[0] if gt == 1 else torch.cat(outs, -1)  # (B, Q, C)
 
 
 def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

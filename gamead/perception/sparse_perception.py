@@ -133,7 +133,8 @@ class SparsePerception(nn.Module):
         if batch.images is None:
             raise ValueError("SparsePerception: the batch has no images (load the store with cameras=True)")
         features = self.image_encoder(batch.images)
-        ctx = FrameContext.from_batch(batch, FeatureTable.from_levels(features.levels))
+        table = FeatureTable.from_levels(features.levels, groups=self.cfg.decoder.num_groups)  # as both heads group
+        ctx = FrameContext.from_batch(batch, table)
         heads = run_anchored_heads(self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map)
         tokens, agent_query = None, None
         if self.planner_tokens:

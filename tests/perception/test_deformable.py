@@ -302,3 +302,49 @@ def test_recompute_gives_the_same_values_and_gradients() -> None:
         results.append([out.detach(), levels[0].grad, levels[1].grad, u.grad, w_.grad])
     for a, b_ in zip(*results):
         torch.testing.assert_close(a, b_)
+
+
+@pytest.mark.parametrize("groups", [1, 2, 4])
+def test_grouped_table_matches_grid_sample_forward_and_backward(groups: int) -> None:
+    """A table grouped like the weights (G_t = G) or coarser (G_t | G) gives grid_sample's result and gradients."""
+    torch.manual_seed(3)
+    b, q, p, c, g = 2, 6, 5, 8, 4
+    lidar2img = camera_rig([0.0, math.pi / 2, math.pi]).expand(b, -1, -1, -1)
+    points = torch.randn(b, q, p, 3) * torch.tensor([8.0, 8.0, 0.5])
+    uv, valid = project_points(points, lidar2img, (H, W))
+    levels = [lvl.requires_grad_() for lvl in _levels(b, 3, c)]
+    weights = (torch.rand(b, 3, q, 2, p, g) * valid[:, :, :, None, :, None]).requires_grad_()
+    table = FeatureTable.from_levels(levels, groups)
+    assert table.groups == groups and table.rows.shape == (groups, table.rows.shape[1], c // groups)
+    fast = sample_multiview(table, uv, weights)
+    naive = sample_per_camera(levels, uv, weights)
+    torch.testing.assert_close(fast, naive, atol=1e-5, rtol=1e-5)
+    grad = torch.randn_like(fast)
+    fast_grads = torch.autograd.grad(fast, [*levels, weights], grad)
+    naive_grads = torch.autograd.grad(naive, [*levels, weights], grad)
+    for got, want in zip(fast_grads, naive_grads, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_grouped_table_refuses_weights_of_other_groups() -> None:
+    levels = _levels(1, 2, 8)
+    uv = torch.rand(1, 2, 3, 4, 2)
+    with pytest.raises(ValueError, match="groups"):
+        sample_multiview(FeatureTable.from_levels(levels, 4), uv, torch.rand(1, 2, 3, 2, 4, 2))
+    with pytest.raises(ValueError, match="divide the channels 8"):
+        FeatureTable.from_levels(levels, 3)
+
+
+def test_bf16_table_under_autocast_samples_like_fp32() -> None:
+    """Under (CPU) bf16 autocast the FPN levels are bf16 while the soft-maxed weights stay fp32: the gather runs in
+    the table's dtype and stays close to the fp32 result (the CUDA amp path shares this code)."""
+    torch.manual_seed(4)
+    b, q, p, c, g = 1, 5, 4, 8, 2
+    lidar2img = camera_rig([0.0, math.pi])[None]
+    uv, valid = project_points(torch.randn(b, q, p, 3) * 6.0, lidar2img, (H, W))
+    levels = _levels(b, 2, c)
+    weights = torch.rand(b, 2, q, 2, p, g) * valid[:, :, :, None, :, None]
+    want = sample_multiview(FeatureTable.from_levels(levels, g), uv, weights)
+    got = sample_multiview(FeatureTable.from_levels([lvl.bfloat16() for lvl in levels], g), uv, weights)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), want, atol=0.05, rtol=0.05)
