@@ -148,12 +148,13 @@ def _latency_section(parts: Path) -> list[str]:
             rows += 1
     if not rows:
         out.append("| (no results: the part failed or was skipped) | | | | | | | |")
-    out += ["", "amp = bf16 autocast, channels_last backbone; FPS = 1 / median forward time, 20 repeats.", ""]
+    out += ["", "On CUDA: bf16 autocast and a channels_last backbone; FPS = 1 / median forward time over the script's "
+            "repeats (20 on CUDA).", ""]  # fmt: skip
     return out
 
 
 def _deformable_section(parts: Path) -> list[str]:
-    out = ["## Deformable aggregation (bench/deformable_speed.py, Q = 900)", ""]
+    out = ["## Deformable aggregation (bench/deformable_speed.py; Q = 900 on CUDA, 16 in the dry run)", ""]
     out += ["| pass | batch | naive ms | fast ms | shared ms | naive / fast | naive / shared | naive MiB | fast MiB | "
             "shared MiB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     found = False
