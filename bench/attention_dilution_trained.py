@@ -26,8 +26,8 @@ import torch
 
 from gamead.io import atomic_open, write_json
 
-BINS = ((0, 16), (17, 32), (33, 48), (49, 10_000))
-"""Agent-count bins of the rows (inclusive)."""
+QUANTILES = (0.25, 0.5, 0.75)
+"""The rows split the frames at these quantiles of their agent counts (so every row holds about a quarter)."""
 
 
 def threats(batch, min_risk: float) -> tuple[np.ndarray, np.ndarray]:
@@ -72,13 +72,19 @@ def measure(ckpt: str, data: str, scenes: list[str], min_risk: float) -> list[di
 
 def table(per_model: dict[str, list[dict]]) -> list[dict]:
     names = list(per_model)
+    counts = np.asarray([r["agents"] for r in per_model[names[0]]])
+    if counts.size == 0:
+        return []
+    edges = np.unique(np.quantile(counts, QUANTILES).round().astype(int))
+    lows = [int(counts.min()), *(int(e) + 1 for e in edges)]
+    highs = [*(int(e) for e in edges), int(counts.max())]
     out = []
-    for low, high in BINS:
+    for low, high in zip(lows, highs, strict=True):
         picked = {n: [r for r in rows if low <= r["agents"] <= high] for n, rows in per_model.items()}
         first = picked[names[0]]
         if not first:
             continue
-        row = {"agents": f"{low}-{high}" if high < 10_000 else f">={low}", "frames": len(first),
+        row = {"agents": f"{low}-{high}", "frames": len(first),
                "mean_agents": float(np.mean([r["agents"] for r in first])),
                "uniform": float(np.mean([1.0 / r["agents"] for r in first]))}  # fmt: skip
         for name in names:
