@@ -172,8 +172,8 @@ def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
 
 def test_failed_episode_counts_zero_and_no_collision() -> None:
     failed = {"status": "failed", "error": "boom"}
-    assert study._score(failed, "driving_score") == 0.0 and study._score(failed, "collision") == 0.0
-    assert math.isnan(study._score(failed, "pre"))
+    assert study.episode_score(failed, "driving_score") == 0.0 and study.episode_score(failed, "collision") == 0.0
+    assert math.isnan(study.episode_score(failed, "pre"))
 
 
 # --- the held-out loss and a whole tiny study -------------------------------------------------------------------------

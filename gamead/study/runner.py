@@ -1,0 +1,92 @@
+"""The study's scheduler: every unfinished task of the plan in worker processes, the report rewritten as they finish."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Mapping
+from typing import Any
+
+from gamead.study.plan import StudyConfig, Task, plan, split_scenes, store_families, training_view
+from gamead.study.report import code_commit, write_report
+from gamead.study.tasks import run_task
+
+# --- the scheduler --------------------------------------------------------------------------------------------------
+
+
+def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_after: float | None = None) -> dict:
+    """Run every unfinished task of the plan in cfg.workers processes, rewriting the report after each; returns the
+    report's data. `stop_after` (seconds): start no new task after this much wall time (the running ones finish)."""
+    import concurrent.futures as cf
+    import multiprocessing
+
+    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    families = list(cfg.families or store_families(splits["train"]))
+    training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
+    tasks = plan(cfg, families)
+    _append_start(cfg, command)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    started = time.perf_counter()
+    done: set[str] = set()
+    failed: dict[str, str] = {}
+    pending = list(tasks)
+    running: dict[cf.Future, Task] = {}
+    context = multiprocessing.get_context("spawn")
+    report, last_report = write_report(cfg, families, command), time.perf_counter()
+    with cf.ProcessPoolExecutor(max_workers=cfg.workers, mp_context=context) as pool:
+        while pending or running:
+            late = stop_after is not None and time.perf_counter() - started > stop_after
+            while not late and len(running) < cfg.workers:
+                ready = next((t for t in pending if t.needs is None or t.needs in done), None)
+                if ready is None:
+                    break
+                pending.remove(ready)
+                running[pool.submit(run_task, cfg, ready)] = ready
+            if not running:
+                break  # everything left waits on a failed or unstarted training
+            finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for future in finished:
+                task = running.pop(future)
+                try:
+                    result = future.result()
+                except Exception as err:  # one failed task must not stop the others
+                    failed[task.name] = f"{type(err).__name__}: {err}"
+                    pending = [t for t in pending if t.needs != task.name]
+                    print(f"study: FAILED {task.name}: {failed[task.name]}", file=sys.stderr, flush=True)
+                    continue
+                done.add(task.name)
+                if result["worked"]:
+                    _append_timing(cfg, result)
+                if progress:
+                    print(f"study: {len(done)}/{len(tasks)} {task.name} ({result['seconds']:.0f} s)", flush=True)
+                if result["worked"] and time.perf_counter() - last_report > REPORT_EVERY:
+                    report, last_report = write_report(cfg, families, command), time.perf_counter()
+    report = write_report(cfg, families, command)
+    if failed:
+        report["failed"] = failed
+    return report
+
+
+def _append_start(cfg: StudyConfig, command: str) -> None:
+    """Log each start of the study (commit, command, time) to OUT/starts.jsonl: a resumed study names every commit
+    whose code ran part of it."""
+    path = cfg.root / "starts.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        record = {"commit": code_commit(), "command": command, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        handle.write(json.dumps(record) + "\n")
+
+
+REPORT_EVERY = 120.0
+"""Seconds between report rewrites while tasks finish (the report reads every result; it is rewritten at the end)."""
+
+
+def _append_timing(cfg: StudyConfig, result: Mapping[str, Any]) -> None:
+    path = cfg.root / "timings.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        handle.write(json.dumps({**result, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
