@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -264,14 +265,40 @@ def episode_trace(
 # --- runs: identity, locks, JSONL streaming, resume, retries, shards, summary -------------------------------------
 
 
+DRIVING_CODE: tuple[str, ...] = (
+    "world", "sim", "planning", "perception", "bench2drive", "config", "metrics/closed_loop.py", "model.py",
+    "outputs.py", "types.py", "geometry.py", "checkpoint.py",
+)  # fmt: skip
+"""The parts of the gamead package (paths under gamead/) whose source decides an episode's record: the world, the
+closed loop and its drivers, the model, the scores. Their content hash is part of every run identity, so that episodes
+of changed code are never resumed as if they were the same run (a long study runs from one fixed checkout)."""
+
+
+@functools.lru_cache(maxsize=8)
+def code_fingerprint(root: str | None = None) -> str:
+    """16 hex digits of the sha256 over the DRIVING_CODE .py files under `root` (default: this gamead package), each
+    with its path relative to `root`, in sorted order."""
+
+    base = Path(root) if root is not None else Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    for part in DRIVING_CODE:
+        files = [base / part] if part.endswith(".py") else sorted((base / part).rglob("*.py"))
+        for path in files:
+            if path.is_file():
+                digest.update(path.relative_to(base).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
 def run_identity(cfg: ClosedLoopConfig) -> dict[str, Any]:
     """Everything that determines an episode's record besides its seed, JSON-ready: the planner (a checkpoint's
-    content hash), family, ego and controller, the full world configuration, the score parameters and the schema."""
+    content hash), family, ego and controller, the full world configuration, the score parameters, the schema and the
+    driving code's fingerprint (code_fingerprint)."""
     world_cfg = family_config(cfg.family, **dict(cfg.world_overrides))
     through = {} if cfg.through == NATIVE else {"through": cfg.through, "through_config": dict(cfg.through_config)}
     return finite({
         **through,
         "schema": EPISODE_SCHEMA,
+        "code": code_fingerprint(),
         "planner": planner_identity(cfg.planner, cfg.rescore),
         "family": cfg.family,
         "ego": cfg.ego,

@@ -224,3 +224,18 @@ def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
     assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.rescore is True
     # a builtin planner has no rescoring: the flag leaves its files alone
     assert dataclasses.replace(_cfg(tmp_path, planner="cv"), rescore=False).stem == f"cv_{FAMILY}"
+
+
+def test_the_run_key_follows_the_driving_code(tmp_path):
+    """Episodes of changed world/model/closed-loop code are another run: the fingerprint covers their sources only."""
+    for name in ("world/a.py", "sim/b.py", "model.py", "demo.py"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("x = 1\n")
+    first = cl.code_fingerprint(str(tmp_path))
+    (tmp_path / "demo.py").write_text("x = 2\n")  # not driving code
+    cl.code_fingerprint.cache_clear()
+    assert cl.code_fingerprint(str(tmp_path)) == first
+    (tmp_path / "world" / "a.py").write_text("x = 2\n")
+    cl.code_fingerprint.cache_clear()
+    assert cl.code_fingerprint(str(tmp_path)) != first
+    assert cl.run_identity(_cfg(tmp_path, planner="cv"))["code"] == cl.code_fingerprint()  # this package's own
