@@ -34,7 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from gamead.data.nuscenes import _patch, _pieces, resize_crop
+from gamead.data.nuscenes import _patch, _pieces, check_convert_config, resize_crop
 from gamead.data.nuscenes_poses import flat_transform, pose2d, rotate_velocity
 from gamead.data.tracks import agent_arrays, ego_track, future_box_arrays, future_track
 from gamead.errors import GameadError
@@ -154,14 +154,9 @@ class ConvertConfig:
     workers: int = 1
 
     def __post_init__(self) -> None:
-        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
-            raise ValueError(f"ConvertConfig.image_size: expected (width, height) >= 1 or None, got {self.image_size}")
-        if len(self.map_patch) != 2 or min(self.map_patch) <= 0:
-            raise ValueError(f"ConvertConfig.map_patch: expected (length, width) > 0 metres, got {self.map_patch}")
+        check_convert_config(self.image_size, self.map_patch, self.workers)
         if self.command not in ("route", "future"):
             raise ValueError(f"ConvertConfig.command: expected 'route' or 'future', got {self.command!r}")
-        if self.workers < 1:
-            raise ValueError(f"ConvertConfig.workers: expected >= 1, got {self.workers}")
 
     def meta(self) -> dict[str, Any]:
         """The settings that define the records (stored in dataset.json, checked on resume)."""

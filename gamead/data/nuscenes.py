@@ -66,6 +66,16 @@ class CanBusMissingWarning(UserWarning):
     """A scene has no CAN bus data; its ego status is zeros."""
 
 
+def check_convert_config(image_size: tuple[int, int] | None, map_patch: tuple[float, float], workers: int) -> None:
+    """The checks every converter's ConvertConfig shares: image size, map patch and worker count."""
+    if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
+        raise ValueError(f"ConvertConfig.image_size: expected (width, height) >= 1 or None, got {image_size}")
+    if len(map_patch) != 2 or min(map_patch) <= 0:
+        raise ValueError(f"ConvertConfig.map_patch: expected (length, width) > 0 metres, got {map_patch}")
+    if workers < 1:
+        raise ValueError(f"ConvertConfig.workers: expected >= 1, got {workers}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ConvertConfig:
     """How nuScenes keyframes become records.
@@ -83,12 +93,7 @@ class ConvertConfig:
     workers: int = 1
 
     def __post_init__(self) -> None:
-        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
-            raise ValueError(f"ConvertConfig.image_size: expected (width, height) >= 1 or None, got {self.image_size}")
-        if len(self.map_patch) != 2 or min(self.map_patch) <= 0:
-            raise ValueError(f"ConvertConfig.map_patch: expected (length, width) > 0 metres, got {self.map_patch}")
-        if self.workers < 1:
-            raise ValueError(f"ConvertConfig.workers: expected >= 1, got {self.workers}")
+        check_convert_config(self.image_size, self.map_patch, self.workers)
 
     def meta(self) -> dict[str, Any]:
         """The settings that define the records (stored in dataset.json, checked on resume)."""

@@ -170,7 +170,8 @@ def test_collision_class_from_the_new_crashed_partner():
     assert cl.collision_class(world, {}) == "vehicle"  # both new: the nearest one
 
 
-def test_checkpoint_planner_drives_with_memory(tmp_path):
+def _tiny_checkpoint(tmp_path) -> None:
+    """An untrained tiny-object checkpoint at tmp_path/tiny.pt."""
     import torch
 
     from gamead.config import tiny_object
@@ -180,6 +181,10 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
     torch.manual_seed(0)
     cfg = tiny_object()
     save_torch({"model": build_model(cfg).state_dict(), "config": cfg.to_dict(), "step": 0}, tmp_path / "tiny.pt")
+
+
+def test_checkpoint_planner_drives_with_memory(tmp_path):
+    _tiny_checkpoint(tmp_path)
     run = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=2)
     summary = cl.run_closed_loop(run, progress=False)
     lines = _lines(run.episode_file)
@@ -202,16 +207,9 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
 
 def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
     """`rescore=False` (issue 12 point 7) names its own files and run key, and reaches the loaded model."""
-    import torch
-
-    from gamead.config import tiny_object
-    from gamead.io import save_torch
-    from gamead.model import build_model
     from gamead.sim.planners import planner_factory
 
-    torch.manual_seed(0)
-    cfg = tiny_object()
-    save_torch({"model": build_model(cfg).state_dict(), "config": cfg.to_dict(), "step": 0}, tmp_path / "tiny.pt")
+    _tiny_checkpoint(tmp_path)
     on = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
     off = dataclasses.replace(on, rescore=False)
     assert off.episode_file.name == f"episodes_tiny_norescore_{FAMILY}.jsonl" != on.episode_file.name
