@@ -165,6 +165,9 @@ def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
     assert row["diff"]["route_completion"]["mean"] == pytest.approx((0 + 40 + 30 - 60) / 4)
     assert row["mcnemar"] == {"only_variant": 1, "only_baseline": 2, "p": pytest.approx(1.0)}
     assert row["collided_with"] == {"vehicle": 2}
+    reverse = study.compare(cfg, BASELINE, ["intersection"], "test", 4, cfg.test_seed, reference="gamead")
+    assert reverse["diff"]["collision"]["mean"] == pytest.approx(25.0)  # the baseline minus GameAD
+    assert reverse["mcnemar"] == {"only_variant": 2, "only_baseline": 1, "p": pytest.approx(1.0)}
     # episodes outside the run's seed range are not counted
     short = study.compare(cfg, "gamead", ["intersection"], "test", 2, cfg.test_seed)
     assert short["episodes"] == 2 and short["diff"]["collision"]["mean"] == pytest.approx(-50.0)

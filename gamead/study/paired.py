@@ -47,10 +47,10 @@ def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str,
 
 def compare(
     cfg: StudyConfig, variant: str, families: Sequence[str], split: str, episodes: int, first_seed: int,
-    rescore: bool = True, seeds: Sequence[int] | None = None,
+    rescore: bool = True, seeds: Sequence[int] | None = None, reference: str = BASELINE,
 ) -> dict[str, Any]:  # fmt: skip
-    """Closed-loop scores of `variant` and its paired difference to the baseline (same training seed, family and
-    episode seed; rescoring as given for both), over the training seeds that both have episodes for."""
+    """Closed-loop scores of `variant` and its paired difference to `reference` (the baseline by default; same
+    training seed, family and episode seed; rescoring as given for both), over the training seeds both have."""
     seeds = list(seeds if seeds is not None else cfg.seeds_of(variant))
     mine: dict[int, dict] = {}
     base: dict[int, dict] = {}
@@ -58,14 +58,14 @@ def compare(
         mine[s], base[s] = {}, {}
         for f in families:
             mine[s].update(episodes_of(cfg, Task("closed_loop", variant, s, split, f, episodes, first_seed, rescore)))
-            base[s].update(episodes_of(cfg, Task("closed_loop", BASELINE, s, split, f, episodes, first_seed, rescore)))
+            base[s].update(episodes_of(cfg, Task("closed_loop", reference, s, split, f, episodes, first_seed, rescore)))
     row: dict[str, Any] = {"variant": variant, "seeds": [s for s in seeds if mine[s]], "scores": {}, "diff": {}}
     row["episodes"] = sum(len(m) for m in mine.values())
     for key, _, scale in CLOSED_SCORES:
         values = [scale * episode_score(r, key) for m in mine.values() for r in m.values()]
         finite = [v for v in values if math.isfinite(v)]
         row["scores"][key] = float(np.mean(finite)) if finite else math.nan
-        if variant == BASELINE:
+        if variant == reference:
             continue
         diffs = {}
         for s in seeds:
@@ -79,7 +79,7 @@ def compare(
             "ci_high": high,
             "pairs": int(sum(len(d) for d in diffs.values())),
         }
-    if variant != BASELINE:
+    if variant != reference:
         pairs = [(mine[s][k], base[s][k]) for s in seeds for k in sorted(set(mine[s]) & set(base[s]))]
         b = sum(episode_score(m, "collision") == 1.0 and episode_score(o, "collision") == 0.0 for m, o in pairs)
         c = sum(episode_score(m, "collision") == 0.0 and episode_score(o, "collision") == 1.0 for m, o in pairs)

@@ -100,6 +100,8 @@ def gather(cfg: StudyConfig, families: Sequence[str], command: str) -> dict[str,
     for v in cfg.variants:
         closed[v] = compare(cfg, v, families, "test", test_n[v], cfg.test_seed)
         closed[v]["per_family"] = {f: compare(cfg, v, [f], "test", test_n[v], cfg.test_seed) for f in families}
+    ablations = {v: compare(cfg, v, families, "test", cfg.other_episodes, cfg.test_seed, reference="gamead")
+                 for v in cfg.variants if VARIANTS[v].group == "ablation" and "gamead" in cfg.variants}  # fmt: skip
     norescore = {v: compare(cfg, v, families, "test", cfg.norescore_episodes, cfg.test_seed, False, [first])
                  for v in cfg.variants if VARIANTS[v].group == "main"}  # fmt: skip
     candidates = [v for v in cfg.variants if v == "gamead" or VARIANTS[v].group == "choice"]
@@ -123,6 +125,7 @@ def gather(cfg: StudyConfig, families: Sequence[str], command: str) -> dict[str,
         "scenes": {k: len(v) for k, v in splits.items()},
         "closed_loop": closed,
         "closed_loop_norescore": norescore,
+        "ablations_vs_gamead": ablations,
         "validation_closed_loop": val_closed,
         "choice": choose_defaults(val_closed),
         "open_loop": open_loop,
@@ -223,6 +226,17 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
                      _diff_cell(row["diff"].get("collision")), _diff_cell(row["diff"].get("route_completion")),
                      _mc_cell(row.get("mcnemar"))]  # fmt: skip
             lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "### Each module removed, against GameAD (same seeds: removal minus GameAD)", "",
+              "Positive Δcol: removing the module adds collisions, so the module pays for itself; the goal is no "
+              "module whose removal lowers collisions.", "",
+              "| removed | episodes | Δcol [95 % CI] | ΔDS [95 % CI] | ΔRC [95 % CI] | McNemar b / c, p |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, row in data.get("ablations_vs_gamead", {}).items():
+        d = row["diff"]
+        cells = [name.removeprefix("no_").upper(), str(row["episodes"]), _diff_cell(d.get("collision")),
+                 _diff_cell(d.get("driving_score")), _diff_cell(d.get("route_completion")),
+                 _mc_cell(row.get("mcnemar"))]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"## Closed loop with rescoring off (training seed {cfg.main_seeds[0]}, "
               f"{cfg.norescore_episodes} test episodes per family)", "",
               "| variant | episodes | col % | DS | RC % | SR % | Δcol [95 % CI] | McNemar b / c, p |",
