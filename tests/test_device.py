@@ -146,8 +146,9 @@ def test_device_check_dry_run_skips_cuda_parts() -> None:
     gpu_md = ROOT / "results" / "gpu.md"
     before = gpu_md.read_bytes() if gpu_md.exists() else None
     env = dict(os.environ, OMP_NUM_THREADS="1", DEVICE_CHECK_TINY="1", PYTHON=sys.executable)
+    # a generous timeout: what the dry run prints is the test, not its speed (44 s idle, minutes on a loaded machine)
     done = subprocess.run(["bash", str(ROOT / "bench" / "device_check.sh")], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     for part in ("model_latency", "deformable_speed", "train_loop"):
         assert f"no CUDA device: skipping {part}" in done.stdout
