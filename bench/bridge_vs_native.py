@@ -21,14 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
+from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
 
 SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0),
           ("success", "SR %", 100.0))  # fmt: skip
-
-
-def _value(record: dict, key: str, scale: float) -> float:
-    return scale * float(record[key]) if record.get("status") == "ok" else 0.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,11 +61,11 @@ def main(argv: list[str] | None = None) -> int:
               "pairs": len(seeds), "command": "python " + " ".join(sys.argv), "seconds_this_call": seconds,
               "means": {}, "diff": {}}  # fmt: skip
     for key, label, scale in SCORES:
-        vals = {n: np.asarray([_value(runs[n][s], key, scale) for s in seeds]) for n in runs}
+        vals = {n: np.asarray([scale * paired_score(runs[n][s], key) for s in seeds]) for n in runs}
         result["means"][key] = {n: float(v.mean()) + 0.0 if len(v) else float("nan") for n, v in vals.items()}
         mean, low, high = paired_bootstrap({0: vals["bridge"] - vals["native"]})
         result["diff"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
-    col = {n: [_value(runs[n][s], "collision", 1.0) for s in seeds] for n in runs}
+    col = {n: [paired_score(runs[n][s], "collision") for s in seeds] for n in runs}
     b = sum(x > y for x, y in zip(col["bridge"], col["native"], strict=True))
     c = sum(x < y for x, y in zip(col["bridge"], col["native"], strict=True))
     result["mcnemar"] = {"only_bridge": b, "only_native": c, "p": mcnemar_exact(b, c)}

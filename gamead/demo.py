@@ -255,22 +255,19 @@ def paired_difference(out: Path, checkpoints: Mapping[str, Path], cfg: DemoConfi
     """GameAD minus SparseDrive on the same closed-loop seeds: per score the mean difference with its bootstrap 95 %
     CI over the paired episodes, and the exact McNemar test on collisions (b: only GameAD collides, c: only the
     baseline). A failed episode counts 0 (DS, RC) and as no collision, as in the study."""
-    from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
+    from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
     from gamead.sim.closed_loop import finished_episodes
 
     mine, base = (finished_episodes(_closed_loop_run(out, n, str(checkpoints[n]), cfg)) for n in VARIANTS)
     seeds = sorted(set(mine) & set(base))
 
-    def score(record: Mapping[str, Any], key: str) -> float:
-        return float(record[key]) if record.get("status") == "ok" else 0.0
-
     result: dict[str, Any] = {"pairs": len(seeds), "scores": {}}
     for key, label, scale in PAIRED_SCORES:
-        diffs = np.asarray([scale * (score(mine[s], key) - score(base[s], key)) for s in seeds])
+        diffs = np.asarray([scale * (paired_score(mine[s], key) - paired_score(base[s], key)) for s in seeds])
         mean, low, high = paired_bootstrap({0: diffs})
         result["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
-    b = sum(score(mine[s], "collision") > score(base[s], "collision") for s in seeds)
-    c = sum(score(mine[s], "collision") < score(base[s], "collision") for s in seeds)
+    b = sum(paired_score(mine[s], "collision") > paired_score(base[s], "collision") for s in seeds)
+    c = sum(paired_score(mine[s], "collision") < paired_score(base[s], "collision") for s in seeds)
     result["mcnemar"] = {"only_gamead": int(b), "only_baseline": int(c), "p": mcnemar_exact(b, c)}
     return result
 

@@ -395,6 +395,15 @@ def bootstrap_ci(
     return float(x.mean()), float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+def paired_score(record: Mapping[str, Any], key: str) -> float:
+    """An episode record's score for a paired comparison: a failed episode counts 0 in DS, RC and success and as no
+    collision (as the summaries count it), and has no other score (NaN)."""
+    if record.get("status") != "ok":
+        return 0.0 if key in ("driving_score", "route_completion", "success", "collision") else math.nan
+    value = record.get(key)
+    return math.nan if value is None else float(value)
+
+
 def mcnemar_exact(b: int, c: int) -> float:
     """Two-sided exact McNemar p-value from the discordant pair counts b (only the first collides) and c (only the
     second): 2 x P(X <= min(b, c)) for X ~ Binomial(b + c, 1/2), capped at 1; 1.0 without discordant pairs."""

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
+from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
 from gamead.study.plan import BASELINE, StudyConfig, Task, closed_loop_config
 
 # --- statistics -----------------------------------------------------------------------------------------------------
@@ -26,12 +26,8 @@ CLOSED_SCORES: tuple[tuple[str, str, float], ...] = (
 """(episode key, label, scale) of the closed-loop columns."""
 
 
-def episode_score(record: Mapping[str, Any], key: str) -> float:
-    """A closed-loop record's score; a failed episode counts 0 in DS, RC and SR, as no collision, and has no PRE."""
-    if record.get("status") != "ok":
-        return 0.0 if key in ("driving_score", "route_completion", "success", "collision") else math.nan
-    value = record.get(key)
-    return math.nan if value is None else float(value)
+episode_score = paired_score
+"""The study's name for metrics.closed_loop.paired_score."""
 
 
 def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str, Any]]:
