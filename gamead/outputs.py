@@ -181,35 +181,80 @@ class PlanMemory:
 
 @dataclasses.dataclass
 class PlannerMemory:
-    """Per batch slot, detached: the previous frame's agent and ego features, and RCES's plan history.
+    """Per batch slot, detached: every agent's instance queue, the previous frame's ego feature, RCES's plan history.
+
+    The instance queue (REFERENCE section 1, "Motion and planning head"): for each agent slot n of the frame the
+    memory was made in, that agent's own final agent queries of the last L frames, newest first (l = 0: that frame
+    itself, l = 1: the frame before, ...), keyed by its track id. An entry is valid only where the agent was real,
+    tracked (id >= 0) and confident (PlannerConfig.queue_confidence) in that frame. The next frame's agents find
+    their queue by track id (motion_planner.agent_history). Slots of different agent counts are padded: padding has
+    track id -1 and no valid entry.
 
     Attributes:
-        agent_feat: (B, N', C) previous frame's agent queries.
-        agent_mask: (B, N') bool.
+        queue_feat: (B, N', L, C) agent queries.
+        queue_pos: (B, N', L, 2) agent centres (m), in the ego frame of the frame the memory was made in.
+        queue_valid: (B, N', L) bool, real entries.
+        track_id: (B, N') int64 track id of each agent slot, -1 for padding and untracked agents.
         ego_feat: (B, C) previous frame's chosen plan query.
         ego_valid: (B,) bool.
+        ego_pose: (B, 3) global x, y, yaw of the ego in the frame the memory was made in (moves queue_pos across).
         plan: RCES's PlanMemory, or None when RCES is off.
     """
 
-    agent_feat: torch.Tensor
-    agent_mask: torch.Tensor
+    queue_feat: torch.Tensor
+    queue_pos: torch.Tensor
+    queue_valid: torch.Tensor
+    track_id: torch.Tensor
     ego_feat: torch.Tensor
     ego_valid: torch.Tensor
+    ego_pose: torch.Tensor
     plan: PlanMemory | None = None
 
     @staticmethod
-    def empty(batch_size: int, dim: int, device: torch.device | str) -> PlannerMemory:
+    def empty(batch_size: int, dim: int, device: torch.device | str, queue_length: int) -> PlannerMemory:
+        """A memory with no agent and no ego feature (every slot before its first frame)."""
+        b, n, q = batch_size, 0, queue_length
         return PlannerMemory(
-            agent_feat=torch.zeros(batch_size, 0, dim, device=device),
-            agent_mask=torch.zeros(batch_size, 0, dtype=torch.bool, device=device),
-            ego_feat=torch.zeros(batch_size, dim, device=device),
-            ego_valid=torch.zeros(batch_size, dtype=torch.bool, device=device),
+            queue_feat=torch.zeros(b, n, q, dim, device=device),
+            queue_pos=torch.zeros(b, n, q, 2, device=device),
+            queue_valid=torch.zeros(b, n, q, dtype=torch.bool, device=device),
+            track_id=torch.full((b, n), -1, dtype=torch.int64, device=device),
+            ego_feat=torch.zeros(b, dim, device=device),
+            ego_valid=torch.zeros(b, dtype=torch.bool, device=device),
+            ego_pose=torch.zeros(b, 3, device=device),
         )
+
+    def validate(self) -> PlannerMemory:
+        """Check shapes and dtypes; raise ValueError naming the field."""
+        b, n, q, c = self.queue_feat.shape
+        expected = {
+            "queue_pos": (b, n, q, 2),
+            "queue_valid": (b, n, q),
+            "track_id": (b, n),
+            "ego_feat": (b, c),
+            "ego_valid": (b,),
+            "ego_pose": (b, 3),
+        }
+        for name, shape in expected.items():
+            if tuple(getattr(self, name).shape) != shape:
+                raise ValueError(
+                    f"PlannerMemory.{name}: expected shape {shape}, got {tuple(getattr(self, name).shape)}"
+                )
+        if self.queue_valid.dtype != torch.bool or self.ego_valid.dtype != torch.bool:
+            raise ValueError("PlannerMemory: queue_valid and ego_valid must be bool")
+        if self.track_id.dtype != torch.int64:
+            raise ValueError(f"PlannerMemory.track_id: expected int64, got {self.track_id.dtype}")
+        return self
 
     def reset(self, is_first: torch.Tensor) -> PlannerMemory:
         """A copy with the slots where `is_first` (B,) is True emptied (RCES's plan memory is reset by RCES)."""
-        keep = ~is_first.to(self.agent_mask.device)
-        return dataclasses.replace(self, agent_mask=self.agent_mask & keep[:, None], ego_valid=self.ego_valid & keep)
+        keep = ~is_first.to(self.queue_valid.device)  # (B,)
+        return dataclasses.replace(
+            self,
+            queue_valid=self.queue_valid & keep[:, None, None],
+            track_id=torch.where(keep[:, None], self.track_id, torch.full_like(self.track_id, -1)),
+            ego_valid=self.ego_valid & keep,
+        )
 
     def to_state(self) -> dict[str, Any]:
         """Plain tensors (and None) for checkpoints loadable with torch.load(weights_only=True)."""
@@ -219,23 +264,21 @@ class PlannerMemory:
 
     @staticmethod
     def from_state(state: dict[str, Any]) -> PlannerMemory:
-        """Inverse of `to_state`."""
+        """Inverse of `to_state`. A state written before the instance queue (keys `agent_feat` / `agent_mask`: every
+        previous-frame agent, no track ids) loads with an empty queue and its ego feature kept."""
         plan = state.get("plan")
-        return PlannerMemory(
-            agent_feat=state["agent_feat"],
-            agent_mask=state["agent_mask"],
-            ego_feat=state["ego_feat"],
-            ego_valid=state["ego_valid"],
-            plan=None if plan is None else PlanMemory(**plan),
-        )
+        plan_memory = None if plan is None else PlanMemory(**plan)
+        if "agent_feat" in state:
+            ego = state["ego_feat"]
+            empty = PlannerMemory.empty(ego.shape[0], ego.shape[1], ego.device, queue_length=0)
+            return dataclasses.replace(empty, ego_feat=ego, ego_valid=state["ego_valid"], plan=plan_memory).validate()
+        fields = [f.name for f in dataclasses.fields(PlannerMemory) if f.name != "plan"]
+        return PlannerMemory(**{name: state[name] for name in fields}, plan=plan_memory).validate()
 
     def detach(self) -> PlannerMemory:
-        plan = self.plan
-        if plan is not None:
-            plan = type(plan)(
-                **{k: v.detach() if torch.is_tensor(v) else v for k, v in dataclasses.asdict(plan).items()}
-            )
-        return PlannerMemory(self.agent_feat.detach(), self.agent_mask, self.ego_feat.detach(), self.ego_valid, plan)
+        plan = None if self.plan is None else self.plan.detach()
+        tensors = {f.name: getattr(self, f.name).detach() for f in dataclasses.fields(self) if f.name != "plan"}
+        return PlannerMemory(**tensors, plan=plan)
 
 
 # --- camera perception ----------------------------------------------------------------------------------------------
@@ -409,7 +452,7 @@ class Memory:
     def from_state(state: dict[str, Any]) -> Memory:
         """Inverse of `to_state`. Also reads object-mode checkpoints written before the two modes shared one model,
         whose memory state was the planner's alone (`PlannerMemory.to_state`)."""
-        if "agent_feat" in state:
+        if "ego_feat" in state:  # a PlannerMemory state (both of its layouts have the ego feature)
             return Memory(None, PlannerMemory.from_state(state))
         det, mp, planner = state.get("detection"), state.get("map"), state.get("planner")
         perception = None

@@ -69,6 +69,11 @@ class PlannerConfig:
         ego_box_scale: collision-aware rescoring, ego box enlargement (4.08 x 1.73 m x 1.1).
         ego_forward_shift: metres the ego box centre sits ahead of the waypoint (the intended 0.5 m).
         use_ego_status: feed the 10-d ego status to the ego token (off by default, as the paper's comparison).
+        temporal_queue: L, frames in each tracked agent's instance queue, the keys of its temporal attention
+            (SparseDrive: 4; 0 = no agent history). A config saved before this field existed loads with the default:
+            its checkpoint's agent temporal attention was trained with every previous-frame agent and the ego as keys
+            and now reads the instance queue (same tensors, a new meaning; retrain to compare).
+        queue_confidence: an agent enters the instance queue only with confidence > this (SparseDrive: 0.2).
     """
 
     embed_dim: int = 64
@@ -87,6 +92,12 @@ class PlannerConfig:
     ego_box_scale: float = 1.1
     ego_forward_shift: float = 0.5
     use_ego_status: bool = False
+    temporal_queue: int = 4
+    queue_confidence: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.temporal_queue < 0:
+            raise ValueError(f"config.planner.temporal_queue: expected >= 0, got {self.temporal_queue}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,7 +3,9 @@
 The bank holds the learned anchors and zero initial features. Its temporal memory (`InstanceMemory`) is explicit:
 `get` turns the previous frame's memory into warped temporal instances, `merge` appends them to the top current
 instances after the first decoder layer, `cache` returns the next memory (top Q_t by decayed confidence). A slot
-resets when its frame `is_first`, or when the gap since its memory is not in (0, max_gap] seconds.
+resets when its frame `is_first`, or when the gap since its memory is not in (0, max_gap] seconds. Track ids count
+up per slot from 0 and restart only where `is_first`, so an id is never reused within a sequence (a gap reset drops
+the remembered instances but not the count): the planner's instance queue associates agents by these ids.
 
 Anchor layout: the 11-number box of `AnchorIndex`, in the canonical ego frame (x forward, y left, z up). Lengths are
 stored as logarithms; length is along the heading (box x axis), width across it (box y axis), as in
@@ -211,7 +213,8 @@ class InstanceBank(nn.Module):
                 f"({b}, {cfg.num_temporal}); pass memory=None (or is_first) when the batch layout changes"
             )
         gap = (timestamp.double() - memory.timestamp.double()).to(feature.dtype)  # (B,)
-        has = ~is_first.bool() & (gap > 0) & (gap <= cfg.max_gap)
+        first = is_first.bool().to(feature.device)  # (B,)
+        has = ~first & (gap > 0) & (gap <= cfg.max_gap)
         dt = torch.where(has, gap, torch.full_like(gap, cfg.default_dt))
         motion = relative_pose(memory.ego_pose.to(feature.dtype), ego_pose.to(feature.dtype))  # (B, 3)
         warped = self.warp(memory.anchor, motion, torch.where(has, gap, torch.zeros_like(gap)))
@@ -225,7 +228,7 @@ class InstanceBank(nn.Module):
             temporal_track_id=torch.where(keep, memory.track_id, torch.full_like(memory.track_id, -1)),
             has_memory=has,
             dt=dt,
-            next_track_id=torch.where(has, memory.next_track_id, torch.zeros_like(memory.next_track_id)),
+            next_track_id=torch.where(first, torch.zeros_like(memory.next_track_id), memory.next_track_id),
         )
 
     def merge(

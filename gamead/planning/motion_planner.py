@@ -6,13 +6,23 @@ REFERENCE section 1 ("Motion and planning") and section 6 (where GameAD's module
    mode p's trajectory (P = 3 commands x 6 modes), from the first layer on (section 6). Mode queries of the agents come
    from the k-means motion anchors (6 per class x 12 steps in the agent's own frame); the plan trajectories from the
    k-means planning anchors (6 per command), refined by SPA into scene-conditioned anchors when SPA is on.
-2. L layers of: temporal attention (agent queries: to the slot's previous-frame agent and ego features; plan
-   queries: to the ego's own history only, the previous frame's chosen plan query, as SparseDrive's instance queue;
-   carried in an explicit `PlannerMemory`), agent-agent attention (keys: the most confident agents + the ego),
-   plan-agent attention (MRSA with the minimax risk matrix of the current plan and motion estimates when on; plain
-   cross-attention to every agent when off), agent-map attention (the nearest map elements), FFN, each with a
-   residual and LayerNorm; then a refine into motion offsets (B, N, A, 12, 2) -> cumsum, motion scores, plan offsets
-   (B, P, 6, 2) -> cumsum, plan scores.
+2. L layers of: temporal attention (agent queries: each to its own instance queue only; plan queries: to the ego's
+   own history only, the previous frame's chosen plan query; both carried in an explicit `PlannerMemory`),
+   agent-agent attention (keys: the most confident agents + the ego), plan-agent attention (MRSA with the minimax
+   risk matrix of the current plan and motion estimates when on; plain cross-attention to every agent when off),
+   agent-map attention (the nearest map elements), FFN, each with a residual and LayerNorm; then a refine into motion
+   offsets (B, N, A, 12, 2) -> cumsum, motion scores, plan offsets (B, P, 6, 2) -> cumsum, plan scores.
+
+   The instance queue (REFERENCE section 1): each agent's own final agent queries of the last
+   `PlannerConfig.temporal_queue` frames (4), found by track id (`agent_history`, one vectorised match of the
+   current ids against the memory's), entered only by real, tracked agents with confidence > `queue_confidence`
+   (0.2). Keys are the queued features plus the embedding of where the agent was, moved into the current ego frame
+   by the ego motion; values the queued features. The ego feature is not a key for agents ("to own history"): the
+   ego's history is the plan queries'. An agent seen for the first time (or never confident) has an empty queue and
+   its temporal attention adds exactly 0 (`MaskedAttention` alone would return its learned null key's value).
+   Track ids: object mode, the record's (stable over a scene); camera mode, the detection instance bank's (an
+   instance keeps its id while the bank propagates it, new ids count up per slot until `is_first`; -1 below
+   `InstanceBankConfig.track_threshold`, never queued).
 3. RCES after the layers (when on): history plan queries fused into the matching candidates; the final plan is
    re-read from the stabilised queries (and an optional consistency term, off by default, steers the choice).
 4. Post-processing: the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x 1.73 m x 1.1 placed 0.5 m
@@ -137,11 +147,9 @@ class PlannerLayer(nn.Module):
     def forward(self, state: _LayerInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> (agent queries (B, N, C), plan queries (B, P, C), attention (B, P, N))."""
         s = state
-        mem_kv = torch.cat([s.memory.agent_feat, s.memory.ego_feat[:, None]], 1)  # (B, N' + 1, C)
-        mem_mask = torch.cat([s.memory.agent_mask, s.memory.ego_valid[:, None]], 1)
         a, p = s.agent_q, s.plan_q
         an, pn = self.agent_norms, self.plan_norms
-        a = an[0](a, self.agent_temporal(a + s.agent_pe, mem_kv, mem_kv, mem_mask))
+        a = an[0](a, self._own_history(a + s.agent_pe, s.history_key, s.history))
         ego_kv = s.memory.ego_feat[:, None]  # (B, 1, C) the ego's own history (REFERENCE section 1)
         p = pn[0](p, self.plan_temporal(p, ego_kv, ego_kv, s.memory.ego_valid[:, None]))
         keys = torch.cat([a + s.agent_pe, s.ego_tok[:, None]], 1)  # (B, N + 1, C)
@@ -156,6 +164,79 @@ class PlannerLayer(nn.Module):
         p = pn[2](p, self.plan_ffn(p))
         return a * s.agent_mask[..., None], p, attn
 
+    def _own_history(self, query: torch.Tensor, key: torch.Tensor, history: AgentHistory) -> torch.Tensor:
+        """Each agent query (B, N, C) attends to its own queue only (keys (B, N, L, C), values history.feat) ->
+        (B, N, C), exactly 0 where the queue is empty."""
+        b, n, q, c = history.feat.shape
+        if n == 0:  # no agent: nn.MultiheadAttention refuses an empty batch of B * N = 0 sequences
+            return torch.zeros_like(query)
+        out = self.agent_temporal(
+            query.reshape(b * n, 1, c),
+            key.reshape(b * n, q, c),
+            history.feat.reshape(b * n, q, c),
+            history.valid.reshape(b * n, q),
+        ).reshape(b, n, c)  # (B * N, 1, C) -> (B, N, C)
+        return torch.where(history.valid.any(-1, keepdim=True), out, torch.zeros_like(out))
+
+
+@dataclasses.dataclass
+class AgentHistory:
+    """Each current agent's own instance queue (module docstring, point 2), newest first.
+
+    Attributes:
+        feat: (B, N, L, C) its queued agent queries (the attention's values).
+        pos: (B, N, L, 2) where it was (m), in the current ego frame.
+        valid: (B, N, L) bool; all False for an agent seen for the first time.
+    """
+
+    feat: torch.Tensor
+    pos: torch.Tensor
+    valid: torch.Tensor
+
+
+def agent_history(memory: PlannerMemory, track_id: torch.Tensor, ego_pose: torch.Tensor) -> AgentHistory:
+    """The queue of each current agent: the memory's entries of the agent with the same track id.
+
+    track_id (B, N) int64 of the current agents (-1: none, matches nothing); ego_pose (B, 3) the current global ego
+    pose, which moves the queued positions into the current ego frame. Ids are unique within a slot's frame.
+    """
+    b = track_id.shape[0]
+    none = memory.track_id.new_full((b, 1), -1)
+    ids = torch.cat([none, memory.track_id], 1)  # (B, 1 + N'), column 0 = "no match", an empty queue
+    same = (track_id[:, :, None] == ids[:, None, :]) & (track_id[:, :, None] >= 0)  # (B, N, 1 + N')
+    row = same.long().argmax(-1)  # (B, N) the matching memory agent + 1, else 0 (argmax takes the first maximum)
+
+    def pick(x: torch.Tensor) -> torch.Tensor:
+        """x (B, N', L, D) -> (B, N, L, D) each current agent's row (zeros for no match)."""
+        padded = torch.cat([x.new_zeros(b, 1, *x.shape[2:]), x], 1)  # (B, 1 + N', L, D)
+        return padded.gather(1, row[:, :, None, None].expand(-1, -1, *x.shape[2:]))  # (B, N, L, D)
+
+    motion = geometry.relative_pose(memory.ego_pose, ego_pose.to(memory.ego_pose.dtype))  # (B, 3) old frame in new
+    pos = geometry.from_frame(pick(memory.queue_pos), motion[:, None, None])  # (B, N, L, 2)
+    valid = pick(memory.queue_valid[..., None])[..., 0]  # (B, N, L)
+    return AgentHistory(feat=pick(memory.queue_feat), pos=pos, valid=valid)
+
+
+def push_history(
+    history: AgentHistory,
+    agent_q: torch.Tensor,
+    tokens: ObjectTokens,
+    queue_length: int,
+    min_confidence: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The next frame's queues: this frame's agent queries (B, N, C) in front, the oldest dropped beyond queue_length.
+
+    Only real, tracked agents with confidence > min_confidence enter (an entry of theirs that is not valid still takes
+    its place, so position l is always l frames back). Returns (feat (B, N, L, C), pos (B, N, L, 2), valid (B, N, L)),
+    detached, in the current ego frame.
+    """
+    enter = tokens.agent_mask & (tokens.agent_track_id >= 0) & (tokens.agent_confidence > min_confidence)  # (B, N)
+    valid = torch.cat([enter[:, :, None], history.valid], 2)[:, :, :queue_length]  # (B, N, L)
+    feat = torch.cat([agent_q.detach()[:, :, None], history.feat.to(agent_q.dtype)], 2)[:, :, :queue_length]
+    pos = torch.cat([tokens.agent_pos.detach()[:, :, None], history.pos.to(tokens.agent_pos.dtype)], 2)
+    keep = valid[..., None]  # (B, N, L, 1): zeros where invalid, so the state holds no stale values
+    return feat * keep, pos[:, :, :queue_length] * keep, valid
+
 
 @dataclasses.dataclass
 class _LayerInputs:
@@ -169,6 +250,8 @@ class _LayerInputs:
     map_pe: torch.Tensor  # (B, K, C)
     map_key_mask: torch.Tensor  # (B, K)
     memory: PlannerMemory
+    history: AgentHistory  # each agent's own queue
+    history_key: torch.Tensor  # (B, N, L, C) its keys: queued feature + embedding of the queued position
     risk: torch.Tensor  # (B, P, N)
 
 
@@ -285,7 +368,7 @@ class MotionPlanner(nn.Module):
         self.cv_motion = mrsa is not None and mrsa.cv_motion
 
     def empty_memory(self, batch_size: int, device: torch.device | str) -> PlannerMemory:
-        memory = PlannerMemory.empty(batch_size, self.cfg.embed_dim, device)
+        memory = PlannerMemory.empty(batch_size, self.cfg.embed_dim, device, self.cfg.temporal_queue)
         if self.rces is not None:
             memory.plan = PlanMemory.empty(
                 batch_size, self.rces.cfg.history, self.cfg.plan_steps, self.cfg.embed_dim, device
@@ -304,7 +387,7 @@ class MotionPlanner(nn.Module):
             ego_tok = ego_tok + tokens.ego_feat
         templates = self._templates(tokens, batch, b)  # (B, P, T, 2)
         plan_q = ego_tok[:, None] + self.plan_mode_embed(templates.flatten(-2) / 10.0)  # (B, P, C)
-        inputs = self._layer_inputs(tokens, ego_tok, plan_q, memory)
+        inputs = self._layer_inputs(tokens, batch, ego_tok, plan_q, memory)
         mode_q = self.motion_mode_embed(self._agent_anchors(tokens).flatten(-2) / 10.0)  # (B, N, A, C)
         plan_est = templates.detach()
         motion_est = self._initial_motion(tokens)
@@ -319,7 +402,7 @@ class MotionPlanner(nn.Module):
         if self.rces is not None:
             plan_q, layers[-1], consistency = self._stabilise(plan_q, layers[-1], batch, memory)
         out = self._post_process(layers, plan_q, templates, attn, risk, consistency, tokens, batch)
-        return out, self._next_memory(memory, agent_q, tokens, plan_q, out, batch)
+        return out, self._next_memory(inputs, agent_q, tokens, plan_q, out, batch)
 
     # -- pieces of forward --
 
@@ -348,8 +431,10 @@ class MotionPlanner(nn.Module):
         )
 
     def _layer_inputs(
-        self, tokens: ObjectTokens, ego_tok: torch.Tensor, plan_q: torch.Tensor, memory: PlannerMemory
+        self, tokens: ObjectTokens, batch: Batch, ego_tok: torch.Tensor, plan_q: torch.Tensor, memory: PlannerMemory
     ) -> _LayerInputs:
+        found = agent_history(memory, tokens.agent_track_id, batch.ego_pose)
+        history = dataclasses.replace(found, feat=found.feat.to(tokens.agent_feat.dtype))
         agent_score = _proximity_score(tokens.agent_pos, tokens.agent_confidence)
         map_score = _proximity_score(tokens.map_centre, tokens.map_mask.float())
         b, n = tokens.agent_mask.shape
@@ -364,6 +449,8 @@ class MotionPlanner(nn.Module):
             map_pe=self.pos_embed(tokens.map_centre / POSITION_SCALE),
             map_key_mask=topk_mask(map_score, tokens.map_mask, self.cfg.max_map_keys),
             memory=memory,
+            history=history,
+            history_key=history.feat + self.pos_embed(history.pos / POSITION_SCALE),  # (B, N, L, C)
             risk=plan_q.new_zeros(b, plan_q.shape[1], n),
         )
 
@@ -437,13 +524,14 @@ class MotionPlanner(nn.Module):
 
     def _next_memory(
         self,
-        memory: PlannerMemory,
+        inputs: _LayerInputs,
         agent_q: torch.Tensor,
         tokens: ObjectTokens,
         plan_q: torch.Tensor,
         out: PlannerOutput,
         batch: Batch,
     ) -> PlannerMemory:
+        memory, cfg = inputs.memory, self.cfg
         idx = out.chosen_index[:, None, None].expand(-1, 1, plan_q.shape[-1])  # (B, 1, C)
         chosen_q = plan_q.gather(1, idx)[:, 0].detach()  # (B, C)
         plan_memory = None
@@ -452,11 +540,15 @@ class MotionPlanner(nn.Module):
                 memory.plan, out.plan.detach(), chosen_q, batch.command, batch.ego_pose, batch.timestamp,
                 batch.is_first,
             )  # fmt: skip
+        feat, pos, valid = push_history(inputs.history, agent_q, tokens, cfg.temporal_queue, cfg.queue_confidence)
         return PlannerMemory(
-            agent_feat=agent_q.detach(),
-            agent_mask=tokens.agent_mask,
+            queue_feat=feat,
+            queue_pos=pos,
+            queue_valid=valid,
+            track_id=tokens.agent_track_id,
             ego_feat=chosen_q,
             ego_valid=torch.ones_like(memory.ego_valid),
+            ego_pose=batch.ego_pose.detach().to(memory.ego_pose.dtype),
             plan=plan_memory,
         ).detach()
 

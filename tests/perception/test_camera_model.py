@@ -305,3 +305,24 @@ def test_paper_preset_builds_and_runs_one_forward_on_cpu() -> None:
     assert out.perception.detection.feature.shape == (1, 900, 256)
     assert out.perception.map.last.anchor.shape == (1, 100, MAP_POINTS * 2)
     assert memory.perception.detection.feature.shape == (1, 600, 256)
+
+
+def test_planner_instance_queue_follows_the_bank_track_ids() -> None:
+    """Camera-mode agents carry the detection bank's track ids: an instance the bank propagates finds its own queue
+    in the planner's memory, a newly tracked one starts empty (motion_planner.py point 2)."""
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg()).eval()
+    with torch.no_grad():
+        for refine in model.encoder.detection.decoder.refine:  # confident detections, so that they get track ids
+            refine.cls[-1].bias.fill_(5.0)
+            refine.quality[-1].bias.fill_(5.0)
+        first, memory = model(camera_batch(0))
+        second = camera_batch(1, index=1, first=False)
+        out, after = model(second, memory)
+    ids = out.tokens.agent_track_id  # (B, N): 16 ids on frame 0, the 8 propagated keep theirs, 8 new from 16
+    assert (first.tokens.agent_track_id >= 0).all()
+    assert torch.equal(memory.planner.track_id, first.tokens.agent_track_id)
+    propagated = ids < 16
+    assert propagated.sum(1).tolist() == [8, 8] and torch.equal(after.planner.track_id, ids)
+    queued = after.planner.queue_valid  # (B, N, L): this frame's entry, and frame 0's for the propagated only
+    assert queued[..., 0].all() and torch.equal(queued[..., 1], propagated) and not queued[..., 2:].any()

@@ -129,7 +129,8 @@ def test_bank_resets_per_slot() -> None:
     torch.testing.assert_close(q.dt, torch.tensor([0.5, 0.5, 0.5, 0.5]))
     assert (q.temporal_feature[1:] == 0).all() and (q.temporal_feature[0] == 1).all()
     assert q.temporal_track_id[0].tolist() == [4, 7, -1] and (q.temporal_track_id[1:] == -1).all()
-    assert q.next_track_id.tolist() == [8, 0, 0, 0]
+    # ids restart only at is_first: a gap reset keeps counting, so the planner's instance queue never sees an id reused
+    assert q.next_track_id.tolist() == [8, 0, 8, 8]
     assert bank.get(now, torch.zeros(4, 3), torch.ones(4, dtype=torch.bool), None).has_memory.sum() == 0
     with pytest.raises(ValueError, match="memory holds"):
         bank.get(now[:2], torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), memory)

@@ -128,7 +128,7 @@ def test_memory_carries_and_resets_per_slot() -> None:
     first = _batch(0)
     _, memory = model(first)
     assert memory.perception is None
-    assert memory.planner.ego_valid.all() and memory.planner.agent_feat.shape[:2] == (2, 4)
+    assert memory.planner.ego_valid.all() and memory.planner.queue_feat.shape[:3] == (2, 4, 4)
     second = _batch(1)
     second.command = first.command
     second.is_first = torch.tensor([False, True])
@@ -145,12 +145,12 @@ def test_memory_state_round_trip() -> None:
     _, full = model(_batch(0))
     again = model.memory_from_state(full.to_state()).planner
     memory = full.planner
-    for name in ("agent_feat", "agent_mask", "ego_feat", "ego_valid"):
+    for name in ("queue_feat", "queue_pos", "queue_valid", "track_id", "ego_feat", "ego_valid", "ego_pose"):
         assert torch.equal(getattr(again, name), getattr(memory, name))
     assert torch.equal(again.plan.plans, memory.plan.plans)
     reset = memory.reset(torch.tensor([True, False]))
-    assert reset.ego_valid.tolist() == [False, True] and not reset.agent_mask[0].any()
-    assert isinstance(PlannerMemory.empty(3, 8, "cpu").agent_feat, torch.Tensor)
+    assert reset.ego_valid.tolist() == [False, True] and not reset.queue_valid[0].any()
+    assert PlannerMemory.empty(3, 8, "cpu", queue_length=4).validate().queue_feat.shape == (3, 0, 4, 8)
 
 
 def test_output_shapes() -> None:
