@@ -74,6 +74,10 @@ class PlannerConfig:
             its checkpoint's agent temporal attention was trained with every previous-frame agent and the ego as keys
             and now reads the instance queue (same tensors, a new meaning; retrain to compare).
         queue_confidence: an agent enters the instance queue only with confidence > this (SparseDrive: 0.2).
+        risk_select: weight of the risk-aware mode choice: each of the command's modes loses this many logits per
+            unit of its largest minimax risk over the agents (risk.risk_matrix, in [0, 1]) before rescoring
+            (motion_planner.select_plan); 0 (default) = off, SparseDrive's choice. Post-processing only, no weights,
+            the same for every variant.
     """
 
     embed_dim: int = 64
@@ -94,10 +98,13 @@ class PlannerConfig:
     use_ego_status: bool = False
     temporal_queue: int = 4
     queue_confidence: float = 0.2
+    risk_select: float = 0.0
 
     def __post_init__(self) -> None:
         if self.temporal_queue < 0:
             raise ValueError(f"config.planner.temporal_queue: expected >= 0, got {self.temporal_queue}")
+        if not self.risk_select >= 0:
+            raise ValueError(f"config.planner.risk_select: expected >= 0 (0 = off), got {self.risk_select}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from gamead import geometry
-from gamead.config import MRSAConfig, PlannerConfig, RCESConfig, SPAConfig
+from gamead.config import MRSAConfig, PlannerConfig, RCESConfig, RiskConfig, SPAConfig
 from gamead.outputs import LayerPrediction, ObjectTokens, PlanMemory, PlannerMemory, PlannerOutput
 from gamead.planning.equilibrium import RiskConsistentEquilibrium
 from gamead.planning.payload_adapter import StrategicPayloadAdapter
@@ -58,6 +58,9 @@ COLLISION_PENALTY = -999.0
 """Score given to a colliding plan mode (unless every mode collides)."""
 POSITION_SCALE = 50.0
 """Metres mapped to 1.0 before position embeddings."""
+SELECT_RISK = RiskConfig(max_agents=64)
+"""The risk kernel of the risk-aware mode choice (PlannerConfig.risk_select): geometry's constants, the PRE metric's,
+over the 64 most confident agents (MRSA's default)."""
 
 
 # --- building blocks ----------------------------------------------------------------------------------------------
@@ -580,8 +583,12 @@ def select_plan(
     cfg: PlannerConfig,
     consistency: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The command's modes, collision-aware rescoring (when cfg.rescore), the best mode (REFERENCE section 1
-    post-processing).
+    """The command's modes, the risk-aware choice (when cfg.risk_select > 0), collision-aware rescoring (when
+    cfg.rescore), the best mode (REFERENCE section 1 post-processing).
+
+    The risk-aware choice subtracts cfg.risk_select x `worst_case_risk` from each mode's logit before rescoring: the
+    paper's minimax reading of the decision ("the ego vehicle selects strategies under worst-case opponent
+    behaviors") applied to the choice among the command's modes; an extension, off by default (issue 12 measures it).
 
     `consistency` (B, P): RCES's term added to the scores before choosing (None: nothing added).
     Returns (plans (B, modes, T, 2), rescored logits (B, modes), chosen mode index within the command (B,)).
@@ -593,11 +600,23 @@ def select_plan(
     sel = command.clamp(0, NUM_COMMANDS - 1)
     plans = by_command[torch.arange(b), sel]  # (B, modes, T, 2)
     scores = scores_by[torch.arange(b), sel]  # (B, modes)
+    if cfg.risk_select:
+        scores = scores - cfg.risk_select * worst_case_risk(plans.detach(), pred, tokens)
     if cfg.rescore:
         collide = plan_collisions(plans.detach(), pred, tokens, cfg)  # (B, modes)
         penalise = collide & ~collide.all(1, keepdim=True)
         scores = torch.where(penalise, torch.full_like(scores, COLLISION_PENALTY), scores)
     return plans, scores, scores.argmax(1)
+
+
+def worst_case_risk(plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTokens) -> torch.Tensor:
+    """(B, modes) each plan mode's largest minimax risk over the agents, in [0, 1]: `risk.risk_matrix` of the plans
+    against the final motion prediction (worst agent mode, worst step, times the agent's confidence); 0 without
+    agents. The same kernel as MRSA's prior and the PRE metric, evaluated whether MRSA is on or off."""
+    risk = risk_matrix(
+        plans, pred.motion.detach(), tokens.agent_pos, tokens.agent_confidence, tokens.agent_mask, SELECT_RISK
+    )  # (B, modes, N)
+    return risk.amax(-1) if risk.shape[-1] else risk.new_zeros(risk.shape[:2])
 
 
 def plan_collisions(

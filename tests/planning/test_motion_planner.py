@@ -18,6 +18,7 @@ from gamead.planning.motion_planner import (
     plan_collisions,
     select_plan,
     topk_mask,
+    worst_case_risk,
 )
 from gamead.planning.risk import risk_matrix
 from gamead.testing.fakes import random_frame
@@ -85,6 +86,43 @@ def test_rescoring_keeps_scores_when_every_mode_collides() -> None:
     _, got_scores, idx = select_plan(_pred(plans, scores, tokens), tokens, torch.tensor([2]), CFG)
     assert torch.equal(got_scores[0], scores[12:])
     assert int(idx) == 5
+
+
+def test_risk_aware_choice_prefers_the_mode_that_stays_back() -> None:
+    # A car stands 40 m ahead (beyond every plan's 3 s reach, so rescoring sees no collision). Without the risk
+    # term the fastest mode (10 m/s, ends 10 m short of it) scores best; with it, that mode's larger minimax risk
+    # (closer and closing) costs more than its 0.5 logit lead, and a slower mode is chosen.
+    plans = torch.stack([_straight(s) for s in (0, 2, 4, 6, 8, 10)] * 3)
+    scores = torch.zeros(18)
+    scores[6:12] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.5, 1.0])
+    tokens = _tokens([[40.0, 0.0]], [0.0])
+    pred = _pred(plans, scores, tokens)
+    risk = worst_case_risk(plans[None, 6:12], pred, tokens)[0]  # (modes,)
+    expected = risk_matrix(plans[None, 6:12], pred.motion, tokens.agent_pos, tokens.agent_confidence,
+                           tokens.agent_mask)[0, :, 0]  # fmt: skip
+    assert torch.allclose(risk, expected) and bool((risk[1:] > risk[:-1]).all())  # faster = riskier, in (0, 1]
+    assert int(select_plan(pred, tokens, torch.tensor([1]), CFG)[2]) == 5
+    strong = dataclasses.replace(CFG, risk_select=100.0)
+    _, got, idx = select_plan(pred, tokens, torch.tensor([1]), strong)
+    assert int(idx) < 5
+    assert torch.allclose(got[0], scores[6:12] - 100.0 * risk)
+    # no agents: the term is 0 and the choice is the plain one
+    empty = dataclasses.replace(tokens, agent_pos=torch.zeros(1, 0, 2), agent_yaw=torch.zeros(1, 0),
+                                agent_velocity=torch.zeros(1, 0, 2), agent_size=torch.zeros(1, 0, 2),
+                                agent_class=torch.zeros(1, 0, dtype=torch.long),
+                                agent_track_id=torch.zeros(1, 0, dtype=torch.long),
+                                agent_confidence=torch.zeros(1, 0), agent_mask=torch.zeros(1, 0, dtype=torch.bool),
+                                agent_feat=torch.zeros(1, 0, 8))  # fmt: skip
+    pred_empty = _pred(plans, scores, empty)
+    assert torch.equal(worst_case_risk(plans[None, 6:12], pred_empty, empty), torch.zeros(1, 6))
+    assert int(select_plan(pred_empty, empty, torch.tensor([1]), strong)[2]) == 5
+
+
+def test_risk_select_must_not_be_negative() -> None:
+    with pytest.raises(ValueError, match="risk_select"):
+        PlannerConfig(risk_select=-1.0)
+    with pytest.raises(ValueError, match="risk_select"):
+        PlannerConfig(risk_select=float("nan"))
 
 
 def test_rescoring_uses_the_forward_shift() -> None:
