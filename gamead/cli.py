@@ -229,6 +229,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=8, help="scenes walked in parallel")
     p.add_argument("--no-rescore", dest="rescore", action="store_false",
                    help="switch the planner's collision-aware rescoring off (report both: issue 12)")  # fmt: skip
+    p.add_argument("--risk-select", type=float, default=None, metavar="W",
+                   help="risk-aware mode choice weight (PlannerConfig.risk_select; default: as saved)")  # fmt: skip
     p.set_defaults(func=_run_eval)
 
 
@@ -243,7 +245,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         _check_nuscenes_root(args.nuscenes[0], args.nuscenes[1])
     result = evaluate(
         args.ckpt, args.data, args.out, scenes, args.convention, args.batch_size, nuscenes=args.nuscenes,
-        rescore=args.rescore,
+        rescore=args.rescore, risk_select=args.risk_select,
     )  # fmt: skip
     print(f"collision-aware rescoring: {'on' if args.rescore else 'off'}")
     print(format_table(result))
@@ -359,6 +361,8 @@ def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
                    help="OUT holds another run's episodes under this name: move them aside, start again")  # fmt: skip
     p.add_argument("--no-rescore", action="store_true",
                    help="a checkpoint drives its best-scoring mode without collision-aware rescoring")  # fmt: skip
+    p.add_argument("--risk-select", type=float, default=None, metavar="W",
+                   help="risk-aware mode choice weight (PlannerConfig.risk_select; default: as saved)")  # fmt: skip
     p.add_argument("--through", choices=["native", "bench2drive"], default="native",
                    help="bench2drive: the checkpoint drives as the Bench2Drive leaderboard agent, our world playing "
                    "CARLA (20 Hz sensors, VehicleControl through a bicycle; docs/bench2drive.md)")  # fmt: skip
@@ -376,12 +380,14 @@ def _run_closed_loop(args: argparse.Namespace) -> int:
 
         if args.ego != "exact":
             raise ValueError("--through bench2drive: the agent's VehicleControl drives the bridge's bicycle (no --ego)")
+        if args.risk_select is not None:
+            raise ValueError("--through bench2drive: the agent drives the checkpoint as saved (no --risk-select)")
         through_config, hooks["world_factory"], hooks["factory"] = closed_loop_hooks(args.planner)
     cfg = closed_loop.ClosedLoopConfig(
         planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
         ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
         max_attempts=args.max_attempts, rescore=not args.no_rescore, through=args.through,
-        through_config=through_config,
+        through_config=through_config, risk_select=args.risk_select,
     )  # fmt: skip
     summary = closed_loop.run_closed_loop(cfg, restart=args.restart, **hooks)
     print(closed_loop.summaries_table([summary]))

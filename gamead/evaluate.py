@@ -139,6 +139,7 @@ def evaluate(
     progress: bool = True,
     nuscenes: tuple[str, str, str] | None = None,
     rescore: bool = True,
+    risk_select: float | None = None,
 ) -> dict[str, Any]:
     """Evaluate checkpoint `ckpt` on the store `data`; write out/planning.npz and out/metrics.json; return metrics.
 
@@ -146,6 +147,7 @@ def evaluate(
     version, split) of the nuScenes data the store was converted from, detection too, through the devkit
     (`evaluate_camera_detection`). `rescore=False` switches the planner's collision-aware rescoring off (its
     chosen plan, and so RCES's history, is then the best-scoring mode as it is); the metrics record which.
+    `risk_select` sets the weight of the risk-aware mode choice (PlannerConfig.risk_select; None: the checkpoint's).
     """
     from gamead.checkpoint import model_from_checkpoint
     from gamead.io import write_npz
@@ -155,6 +157,10 @@ def evaluate(
     if model.planner is None:
         raise ValueError(f"{ckpt}: a stage-1 (perception-only) camera checkpoint has no planner; evaluate stage 2")
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
+    if risk_select is not None:
+        if not risk_select >= 0:
+            raise ValueError(f"--risk-select: expected a weight >= 0 (0 = off), got {risk_select}")
+        model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model = place_model(model, cfg, device)
     samples = CameraSamples()
@@ -164,7 +170,7 @@ def evaluate(
     inputs = planning.load_results(out / RESULTS_NPZ)
     result = planning.evaluate_planning(inputs, convention=convention)
     result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data),
-                   "rescore": rescore})  # fmt: skip
+                   "rescore": rescore, "risk_select": model.planner.cfg.risk_select})  # fmt: skip
     if samples.motion:
         result.update(samples.metrics())
         if nuscenes is not None:

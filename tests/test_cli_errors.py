@@ -121,6 +121,8 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
      r"episodes_run_merge\*\.jsonl: holds episodes of a different run \(differs in: planner\.sha256\).*--restart"),
     ("closed-loop failed episodes", lambda t: [*CL, "--planner", _checkpoint(t, nan=True), "--out", str(t / "o")], 3,
      r"1 of 1 episodes failed \(seeds 0; first error: ValueError: checkpoint planner: expected a finite .* got non-"),
+    ("closed-loop negative risk-select", lambda t: [*CL, "--planner", "cv", "--out", str(t), "--risk-select", "-1"],
+     2, "--risk-select: expected a weight >= 0"),
     ("closed-loop bad shard", lambda t: [*CL, "--planner", "cv", "--out", str(t), "--shard", "2/2"], 2,
      r"--shard: expected i/n"),
     # --- study ---

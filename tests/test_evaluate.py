@@ -30,3 +30,7 @@ def test_eval_with_and_without_rescoring(tmp_path) -> None:
     assert plans_on.shape == plans_off.shape and not np.allclose(plans_on, plans_off)  # rescoring moved some plans
     assert main(["eval", "--ckpt", str(ckpt), "--data", data, "--out", str(tmp_path / "cli"), "--no-rescore"]) == 0
     assert json.loads((tmp_path / "cli" / METRICS_JSON).read_text())["rescore"] is False
+    # the risk-aware mode choice: recorded, and a large weight moves some plans
+    risky = evaluate(ckpt, data, tmp_path / "risky", batch_size=2, progress=False, risk_select=50.0)
+    assert on["risk_select"] == 0.0 and risky["risk_select"] == 50.0
+    assert not np.allclose(np.load(tmp_path / "risky" / RESULTS_NPZ)["pred"], plans_on)

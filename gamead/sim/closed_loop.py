@@ -89,6 +89,8 @@ class ClosedLoopConfig:
             gamead.bench2drive.bridge plays CARLA for the leaderboard agent). Part of the file names and the run
             identity when not native.
         through_config: what configures that driver (JSON-ready); part of the run identity when not native.
+        risk_select: a checkpoint planner's risk-aware mode choice weight (PlannerConfig.risk_select); None drives
+            the checkpoint's own. Part of the file names (`_rs<W>`) and the run identity when set.
     """
 
     planner: str
@@ -108,6 +110,7 @@ class ClosedLoopConfig:
     rescore: bool = True
     through: str = NATIVE
     through_config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    risk_select: float | None = None
 
     def __post_init__(self) -> None:
         if self.ego not in ctl.EGO_MODELS:
@@ -125,14 +128,18 @@ class ClosedLoopConfig:
             raise ValueError(f"--max-attempts: expected >= 1, got {self.max_attempts}")
         if not self.through.isidentifier():
             raise ValueError(f"--through: expected a driver name such as {NATIVE!r}, got {self.through!r}")
+        if self.risk_select is not None and not self.risk_select >= 0:
+            raise ValueError(f"--risk-select: expected a weight >= 0 (0 = off), got {self.risk_select}")
 
     @property
     def stem(self) -> str:
         """<tag>_<family>[_<ego>]: the run's name in file names."""
         ego = "" if self.ego == DEFAULT_EGO else f"_{self.ego}"
-        rescore = "" if self.rescore or self.planner in BUILTIN_PLANNERS else "_norescore"
+        builtin = self.planner in BUILTIN_PLANNERS
+        rescore = "" if self.rescore or builtin else "_norescore"
+        risk = "" if self.risk_select is None or builtin else f"_rs{self.risk_select:g}"
         through = "" if self.through == NATIVE else f"_{self.through}"
-        return f"{planner_tag(self.planner)}{rescore}_{self.family}{ego}{through}"
+        return f"{planner_tag(self.planner)}{rescore}{risk}_{self.family}{ego}{through}"
 
     @property
     def episode_file(self) -> Path:
@@ -299,7 +306,7 @@ def run_identity(cfg: ClosedLoopConfig) -> dict[str, Any]:
         **through,
         "schema": EPISODE_SCHEMA,
         "code": code_fingerprint(),
-        "planner": planner_identity(cfg.planner, cfg.rescore),
+        "planner": planner_identity(cfg.planner, cfg.rescore, cfg.risk_select),
         "family": cfg.family,
         "ego": cfg.ego,
         "controller": dataclasses.asdict(cfg.controller) if cfg.ego == "pid" else None,
@@ -516,7 +523,7 @@ def run_closed_loop(
         todo = pending_seeds(cfg, history)
         if todo:
             world = (world_factory or make_world)(cfg)
-            factory = factory or planner_factory(cfg.planner, cfg.rescore)
+            factory = factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select)
             planner = factory(world)
             bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
             for seed in bar:

@@ -232,10 +232,11 @@ def planner_tag(spec: str) -> str:
     return path.parent.name if path.stem == "checkpoint" and path.parent.name not in ("", ".", "..") else path.stem
 
 
-def planner_identity(spec: str, rescore: bool = True) -> dict[str, Any]:
+def planner_identity(spec: str, rescore: bool = True, risk_select: float | None = None) -> dict[str, Any]:
     """What determines a planner's behaviour, JSON-ready: a builtin's name and configuration, or the sha256 of a
     checkpoint file's bytes (so a checkpoint retrained in place is a different planner), with `rescore: False` when
-    its collision-aware rescoring is switched off (absent when on, so older run keys stay valid)."""
+    its collision-aware rescoring is switched off and `risk_select` when the risk-aware mode choice's weight is set
+    (both absent by default, so older run keys stay valid)."""
     if spec == "expert":
         from gamead.world.expert import ExpertConfig
 
@@ -247,8 +248,12 @@ def planner_identity(spec: str, rescore: bool = True) -> dict[str, Any]:
     path = Path(spec)
     if not path.is_file():
         raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS} or a checkpoint file")
-    identity = {"name": "checkpoint", "sha256": file_sha256(path)}
-    return identity if rescore else {**identity, "rescore": False}
+    identity: dict[str, Any] = {"name": "checkpoint", "sha256": file_sha256(path)}
+    if not rescore:
+        identity["rescore"] = False
+    if risk_select is not None:
+        identity["risk_select"] = float(risk_select)
+    return identity
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
@@ -262,9 +267,10 @@ def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def planner_factory(spec: str, rescore: bool = True) -> PlannerFactory:
+def planner_factory(spec: str, rescore: bool = True, risk_select: float | None = None) -> PlannerFactory:
     """World -> Planner for "expert", "cv", "idm" or a checkpoint path (loaded once, here); `rescore` sets a
-    checkpoint planner's collision-aware rescoring (PlannerConfig.rescore)."""
+    checkpoint planner's collision-aware rescoring (PlannerConfig.rescore), `risk_select` (None: the checkpoint's own)
+    the weight of its risk-aware mode choice (PlannerConfig.risk_select)."""
     if spec == "expert":
         return ExpertPlanner
     if spec == "cv":
@@ -280,6 +286,8 @@ def planner_factory(spec: str, rescore: bool = True) -> PlannerFactory:
     if model.planner is None:
         raise ValueError(f"{path}: a stage-1 (perception-only) camera checkpoint has no planner; drive a stage-2 one")
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
+    if risk_select is not None:
+        model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
     if not model.needs_images:
         return lambda world: CheckpointPlanner(model)
     size = (cfg.camera.image_width, cfg.camera.image_height)

@@ -115,7 +115,7 @@ def record_episode(
     `ended` says how the episode ended), and run_episode's scored record.
     """
     world = make_world(cfg)
-    planner = RecordingPlanner((factory or planner_factory(cfg.planner))(world))
+    planner = RecordingPlanner((factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select))(world))
     record = run_episode(world, planner, cfg.seed, cfg)
     last = world.observation()
     panels = planner.panels

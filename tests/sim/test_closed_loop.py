@@ -224,6 +224,26 @@ def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
     assert dataclasses.replace(_cfg(tmp_path, planner="cv"), rescore=False).stem == f"cv_{FAMILY}"
 
 
+def test_risk_select_is_another_run_with_its_own_files(tmp_path):
+    """`risk_select` (issue 12: the risk-aware mode choice) names its own files and run key and reaches the model;
+    unset, the identity is the old one."""
+    from gamead.sim.planners import planner_factory
+
+    _tiny_checkpoint(tmp_path)
+    plain = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
+    risky = dataclasses.replace(plain, risk_select=3.0)
+    assert risky.episode_file.name == f"episodes_tiny_rs3_{FAMILY}.jsonl" != plain.episode_file.name
+    assert "risk_select" not in cl.run_identity(plain)["planner"]
+    assert cl.run_identity(risky)["planner"]["risk_select"] == 3.0
+    assert cl.run_key(cl.run_identity(plain)) != cl.run_key(cl.run_identity(risky))
+    world = World(family_config(FAMILY, **SHORT))
+    assert planner_factory(str(tmp_path / "tiny.pt"), risk_select=3.0)(world).model.planner.cfg.risk_select == 3.0
+    assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.risk_select == 0.0
+    assert dataclasses.replace(_cfg(tmp_path, planner="cv"), risk_select=3.0).stem == f"cv_{FAMILY}"
+    with pytest.raises(ValueError, match="--risk-select"):
+        dataclasses.replace(plain, risk_select=-1.0)
+
+
 def test_the_run_key_follows_the_driving_code(tmp_path):
     """Episodes of changed world/model/closed-loop code are another run: the fingerprint covers their sources only."""
     for name in ("world/a.py", "sim/b.py", "model.py", "demo.py"):
