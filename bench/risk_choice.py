@@ -98,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-seed", type=int, default=40_000)
     parser.add_argument("--test-episodes", type=int, default=100)
     parser.add_argument("--study", type=Path, required=True, help="the study's closed_loop/test directory")
+    parser.add_argument("--ablations", nargs="*", default=[],
+                        help="GameAD-without-X models (e.g. no_spa) driven on the test seeds with the chosen weight, "
+                        "at the training seeds they exist for, each paired with GameAD with the choice")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--results", type=Path, required=True, help="writes RESULTS.md and RESULTS.json")
@@ -172,12 +175,23 @@ def main(argv: list[str] | None = None) -> int:
                    "GameAD with the choice − baseline with the choice": ("gamead_rs", "baseline_rs"),
                    "GameAD − baseline (the study's pair)": ("gamead", "baseline")}  # fmt: skip
     tests = {name: compare(runs[a], runs[b]) for name, (a, b) in comparisons.items()}
+    removals = {}
+    for variant in args.ablations:
+        seeds = [s for s in args.seeds if (args.models / f"{variant}-seed{s}" / "checkpoint.pt").is_file()]
+        for s in seeds:
+            path = args.models / f"{variant}-seed{s}" / "checkpoint.pt"
+            planner[(variant, s, chosen)] = derive(path, f"rs{chosen:g}", {"planner.risk_select": chosen}, args.out)
+        run_jobs([job(variant, s, chosen, f, args.test_seed, args.test_episodes, test_dir) for s in seeds
+                  for f in args.families], args.workers)  # fmt: skip
+        mine = {s: {f: episodes(test_dir, tag(variant, s, chosen), f, test_seeds) for f in args.families}
+                for s in seeds}  # fmt: skip
+        removals[variant] = compare(mine, {s: runs["gamead_rs"][s] for s in seeds}) | {"seeds": seeds}
     per_family = {f: compare({s: {f: runs["gamead_rs"][s][f]} for s in args.seeds},
                              {s: {f: runs["baseline"][s][f]} for s in args.seeds}) for f in args.families}  # fmt: skip
     seconds = time.perf_counter() - start
     result = {"command": "python " + " ".join(sys.argv), "seeds": args.seeds, "weights": args.weights,
               "families": args.families, "validation": {f"{w:g}": val_rows[w] for w in val_rows},
-              "chosen_weight": chosen, "test": tests, "test_per_family": per_family,
+              "chosen_weight": chosen, "test": tests, "test_per_family": per_family, "removals": removals,
               "wall_seconds": seconds}  # fmt: skip
     write_json(result, args.results.with_suffix(".json"))
     lines = ["# The risk-aware mode choice on the study's models (issue 12)", "",
@@ -214,6 +228,16 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {f} | {t['pairs']} | {t['collision']['a']:.1f} / {t['collision']['b']:.1f} | "
                      f"{ci(t['collision'])} | {ci(t['route_completion'])} | {mc['only_a']} / {mc['only_b']}, "
                      f"{mc['p']:.3g} |")  # fmt: skip
+    if removals:
+        lines += ["", "Each module removed, both with the choice (removal − GameAD; positive Δcol: the module pays for "
+                  "itself):", "", "| removed | training seeds | pairs | col % a / b | Δcol [95 % CI] | ΔDS [95 % CI] | "
+                  "ΔRC [95 % CI] | McNemar, p |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for variant, t in removals.items():
+            mc = t["mcnemar"]
+            lines.append(f"| {variant.removeprefix('no_').upper()} | {t['seeds']} | {t['pairs']} | "
+                         f"{t['collision']['a']:.1f} / {t['collision']['b']:.1f} | {ci(t['collision'])} | "
+                         f"{ci(t['driving_score'])} | {ci(t['route_completion'])} | {mc['only_a']} / {mc['only_b']}, "
+                         f"{mc['p']:.3g} |")  # fmt: skip
     with atomic_open(args.results.with_suffix(".md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
     print("\n".join(lines))
