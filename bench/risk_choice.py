@@ -98,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-seed", type=int, default=40_000)
     parser.add_argument("--test-episodes", type=int, default=100)
     parser.add_argument("--study", type=Path, required=True, help="the study's closed_loop/test directory")
+    parser.add_argument("--chosen", type=float, default=None,
+                        help="skip the validation and drive the test seeds with this weight (one chosen earlier, on "
+                        "validation, e.g. for a family left out then: the report says so)")  # fmt: skip
     parser.add_argument("--ablations", nargs="*", default=[],
                         help="GameAD-without-X models (e.g. no_spa) driven on the test seeds with the chosen weight, "
                         "at the training seeds they exist for, each paired with GameAD with the choice")  # fmt: skip
@@ -139,12 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         ]
 
     # 1. validation: GameAD at weight 0 and every candidate
+    weights = (0.0, *args.weights) if args.chosen is None else ()
     val_jobs = [job("gamead", s, w, f, args.val_seed, args.val_episodes, cl) for f in args.families
-                for s in args.seeds for w in (0.0, *args.weights)]  # fmt: skip
+                for s in args.seeds for w in weights]  # fmt: skip
     run_jobs(val_jobs, args.workers)
     val_seeds = range(args.val_seed, args.val_seed + args.val_episodes)
     val = {w: {s: {f: episodes(cl, tag("gamead", s, w), f, val_seeds) for f in args.families} for s in args.seeds}
-           for w in (0.0, *args.weights)}  # fmt: skip
+           for w in weights}  # fmt: skip
 
     def mean_of(runs: dict, key: str, scale: float) -> float:
         return float(
@@ -152,8 +156,14 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     val_rows = {w: {key: mean_of(val[w], key, scale) for key, _, scale in SCORES} for w in val}
-    allowed = [w for w in val if val_rows[w]["route_completion"] >= val_rows[0.0]["route_completion"] - 2.0]
-    chosen = min(allowed, key=lambda w: (val_rows[w]["collision"], -val_rows[w]["driving_score"]))
+    if args.chosen is None:
+        allowed = [w for w in val if val_rows[w]["route_completion"] >= val_rows[0.0]["route_completion"] - 2.0]
+        chosen = min(allowed, key=lambda w: (val_rows[w]["collision"], -val_rows[w]["driving_score"]))
+    else:
+        chosen = args.chosen
+        if chosen not in args.weights:
+            planner.update({(v, s, chosen): derive(ckpt[(v, s)], f"rs{chosen:g}", {"planner.risk_select": chosen},
+                                                   args.out) for v, s in ckpt})  # fmt: skip
     # 2. test: both variants at the chosen weight, paired with the study's weight-0 episodes
     test_seeds = range(args.test_seed, args.test_seed + args.test_episodes)
     if chosen:
@@ -206,8 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     for w, row in val_rows.items():
         lines.append(f"| {w:g} | {row['collision']:.1f} | {row['driving_score']:.1f} | "
                      f"{row['route_completion']:.1f} | {row['success']:.1f} |")  # fmt: skip
-    lines += ["", f"Rule: the lowest validation collision rate among the weights whose RC is at most 2 points below "
-              f"weight 0's, ties by DS. Chosen: **{chosen:g}**.", "",
+    rule = (f"Rule: the lowest validation collision rate among the weights whose RC is at most 2 points below weight "
+            f"0's, ties by DS. Chosen: **{chosen:g}**." if args.chosen is None else
+            f"No validation in this call: the weight **{chosen:g}** was given (`--chosen`).")  # fmt: skip
+    lines += ["", rule, "",
               f"## Test (episode seeds {args.test_seed}..{args.test_seed + args.test_episodes - 1}, the study's)", "",
               "| comparison (a − b) | pairs | col % a / b | Δcol [95 % CI] | ΔDS [95 % CI] | ΔRC [95 % CI] | "
               "ΔSR [95 % CI] | McNemar only a / only b, p |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
