@@ -149,6 +149,10 @@ class Family:
     def update_traffic(self, world: World) -> None:
         """Entries and exits of traffic after each keyframe (by default none)."""
 
+    def inside_junction(self, lane_index: tuple) -> bool:
+        """Whether a lane lies inside a junction with right-of-way rules (regulation.py; by default none does)."""
+        return False
+
 
 def _take_env_ego(world: World) -> tuple[np.ndarray, float, float]:
     """Remove highway-env's own controlled vehicle; return its position, heading and speed."""
@@ -185,6 +189,10 @@ class Intersection(Family):
     def update_traffic(self, world: World) -> None:
         world.env._clear_vehicles()
         world.env._spawn_vehicle(spawn_probability=world.config.spawn_probability)
+
+    def inside_junction(self, lane_index: tuple) -> bool:
+        """highway-env's junction lanes run from an inner entry node ("ir<i>") to an inner exit node ("il<j>")."""
+        return bool(lane_index) and lane_index[0].startswith("ir") and lane_index[1].startswith("il")
 
 
 RING_SPEED_LIMIT = 10.0

@@ -47,15 +47,38 @@ def yaw_to_he_heading(yaw: np.ndarray | float) -> np.ndarray:
 # --- traffic models ---------------------------------------------------------------------------------------------
 
 
-class TrafficIDM(IDMVehicle):
-    """highway-env's IDM/MOBIL vehicle, as a class of our own.
+class ForwardIDM(IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle that never drives backwards and stands still while it yields.
+
+    highway-env integrates the speed without a floor (Vehicle.MIN_SPEED is -40 m/s): an IDM vehicle that brakes hard
+    (behind a close leader, or when told to yield) overshoots to a negative speed and creeps backwards. And a vehicle
+    told to yield (RegulatedRoad sets its target speed to 0) gets, once at rest, IDM's free-road term
+    a (1 - (0 / v0)^delta) = +a, then the full braking of the zero target: it jitters back and forth at up to
+    ACC_MAX x dt. Here the speed is floored at 0 after every step (so a position never moves backwards), and with a
+    target speed of 0 the acceleration is at most 0 (a yielding vehicle brakes to a stop and stays there until it is
+    released).
+    """
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        acc = super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        if getattr(ego_vehicle, "target_speed", 1.0) <= 0.0:
+            return min(acc, 0.0)
+        return acc
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = max(float(self.speed), 0.0)
+
+
+class TrafficIDM(ForwardIDM):
+    """The traffic class of every family but the intersection's (a class of our own).
 
     highway-env's intersection environment overwrites IDM parameters on the class it spawns (jam distance 7 m,
     comfort accelerations 6 / -3 m/s^2); giving each family its own subclass keeps that from leaking into the others.
     """
 
 
-class IntersectionIDM(IDMVehicle):
+class IntersectionIDM(ForwardIDM):
     """The intersection family's traffic class (highway-env sets its IDM parameters at reset)."""
 
 

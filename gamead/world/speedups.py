@@ -139,14 +139,19 @@ def physics_step(road, dt: float) -> None:
     """Road.step (and RegulatedRoad's rule enforcement) with the pairwise collision scan pre-filtered.
 
     Pairs are checked in highway-env's order, and only those that pass the same spherical test RoadObject._is_colliding
-    starts with (centre distance <= mean diagonal + own speed * dt), so the outcome is the same as Road.step's.
+    starts with (centre distance <= mean diagonal + own speed * dt), so the outcome is the same as Road.step's. A road
+    with `junction_rules` (regulation.install_junction_rules) enforces those instead of RegulatedRoad's own.
     """
     from highway_env.road.regulation import RegulatedRoad
 
     if isinstance(road, RegulatedRoad):
         road.steps += 1
         if road.steps % int(1 / dt / road.REGULATION_FREQUENCY) == 0:
-            road.enforce_road_rules()
+            rules = getattr(road, "junction_rules", None)
+            if rules is not None:
+                rules(road)
+            else:
+                road.enforce_road_rules()
     for vehicle in road.vehicles:
         vehicle.step(dt)
     road.tick = getattr(road, "tick", 0) + 1

@@ -32,6 +32,7 @@ from gamead.world.highway import (
 )
 from gamead.world.labels import Snapshot, build_frame
 from gamead.world.maps import RoadGeometry, road_geometry
+from gamead.world.regulation import install_junction_rules
 from gamead.world.routes import Route, build_route
 from gamead.world.scene import render_cameras
 from gamead.world.speedups import install_fast_road, install_lane_grid, physics_step
@@ -113,6 +114,7 @@ class World:
         self.road = self.env.road
         install_lane_grid(self.road.network)
         install_fast_road(self.road)
+        install_junction_rules(self.road, self.family.inside_junction)
         self._next_track = 0
         self._place_ego(self.family.start(self))
         self.geometry = road_geometry(self.road.network)
