@@ -19,11 +19,12 @@ density); density 0 adds nothing at all, and the world is then exactly the one w
   the traffic change lane, or stop).
 - Pedestrians: walkers on the sidewalks (1.0-1.5 m/s, turning at a kerb's end; a quarter stand still) and crossers
   at crosswalks (one at each junction approach, plus mid-block ones). A crosser waits at the kerb, then crosses when
-  no vehicle (the ego included) would reach the crosswalk within its accepted gap and none stands on it: a careful
-  crosser (85 %) wants CAREFUL_GAP s, a careless one (15 %) only CARELESS_GAP s; once on the road it walks on at its
-  pace, stopping only while a vehicle's box (grown by 0.8 m) covers its next step, and on the far side it waits
-  again (8-25 s) before crossing back. That is how pedestrians react to the ego:
-  through the gap rule; sidewalk walkers ignore it.
+  no vehicle (the ego included) would reach the crosswalk within its accepted gap, none stands on it and none waits
+  for it (waits_for: that vehicle goes first): a careful crosser (85 %) wants CAREFUL_GAP s, a careless one (15 %)
+  only CARELESS_GAP s; once on the road it walks on at its pace, stopping while a vehicle's box (grown by
+  BLOCK_MARGIN) covers its next step and walking around that vehicle once it has stood still for DETOUR_AFTER s
+  (detour_around), and on the far side it waits again (8-25 s) before crossing back. That is how pedestrians react
+  to the ego: through the gap rule; sidewalk walkers ignore it.
 - Riders: bicycles (3-5 m/s) and motorcycles (5-8 m/s) along the lane's right edge (inside the lane, clear of a
   centred car), stopping for a crosser ahead of them, leaving at the kerb's end; new ones enter at kerb starts.
 
@@ -35,6 +36,7 @@ for the ego only), which keeps IDM's own pile-ups out of it.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -80,6 +82,20 @@ CARELESS_SHARE = 0.15
 """Share of crossers that are careless."""
 CROSSWALK_WIDTH = 3.0
 """Metres of crosswalk along the road."""
+BLOCK_MARGIN = 0.8
+"""A crosser does not step within this many metres of a vehicle's box."""
+STANDING_SPEED = 0.1
+"""A vehicle slower than this (m/s) stands still (for the crosser's detour and the waiting rule)."""
+DETOUR_AFTER = 1.0
+"""Seconds a crosser waits for a vehicle that stands still in its way before it walks around it."""
+DETOUR_MARGIN = 1.1
+"""Metres between a vehicle's box and a crosser walking around it."""
+FRONT_DETOUR_COST = 5.0
+"""Extra metres a way round in front of a vehicle counts (detour_around)."""
+WAITING_SPEED = 3.0
+"""A vehicle slower than this (m/s) that faces a crosswalk close by waits for it (waits_for)."""
+WAITING_REACH = 8.0
+"""Metres from a waiting vehicle's front to the crosswalk line within which crossers let it go first."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +232,11 @@ class Walker:
 
 @dataclasses.dataclass
 class Crosser:
-    """Waits at one end of a crosswalk, crosses when the gap rule allows (see the module docstring), waits again."""
+    """Waits at one end of a crosswalk, crosses when the gap rule allows (see the module docstring), waits again.
+
+    On the road it waits on the spot while a vehicle's grown box (BLOCK_MARGIN) covers its next step; once that
+    vehicle has stood still for DETOUR_AFTER s, it walks around it (`detour` waypoints, detour_around).
+    """
 
     ends: tuple[np.ndarray, np.ndarray]
     gap: float
@@ -224,6 +244,8 @@ class Crosser:
     wait: float
     crossing: bool = False
     at: int = 0
+    stuck: float = 0.0
+    detour: list[np.ndarray] = dataclasses.field(default_factory=list)
 
     def step(self, body: CrowdBody, crowd: Crowd, dt: float) -> None:
         if not self.crossing:
@@ -232,21 +254,29 @@ class Crosser:
             if self.wait <= 0.0 and gap_allows(self.ends, crowd.world.road.vehicles, self.gap):
                 self.crossing = True
             return
-        target = self.ends[1 - self.at]
+        goal = self.ends[1 - self.at]
+        target = self.detour[0] if self.detour else goal
         delta = target - body.position
         dist = float(np.linalg.norm(delta))
         body.heading = math.atan2(delta[1], delta[0])
         if dist <= self.speed * dt:
-            body.position = target.copy()
+            body.position, body.speed = target.copy(), self.speed
+            if self.detour:
+                self.detour.pop(0)
+                return
             body.speed, self.crossing, self.at = 0.0, False, 1 - self.at
             self.wait = float(crowd.rng.uniform(8.0, 25.0))
             return
         step = body.position + delta / dist * self.speed * dt
-        if blocked(step, crowd.world.road.vehicles):
-            body.speed = 0.0  # a vehicle stands right ahead: wait on the spot rather than walk into it
+        blocker = blocking(step, crowd.world.road.vehicles, origin=body.position)
+        if blocker is None:
+            body.position, body.speed, self.stuck = step, self.speed, 0.0
             return
-        body.position = step
-        body.speed = self.speed
+        body.speed = 0.0  # a vehicle right ahead: wait on the spot rather than walk into it ...
+        standing = abs(float(getattr(blocker, "speed", 0.0))) < STANDING_SPEED
+        self.stuck = self.stuck + dt if standing else 0.0
+        if self.stuck >= DETOUR_AFTER:  # ... unless it stands still: then walk around it
+            self.detour, self.stuck = detour_around(blocker, body.position, goal), 0.0
 
 
 @dataclasses.dataclass
@@ -274,20 +304,86 @@ class Rider:
         body.heading = self.kerb.heading
 
 
-def blocked(point: np.ndarray, vehicles: Sequence, margin: float = 0.8) -> bool:
+def blocked(point: np.ndarray, vehicles: Sequence, margin: float = BLOCK_MARGIN) -> bool:
     """True when some vehicle's box, grown by `margin` m, contains `point` (highway-env frame)."""
+    return blocking(point, vehicles, margin) is not None
+
+
+def blocking(point: np.ndarray, vehicles: Sequence, margin: float = BLOCK_MARGIN, origin: np.ndarray | None = None):
+    """The first vehicle whose box, grown by `margin` m, contains `point` (highway-env frame), or None.
+
+    A step from `origin` that is already inside a vehicle's grown box (the vehicle drove up to the walker) is
+    blocked by that vehicle only if it does not lead out of the box (its clearance does not grow).
+    """
     for v in vehicles:
-        rel = point - v.position
-        c, s = math.cos(v.heading), math.sin(v.heading)
-        along, across = rel[0] * c + rel[1] * s, -rel[0] * s + rel[1] * c
-        if abs(along) < v.LENGTH / 2 + margin and abs(across) < v.WIDTH / 2 + margin:
-            return True
-    return False
+        depth = _clearance(v, point)
+        if depth < margin and (origin is None or depth <= _clearance(v, origin)):
+            return v
+    return None
+
+
+def _clearance(vehicle, point: np.ndarray) -> float:
+    """How far (m) a point lies outside a vehicle's box along the box's axes: max(|along| - L/2, |across| - W/2)."""
+    along, across = _local(vehicle, point)
+    return max(abs(along) - vehicle.LENGTH / 2, abs(across) - vehicle.WIDTH / 2)
+
+
+def _local(vehicle, point: np.ndarray) -> tuple[float, float]:
+    """(along, across) of a point in a vehicle's box frame (along its heading; highway-env frame)."""
+    rel = point - vehicle.position
+    c, s = math.cos(vehicle.heading), math.sin(vehicle.heading)
+    return float(rel[0] * c + rel[1] * s), float(-rel[0] * s + rel[1] * c)
+
+
+def detour_around(vehicle, start: np.ndarray, goal: np.ndarray, margin: float = DETOUR_MARGIN) -> list[np.ndarray]:
+    """Waypoints (highway-env frame) from `start` around a vehicle's box grown by `margin` m, corner by corner, to
+    the first corner from which `goal` is in sight (the straight walk to it misses the box grown by BLOCK_MARGIN).
+
+    Of the two ways round, the shorter one, where a way that passes in front of the vehicle counts FRONT_DETOUR_COST
+    m more (walking behind a stopped car is what people do: it may drive off).
+    """
+    a, b = vehicle.LENGTH / 2 + margin, vehicle.WIDTH / 2 + margin
+    corners = [(a, b), (-a, b), (-a, -b), (a, -b)]  # (along, across), in order round the box
+    c, s = math.cos(vehicle.heading), math.sin(vehicle.heading)
+    world = lambda p: vehicle.position + p[0] * np.array([c, s]) + p[1] * np.array([-s, c])  # noqa: E731
+    p, q = _local(vehicle, start), _local(vehicle, goal)
+    angle = math.atan2(p[1] / b, p[0] / a)
+    best, best_cost = [], math.inf
+    for turn in (1, -1):
+        k = _next_corner(angle, turn)
+        way = [corners[k]]
+        for _ in range(3):
+            if _in_sight(vehicle, corners[k], q):
+                break
+            k = (k + turn) % 4
+            way.append(corners[k])
+        points = [p, *way, q]
+        cost = sum(math.dist(u, v) for u, v in itertools.pairwise(points))
+        cost += FRONT_DETOUR_COST * any(w[0] > 0.0 for w in way)
+        if cost < best_cost:
+            best, best_cost = [world(w) for w in way], cost
+    return best
+
+
+def _next_corner(angle: float, turn: int) -> int:
+    """Index of the first corner (at angles pi/4, 3pi/4, -3pi/4, -pi/4 of the normalised box) met turning from
+    `angle` counter-clockwise (turn 1) or clockwise (-1)."""
+    marks = np.array([0.25, 0.75, 1.25, 1.75]) * math.pi
+    rel = (turn * (marks - angle)) % (2.0 * math.pi)
+    return int(np.argmin(np.where(rel < 1e-9, 2.0 * math.pi, rel)))
+
+
+def _in_sight(vehicle, corner: tuple[float, float], goal: tuple[float, float], samples: int = 24) -> bool:
+    """The straight walk from a corner to the goal (both in the box frame) stays out of the BLOCK_MARGIN box."""
+    t = np.linspace(0.0, 1.0, samples + 1)[1:, None]
+    pts = np.asarray(corner) + t * (np.asarray(goal) - np.asarray(corner))
+    depth = np.maximum(np.abs(pts[:, 0]) - vehicle.LENGTH / 2, np.abs(pts[:, 1]) - vehicle.WIDTH / 2)
+    return bool((depth >= BLOCK_MARGIN).all())
 
 
 def gap_allows(ends: Sequence[np.ndarray], vehicles: Sequence, gap: float, reach: float = 60.0) -> bool:
-    """True when no vehicle stands within 2 m of the crosswalk line and none would cross it within `gap` seconds
-    (straight on at its speed; the line is extended by 2 m at both ends)."""
+    """True when no vehicle stands within 2 m of the crosswalk line, none waits for it (waits_for) and none would
+    cross it within `gap` seconds (straight on at its speed; the line is extended by 2 m at both ends)."""
     a, b = ends
     mid = 0.5 * (a + b)
     along = b - a
@@ -300,7 +396,7 @@ def gap_allows(ends: Sequence[np.ndarray], vehicles: Sequence, gap: float, reach
             continue
         offset = float(np.dot(rel, n))
         t_along = abs(float(np.dot(rel, u)))
-        if abs(offset) < 2.0 + v.LENGTH / 2 and t_along < length / 2 + 2.0:
+        if t_along < length / 2 + 2.0 and (abs(offset) < 2.0 + v.LENGTH / 2 or waits_for(v, offset, n)):
             return False
         closing = -float(np.dot(v.velocity, n)) * math.copysign(1.0, offset)
         if closing <= 0.1:
@@ -310,6 +406,18 @@ def gap_allows(ends: Sequence[np.ndarray], vehicles: Sequence, gap: float, reach
         if t < gap and abs(float(np.dot(hit, u))) < length / 2 + 2.0:
             return False
     return True
+
+
+def waits_for(vehicle, offset: float, normal: np.ndarray) -> bool:
+    """A vehicle waits for a crosswalk: slower than WAITING_SPEED, facing the crosswalk line and its front within
+    WAITING_REACH m of it (`offset`: its centre's signed distance from the line along `normal`). A crosser lets it
+    go first, or a stream of crossers could hold a car, and the traffic behind it, for the whole episode."""
+    if abs(float(getattr(vehicle, "speed", 0.0))) >= WAITING_SPEED:
+        return False
+    facing = -math.copysign(1.0, offset) * (
+        math.cos(vehicle.heading) * normal[0] + math.sin(vehicle.heading) * normal[1]
+    )
+    return facing > 0.7 and abs(offset) - vehicle.LENGTH / 2 < WAITING_REACH
 
 
 # --- the crowd ------------------------------------------------------------------------------------------------------

@@ -10,8 +10,9 @@ its choices are rolled out and the worse counts. A candidate's cost adds
 
     collision (box overlap, earliest first), the worst clearance shortfall (geometry.box_gap under 1 m), the maximum
     ego-agent risk exp(-TTC / tau) exp(-d / sigma) (geometry.pairwise_risk, the kernel of the paper's PRE), stalling
-    inside a conflict zone (a crossing or merging lane), minus progress, plus comfort (acceleration and its change)
-    and a lane-change cost.
+    inside a conflict zone (a crossing or merging lane, or a crosswalk: a car standing on it blocks its pedestrians,
+    whom the traffic ahead may be waiting for), minus progress, plus comfort (acceleration and its change) and a
+    lane-change cost.
 
 Candidates are rolled out cheapest-bound first and pruned once their roll-out-free cost cannot win (branch and
 bound, same choice as scoring all). The cheapest candidate's first 3 s become the plan (PLAN_STEPS waypoints in the
@@ -36,6 +37,7 @@ from gamead.types import EGO_WIDTH, KEYFRAME_DT
 from gamead.world.expert_geometry import (
     body_extents,
     conflict_zones,
+    crosswalk_zones,
     headings,
     idm_gap_acc,
     interaction,
@@ -75,8 +77,8 @@ class ExpertConfig:
         w_jerk: weight of the squared change of acceleration from the previous decision.
         w_lane_change: cost of switching the target lane.
         w_conflict: cost per horizon fraction of stalling (slow and not speeding up) with the ego's box on another
-            road's lane (a conflict zone: an
-            intersection box, a roundabout ring at the entry), where traffic arriving after the horizon would hit it.
+            road's lane (a conflict zone: an intersection box, a roundabout ring at the entry), where traffic arriving
+            after the horizon would hit it, or on a crosswalk (crowd.py), where it blocks the pedestrians.
         stall_speed: under this speed (m/s), a step whose acceleration is at most 0.5 m/s^2 is a stall.
         nudges: lateral offsets (m, to the left of the path) of the nudge candidates (at the three fastest target
             speeds), offered while a crowd body (crowd.py) stands within `nudge_look` m ahead and within reach of the
@@ -371,9 +373,13 @@ class Expert:
         )
 
     def _conflict(self, world: World, index: int) -> np.ndarray:
-        """(S,) 1.0 where the ego's box, centred on the path there, overlaps a lane of another road (cached)."""
+        """(S,) 1.0 where the ego's box, centred on the path there, overlaps a lane of another road or a crosswalk
+        (cached: the crosswalks of an episode do not move)."""
         if index not in self._conflicts:
-            self._conflicts[index] = conflict_zones(world, world.paths[index]).astype(np.float64)
+            path = world.paths[index]
+            walks = [c.outline for c in world.crowd.crosswalks] if world.crowd is not None else []
+            zones = conflict_zones(world, path) | crosswalk_zones(path, walks)
+            self._conflicts[index] = zones.astype(np.float64)
         return self._conflicts[index]
 
     def _lateral_slope(self, world: World, path: Route, s0: float) -> float:

@@ -1,7 +1,8 @@
 """The expert's trajectory pieces and interaction terms, as pure functions (expert.py composes them).
 
 Speed and lateral profiles of a candidate (the IDM gap term, the lateral Hermite blend of a lane change), headings
-along positions, the conflict zones of a lane route (where stalling blocks crossing or merging traffic), recording
+along positions, the conflict zones of a lane route (where stalling blocks crossing or merging traffic, or the
+pedestrians of a crosswalk), recording
 the rolled-out traffic, and the interaction of an ego trajectory with it: first collision, clearance shortfall and
 maximum risk (geometry.boxes_intersect, geometry.box_gap, geometry.pairwise_risk).
 """
@@ -67,18 +68,8 @@ def conflict_zones(world: World, path: Route, margin: float = 1.5) -> np.ndarray
     if not polygons:
         return out
     tree = STRtree(polygons)
-    tangent = path.tangent(path.s)
-    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
-    boxes = np.stack(
-        [
-            path.points[:, 0],
-            path.points[:, 1],
-            np.full(len(heading), EGO_LENGTH),
-            np.full(len(heading), EGO_WIDTH),
-            heading,
-        ],
-        -1,
-    )
+    boxes = _path_boxes(path)
+    heading = boxes[:, BevBoxIndex.YAW]
     corners = geometry.box_corners(boxes)  # (S, 4, 2)
     for i, c in enumerate(corners):
         for j in tree.query(Polygon(c), predicate="intersects"):
@@ -88,6 +79,32 @@ def conflict_zones(world: World, path: Route, margin: float = 1.5) -> np.ndarray
                 out[i] = True
                 break
     return out
+
+
+def crosswalk_zones(path: Route, outlines: Sequence[np.ndarray], margin: float = 0.3) -> np.ndarray:
+    """(S,) bool per path point: an ego box there (along the path) comes within `margin` m of a crosswalk.
+
+    `outlines` are the crosswalks' (4, 2) outlines in highway-env's frame (crowd.Crosswalk.outline). A vehicle that
+    stops on a crosswalk blocks the pedestrians on it, who may be what the traffic ahead of it waits for.
+    """
+    from shapely import STRtree
+    from shapely.geometry import Polygon
+
+    out = np.zeros(len(path.points), dtype=bool)
+    if not len(outlines):
+        return out
+    tree = STRtree([Polygon(o).buffer(margin) for o in outlines])
+    for i, c in enumerate(geometry.box_corners(_path_boxes(path))):
+        out[i] = len(tree.query(Polygon(c), predicate="intersects")) > 0
+    return out
+
+
+def _path_boxes(path: Route) -> np.ndarray:
+    """(S, 5) ego boxes centred on the path's points, along its tangent."""
+    tangent = path.tangent(path.s)
+    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+    n = len(heading)
+    return np.stack([path.points[:, 0], path.points[:, 1], np.full(n, EGO_LENGTH), np.full(n, EGO_WIDTH), heading], -1)
 
 
 def lateral_profile(ds: np.ndarray, offset: float, slope: float, speed: float, cfg: ExpertConfig) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from types import SimpleNamespace
 
@@ -49,18 +50,78 @@ def test_a_pedestrian_waits_at_the_kerb_while_the_ego_is_close_and_crosses_once_
     assert body.position[0] == pytest.approx(0.6) and body.speed == pytest.approx(1.2)
 
 
-def test_a_crossing_pedestrian_stops_rather_than_walk_into_a_standing_vehicle():
+def _across_the_crosswalk(speed: float) -> SimpleNamespace:
+    """A car across the crossing of _crosser, 3 m from its start, pointing along the road (+y)."""
+    return SimpleNamespace(position=np.array([3.0, 0.0]), heading=math.pi / 2, LENGTH=4.0, WIDTH=1.8, speed=speed)
+
+
+def test_a_crossing_pedestrian_waits_for_a_moving_vehicle_rather_than_walk_into_it():
     motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
     motion.crossing = True
-    stub.world.road.vehicles = [
-        SimpleNamespace(position=np.array([3.0, 0.0]), heading=math.pi / 2, LENGTH=4.0, WIDTH=1.8)
-    ]
+    stub.world.road.vehicles = [_across_the_crosswalk(speed=0.5)]  # creeping: the crosser waits
     for _ in range(40):
         motion.step(body, stub, 0.1)
-    assert body.position[0] < 3.0 - 0.9 - 0.8 + 0.2 and body.speed == 0.0
+    assert body.position[0] < 3.0 - 0.9 - 0.8 + 0.2 and body.speed == 0.0 and not motion.detour
     stub.world.road.vehicles = []
     motion.step(body, stub, 0.1)
     assert body.speed == pytest.approx(1.2)
+
+
+def test_a_crossing_pedestrian_walks_around_a_vehicle_that_stands_in_its_way():
+    """A car standing still on the crosswalk (city seeds 20036, 21002: the ego, waiting for the junction, with its
+    rear on the crosswalk): the crosser waits DETOUR_AFTER s, then walks round behind it, never closer than
+    BLOCK_MARGIN to its box, and reaches the far side."""
+    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion.crossing = True
+    car = _across_the_crosswalk(speed=0.0)
+    stub.world.road.vehicles = [car]
+    path = []
+    for _ in range(200):
+        motion.step(body, stub, 0.1)
+        path.append(body.position.copy())
+        if not motion.crossing:
+            break
+    assert not motion.crossing and np.allclose(body.position, motion.ends[1])  # arrived, waiting to cross back
+    clearance = [crowd_lib._clearance(car, p) for p in path]
+    assert min(clearance) >= crowd_lib.BLOCK_MARGIN - 1e-9
+    along = [crowd_lib._local(car, p)[0] for p in path]
+    assert min(along) < -car.LENGTH / 2  # behind the car (it may drive off forwards)
+    stalled = sum(np.allclose(a, b) for a, b in itertools.pairwise(path))
+    assert crowd_lib.DETOUR_AFTER / 0.1 - 1 <= stalled <= crowd_lib.DETOUR_AFTER / 0.1 + 1
+    # without the detour the crosser would wait as long as the car stands (the deadlock of those seeds)
+    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion.crossing = True
+    stub.world.road.vehicles = [car]
+    for _ in range(200):
+        if crowd_lib.blocking(body.position + np.array([0.12, 0.0]), [car]) is not None:
+            break
+        motion.step(body, stub, 0.1)
+    assert body.position[0] < 3.0 - 0.9 - 0.8 + 0.2
+
+
+def test_a_crosser_a_vehicle_drove_up_to_steps_out_of_its_box():
+    """A car stopped with its grown box over the crosser (IDM traffic does not collide with the crowd): steps that
+    lead out of the box are allowed, steps deeper into it are not."""
+    car = _across_the_crosswalk(speed=0.0)
+    inside = np.array([3.0 - 0.9 - 0.4, 0.0])  # 0.4 m from the box, inside its 0.8 m margin
+    assert crowd_lib.blocking(inside + np.array([0.1, 0.0]), [car], origin=inside) is car  # deeper
+    assert crowd_lib.blocking(inside - np.array([0.1, 0.0]), [car], origin=inside) is None  # out
+    assert crowd_lib.blocking(inside - np.array([0.1, 0.0]), [car]) is car  # without an origin: blocked
+
+
+def test_crossers_let_a_vehicle_waiting_for_the_crosswalk_go_first():
+    """A stream of crossers could hold a car (and everyone behind it) for a whole episode (city seeds 21001, 21005):
+    a car standing (slower than WAITING_SPEED) before the crosswalk and facing it goes first."""
+    ends = (np.array([0.0, 0.0]), np.array([10.0, 0.0]))
+
+    def car(y: float, heading: float, speed: float) -> SimpleNamespace:
+        return SimpleNamespace(position=np.array([5.0, y]), velocity=np.array([0.0, speed * math.sin(heading)]),
+                               heading=heading, LENGTH=4.0, WIDTH=1.8, speed=speed)  # fmt: skip
+
+    assert not crowd_lib.gap_allows(ends, [car(-7.0, math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # waiting
+    assert not crowd_lib.gap_allows(ends, [car(-7.0, math.pi / 2, 2.0)], crowd_lib.CARELESS_GAP)  # creeping up
+    assert crowd_lib.gap_allows(ends, [car(-7.0, -math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # facing away
+    assert crowd_lib.gap_allows(ends, [car(-13.0, math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # 11 m off
 
 
 def test_a_careless_pedestrian_accepts_a_gap_a_careful_one_does_not():
@@ -250,3 +311,93 @@ def test_the_city_renders_sidewalks_zebra_stripes_and_class_colours(city):
     plain_frame = plain.reset(3)
     bare = render_scene(plain_frame, plain.geometry, plain.config)
     assert not bare.sidewalk_polygons and not bare.paint_polygons
+
+
+def _car_waiting_for_a_crosser(ego_waiting: bool) -> tuple[World, crowd_lib.CrowdBody]:
+    """City seed 20036, built by hand. The ego turns left at the junction; a car inside the junction, bound for the
+    ego's arm (across the ego's turn), waits for a crosser on the crosswalk at the end of the ego's approach (it is in
+    the car's exit lane). `ego_waiting`: the ego already stands at the junction with its rear on the crosswalk and
+    the crosser, walking towards the ego's lane, has reached it: the ego's box covers the crosser's next step, so
+    the crosser waits for the ego, the car for the crosser, the ego for the car. Otherwise the ego comes from its
+    start and the crosser stands."""
+    from gamead.sim.closed_loop import ego_follower
+    from gamead.world.highway import IntersectionIDM
+
+    config = family_config("city", density=0.0, spawn_probability=0.0, episode_keyframes=40)
+    world = World(config, ego_follower("pid"))  # the validation's ego
+    world.reset(21001)
+    assert world.route.lanes[:2] == [("o0", "ir0", 0), ("ir0", "il1", 0)]  # left, across the car's lane
+    road = world.road
+    road.vehicles = [world.ego]
+    if ego_waiting:
+        world.ego.position, world.ego.speed = np.array([2.0, 11.2]), 0.0  # its rear at y = 13.65
+        world.ego.on_state_update()
+    ends = (np.array([-5.3, 13.0]), np.array([5.3, 13.0]))
+    world.crowd.crosswalks.append(crowd_lib.Crosswalk(ends, CROSSWALK))
+    car = IntersectionIDM.make_on_lane(road, ("ir2", "il0", 0), longitudinal=17.0, speed=0.0)  # at y = 6
+    car.plan_route_to("o0")
+    car.target_speed = 10.0
+    road.vehicles.append(car)
+    start = np.array([0.3, 13.0]) if ego_waiting else np.array([-2.5, 13.0])
+    body = crowd_lib.CrowdBody(road, start, 0.0, PED, (0.73, 0.67, 1.77), traffic_sees=True)
+    if ego_waiting:
+        body.motion = crowd_lib.Crosser(ends, gap=0.0, speed=1.3, wait=0.0, crossing=True, at=0)
+    world.crowd.bodies.append(body)
+    road.objects.append(body)
+    for v in (car, body):
+        world._register(v)
+    return world, body
+
+
+CROSSWALK = np.array([[-4.0, 11.5], [-4.0, 14.5], [4.0, 14.5], [4.0, 11.5]])
+"""The crosswalk of _car_waiting_for_a_crosser: across the ego's approach, 0.5-3.5 m before its end (y = 11)."""
+
+
+def _drive_expert(world: World, keyframes: int) -> int | None:
+    """Let the expert drive; the keyframe at which the ego has turned into its exit (or None)."""
+    expert = E.Expert()
+    expert.reset(world)
+    for k in range(keyframes):
+        world.step(expert.plan(world))
+        assert not world.collided
+        if world.ego.lane_index[:2] == ("il1", "o1"):
+            return k + 1
+    return None
+
+
+def _no_crosswalk_zones(monkeypatch) -> None:
+    monkeypatch.setattr(E, "crosswalk_zones", lambda path, outlines: np.zeros(len(path.points), dtype=bool))
+
+
+@pytest.mark.parametrize(("ego_y", "on_crosswalk"), [(16.0, True), (20.0, False)])
+def test_standing_on_a_crosswalk_is_stalling_in_a_conflict_zone(monkeypatch, ego_y, on_crosswalk):
+    """The expert keeps crosswalks clear: a candidate that stands with its box on one (front at y 13.55, the
+    crosswalk spans 11.5-14.5, the junction's conflict zone begins at 12.5) pays the conflict-stall cost, as in a
+    junction; one that stands before it (front at 17.55) does not. Without crosswalk zones neither pays."""
+    world, _ = _car_waiting_for_a_crosser(ego_waiting=False)
+    world.ego.position, world.ego.speed = np.array([2.0, ego_y]), 0.0
+    world.ego.on_state_update()
+    zone = E.crosswalk_zones(world.paths[0], [CROSSWALK])
+    path = world.paths[0]
+    s_ego = path.project(world.ego.position)[0]
+    assert zone[np.abs(path.s - s_ego) < 0.5].all() == on_crosswalk
+    assert not zone[path.s < s_ego - 10.0].any()
+    expert = E.Expert()
+    expert.reset(world)
+    stand = expert._candidate(world, 0, 0.0, 0.0, expert.config.comfort_dec, None)
+    assert (stand.stall_in_conflict == 1.0) == on_crosswalk and (stand.stall_in_conflict == 0.0) != on_crosswalk
+    _no_crosswalk_zones(monkeypatch)
+    expert.reset(world)
+    assert expert._candidate(world, 0, 0.0, 0.0, expert.config.comfort_dec, None).stall_in_conflict == 0.0
+
+
+def test_the_three_way_wait_resolves_when_the_crosser_walks_around_the_ego(monkeypatch):
+    _no_crosswalk_zones(monkeypatch)  # (zones or not: the ego already stands on the crosswalk)
+    world, body = _car_waiting_for_a_crosser(ego_waiting=True)
+    assert crowd_lib.blocking(body.position + np.array([0.1, 0.0]), world.road.vehicles) is world.ego
+    assert _drive_expert(world, 24) is not None  # about 12 s: the crosser's detour, the car, then the ego's turn
+    # a crosser that waits as long as the ego stands: nobody moves again
+    monkeypatch.setattr(crowd_lib, "DETOUR_AFTER", math.inf)
+    world, body = _car_waiting_for_a_crosser(ego_waiting=True)
+    assert _drive_expert(world, 24) is None
+    assert body.motion.crossing and body.speed == 0.0 and np.allclose(body.position, [0.3, 13.0])
