@@ -217,10 +217,16 @@ class Expert:
 
         The roll-outs are exact for the ego that follows a candidate, so this keeps a plan that was safe for the
         whole horizon available; without it every candidate of the next decision may start too late to be safe.
+        An ego that does not follow its plan exactly (the PID ego lags or runs ahead by up to 2 m) is where it is,
+        not where the plan put it: the remaining trajectory is moved to start at the ego's position and speed, or it
+        would be judged from a place the ego is not (a continuation 2 m behind the ego looks clear of the car the
+        ego is about to hit).
         """
         cfg = self.config
         k = cfg.per_keyframe
-        tail = previous.states[k:]
+        tail = previous.states[k:].copy()
+        tail[:, :2] += world.ego.position - tail[0, :2]
+        tail[0, 3] = max(float(world.ego.speed), 0.0)
         x, y, heading, speed = tail[-1]
         extra = []
         for _ in range(k):

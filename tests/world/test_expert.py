@@ -207,3 +207,21 @@ def test_continuation_starts_where_the_ego_is():
     np.testing.assert_allclose(cont.states[0, :2], world.ego.position, atol=1e-6)
     assert cont.states.shape == expert.previous.states.shape
     assert np.all(np.diff(cont.states[-CFG.per_keyframe - 1 :, 3]) <= 1e-12)  # the appended tail brakes
+
+
+def test_the_continuation_starts_where_the_ego_is_not_where_the_plan_put_it():
+    """The PID ego runs up to 2-5 m ahead of its plan (highway seeds 20006, 20021, 20033): a continuation judged from
+    the plan's position looked clear of the car the ego then hit."""
+    world = _world("highway")
+    expert = E.Expert()
+    expert.reset(world)
+    world.step(expert.plan(world))
+    ahead = 2.0 * np.array([math.cos(world.ego.heading), math.sin(world.ego.heading)])
+    world.ego.position = world.ego.position + ahead  # where a lagging plan leaves a faster ego
+    world.ego.speed += 2.0
+    cont = expert._continuation(world, expert.previous)
+    np.testing.assert_allclose(cont.states[0, :2], world.ego.position, atol=1e-9)
+    assert cont.states[0, 3] == pytest.approx(world.ego.speed)
+    planned = expert.previous.states[CFG.per_keyframe :, :2]
+    np.testing.assert_allclose(cont.states[: len(planned), :2] - planned, np.broadcast_to(ahead, planned.shape),
+                               atol=1e-9)  # fmt: skip
