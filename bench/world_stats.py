@@ -231,8 +231,11 @@ NOTES = """## Notes
 - Timings are wall seconds on 2 shared CPU cores while other jobs ran: the same density-0 intersection world took
   0.195 s/kf at load 0.7 and 0.49-0.54 s/kf at load 4, so single-family numbers from different times cannot be
   compared. Compare within a row of the paired table, or within the interleaved table.
-- The four highway-env families at density 0 produce frames identical to commit 9ab801d (checked for 12-keyframe
-  expert episodes of every family); their crowd-free validation here uses the current expert.
+- The four highway-env families at density 0 produced frames identical to commit 9ab801d (checked for 12-keyframe
+  expert episodes of every family) until commit a18326f: since then IDM traffic never drives backwards or jitters
+  while it yields (highway.ForwardIDM), the junction's right of way is regulation.JunctionRules (intersection,
+  city), and the expert's continuation candidate starts at the ego's own state (8e6d42c), so every family's traffic
+  and expert differ from 9ab801d.
 - Validation: `gamead closed-loop --planner expert --family F --episodes 100 --ego pid --seed 20000 --out
   results/world_validation` (city in two shards); raw episodes beside the summaries.
 """
