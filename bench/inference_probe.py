@@ -81,6 +81,18 @@ def derive(checkpoint: Path, name: str, changes: dict, out: Path) -> Path:
     return target
 
 
+def run_jobs(jobs: list[list[str]], workers: int) -> None:
+    """Run the closed-loop commands, `workers` at a time (each resumes its own episodes)."""
+    running: list[subprocess.Popen] = []
+    for job in jobs:
+        while len(running) >= workers:
+            running = [p for p in running if p.poll() is None]
+            time.sleep(0.5)
+        running.append(subprocess.Popen(job, stdout=subprocess.DEVNULL))
+    for proc in running:
+        proc.wait()
+
+
 def main(argv: list[str] | None = None) -> int:
     from gamead.sim.closed_loop import ClosedLoopConfig, finished_episodes
 
@@ -106,14 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [[sys.executable, "-m", "gamead", "closed-loop", "--planner", str(path), "--family", args.family,
              "--episodes", str(args.episodes), "--seed", str(args.seed), "--ego", "pid", "--out",
              str(args.out / "closed_loop")] for path in runs.values()]  # fmt: skip
-    running: list[subprocess.Popen] = []
-    for job in jobs:
-        while len(running) >= args.workers:
-            running = [p for p in running if p.poll() is None]
-            time.sleep(0.5)
-        running.append(subprocess.Popen(job, stdout=subprocess.DEVNULL))
-    for proc in running:
-        proc.wait()
+    run_jobs(jobs, args.workers)
     seconds = time.perf_counter() - start
     episodes = {key: finished_episodes(ClosedLoopConfig(planner=str(path), family=args.family,
                                                         out=str(args.out / "closed_loop"), episodes=args.episodes,

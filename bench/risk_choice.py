@@ -23,7 +23,6 @@ Run from a checkout of the study's code (docs/study.md):
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference_probe import derive
+from inference_probe import derive, run_jobs
 
 from gamead.io import atomic_open, write_json
 from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
@@ -44,18 +43,6 @@ SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_c
 def tag(variant: str, seed: int, weight: float) -> str:
     """The planner tag of a model at a weight (the derived checkpoint's run directory name)."""
     return f"{variant}-seed{seed}" if not weight else f"{variant}-seed{seed}__rs{weight:g}"
-
-
-def run_jobs(jobs: list[list[str]], workers: int) -> None:
-    """Run the closed-loop commands, `workers` at a time (each resumes its own episodes)."""
-    running: list[subprocess.Popen] = []
-    for job in jobs:
-        while len(running) >= workers:
-            running = [p for p in running if p.poll() is None]
-            time.sleep(0.5)
-        running.append(subprocess.Popen(job, stdout=subprocess.DEVNULL))
-    for proc in running:
-        proc.wait()
 
 
 def episodes(directory: Path, planner: str, family: str, seeds: range) -> dict[int, dict]:

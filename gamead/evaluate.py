@@ -157,9 +157,7 @@ def evaluate(
     if model.planner is None:
         raise ValueError(f"{ckpt}: a stage-1 (perception-only) camera checkpoint has no planner; evaluate stage 2")
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
-    if risk_select is not None:
-        if not risk_select >= 0:
-            raise ValueError(f"--risk-select: expected a weight >= 0 (0 = off), got {risk_select}")
+    if risk_select is not None:  # PlannerConfig refuses a negative or NaN weight
         model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model = place_model(model, cfg, device)
