@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import subprocess
 import sys
 import time
@@ -59,9 +60,14 @@ def parse_override(text: str) -> tuple[str, dict]:
 
 
 def derive(checkpoint: Path, name: str, changes: dict, out: Path) -> Path:
-    """A copy of the checkpoint whose module configs have the changes (weights untouched)."""
+    """A copy of the checkpoint whose module configs have the changes (weights untouched). An existing copy is reused
+    only when its `derived.json` names the same source bytes (sha256) and changes; otherwise it is written again."""
+    from gamead.sim.planners import file_sha256
+
     target = out / "models" / f"{checkpoint.parent.name}__{name}" / "checkpoint.pt"
-    if target.is_file():
+    made_from = {"source": str(checkpoint), "sha256": file_sha256(checkpoint), "changes": changes}
+    record = target.parent / "derived.json"
+    if target.is_file() and record.is_file() and json.loads(record.read_text()) == made_from:
         return target
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)
     cfg = copy.deepcopy(state["config"])
@@ -78,6 +84,7 @@ def derive(checkpoint: Path, name: str, changes: dict, out: Path) -> Path:
     tmp = target.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(target)
+    write_json(made_from, record)
     return target
 
 
