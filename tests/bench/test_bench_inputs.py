@@ -1,8 +1,11 @@
-"""The bench scripts that take user input answer bad input as the CLI does: one line naming the flag, exit 2."""
+"""The bench scripts that take user input answer bad input as the CLI does: one line naming the flag, exit 2.
+
+Each script runs as `__main__` in this process (runpy, its own argv), which is what `python bench/x.py` does without
+paying a fresh interpreter and torch import per case."""
 
 from __future__ import annotations
 
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -12,10 +15,13 @@ BENCH = Path(__file__).resolve().parents[2] / "bench"
 PROBE = ["--checkpoints", "{tmp}/none.pt", "--family", "merge"]
 
 
-def _run(script: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(BENCH / script), *args], capture_output=True, text=True, timeout=120, check=False
-    )
+def _run(monkeypatch, script: str, *args: str) -> int:
+    path = BENCH / script
+    monkeypatch.setattr(sys, "argv", [str(path), *args])
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the scripts put bench/ on sys.path
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_path(str(path), run_name="__main__")
+    return stop.value.code
 
 
 @pytest.mark.parametrize(
@@ -26,10 +32,12 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess:
         ("risk_choice.py", ["--models", "{tmp}", "--study", "{tmp}"], "--models"),
     ],
 )
-def test_bad_input_is_one_line_and_exit_2(tmp_path, script, args, names):
+def test_bad_input_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, script, args, names):
     args = [a.format(tmp=tmp_path) for a in args]
-    done = _run(script, *args, "--out", str(tmp_path / "out"), "--results", str(tmp_path / "res"))
-    assert done.returncode == 2, done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and names in lines[0] and "Traceback" not in done.stderr
+    code = _run(monkeypatch, script, *args, "--out", str(tmp_path / "out"), "--results", str(tmp_path / "res"))
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and names in lines[0] and "Traceback" not in err
+    assert lines[0].startswith(f"{script}: error: ")
     assert not (tmp_path / "res.md").exists()
