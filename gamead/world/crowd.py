@@ -459,6 +459,18 @@ class Crosswalk:
     outline: np.ndarray
 
 
+STANDING_CLEARANCE = 8.0
+"""Metres kept free of parked vehicles and roadside works at each end of a kerb (the junction mouths)."""
+
+
+def _standing_span(kerb: Kerb) -> tuple[float, float] | None:
+    """The part of the kerb's populated span where bodies may stand (parked vehicles, roadside works): the span less
+    STANDING_CLEARANCE at each end of the kerb; None when nothing is left."""
+    lo, hi = kerb.populated
+    lo, hi = max(lo, STANDING_CLEARANCE), min(hi, kerb.length - STANDING_CLEARANCE)
+    return (lo, hi) if hi > lo else None
+
+
 class Crowd:
     """The crowd bodies of one episode and what the renderer and the map need of them (sidewalks, crosswalks)."""
 
@@ -548,10 +560,10 @@ class Crowd:
         self.sidewalks.append(np.array(walk))
 
     def _parked(self, kerb: Kerb) -> None:
-        lo, hi = kerb.populated
-        lo, hi = max(lo, 8.0), min(hi, kerb.length - 8.0)
-        if hi <= lo:
+        span = _standing_span(kerb)
+        if span is None:
             return
+        lo, hi = span
         classes, shares = zip(*PARKED_MIX, strict=True)
         for s in np.sort(self.rng.uniform(lo, hi, self._count(self.mix.parked, hi - lo))):
             cls = int(self.rng.choice(classes, p=np.asarray(shares) / sum(shares)))
@@ -570,10 +582,10 @@ class Crowd:
     def _roadside_works(self, kerb: Kerb) -> None:
         """Rows of barriers (long side along the kerb) at the parking band's outer edge, cones in front of every other
         one; a row that would touch another body or a crosswalk end is left out."""
-        lo, hi = kerb.populated
-        lo, hi = max(lo, 8.0), min(hi, kerb.length - 8.0)
-        if hi <= lo:
+        span = _standing_span(kerb)
+        if span is None:
             return
+        lo, hi = span
         pitch = CLASS_SIZE[_C["barrier"]][1] + 0.1
         for s0 in self.rng.uniform(lo, hi, self._count(self.mix.roadside_works, hi - lo)):
             row = float(s0) + pitch * np.arange(int(self.rng.integers(4, 9)))
