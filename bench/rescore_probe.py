@@ -42,15 +42,19 @@ COLUMNS = ("modes_colliding", "safe_option", "top_raw_collides", "chosen_collide
            "all_flagged", "motion_ade")  # fmt: skip
 
 
-def frame_rows(ckpt: str, data: str, scenes: list[str]) -> dict[str, np.ndarray]:
+def frame_rows(ckpt: str, data: str, scenes: list[str], motion_modes: int = 1) -> dict[str, np.ndarray]:
     """Per held-out frame: the GT collision of each command mode (F, M), the flags (F, M), the raw and chosen mode
-    indices (F,), and per frame the near agents' ADE sum and count (F, 2)."""
+    indices (F,), and per frame the near agents' ADE sum and count (F, 2). `motion_modes`: the planner's
+    rescore_motion_modes (how many of each agent's most likely motion modes rescoring checks)."""
+    import dataclasses
+
     from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import run_model
     from gamead.metrics.planning import PlanningMetricParams, collisions
     from gamead.planning.motion_planner import NUM_COMMANDS, plan_collisions
 
     model = model_from_checkpoint(ckpt)[0]
+    model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore_motion_modes=motion_modes)
     cfg, params = model.planner.cfg, PlanningMetricParams()
     rows: dict[str, list] = {"gt": [], "flag": [], "raw": [], "chosen": [], "ade": []}
 
@@ -125,11 +129,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoints", nargs="+", required=True)
     parser.add_argument("--first-index", type=int, default=64, help="scenes <family>-<index> with index >= this")
     parser.add_argument("--scenes-per-family", type=int, default=8)
+    parser.add_argument(
+        "--motion-modes",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="rescore_motion_modes settings to run (each agent's most likely motion modes checked)",
+    )
     parser.add_argument("--out", required=True, help="writes OUT.json and OUT.md")
     args = parser.parse_args(argv)
     missing = [c for c in args.checkpoints if not Path(c).is_file()]
-    if missing:
-        print(f"rescore_probe.py: error: --checkpoints: no such file {missing[0]}", file=sys.stderr)
+    if missing or min(args.motion_modes) < 1:
+        problem = f"--checkpoints: no such file {missing[0]}" if missing else "--motion-modes: expected values >= 1"
+        print(f"rescore_probe.py: error: {problem}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
     start = time.perf_counter()
@@ -138,13 +150,15 @@ def main(argv: list[str] | None = None) -> int:
     picked = {f: [s for s in scenes if s.rsplit("-", 1)[0] == f and int(s.rsplit("-", 1)[1]) >= args.first_index]
               for f in families}  # fmt: skip
     rows: dict[str, dict[str, dict[str, float]]] = {}
-    for ckpt in args.checkpoints:
-        name = Path(ckpt).parent.name
-        per = {f: frame_rows(ckpt, args.data, picked[f][: args.scenes_per_family]) for f in families}
+    runs = [(c, k) for k in args.motion_modes for c in args.checkpoints]
+    for ckpt, k in runs:
+        name = Path(ckpt).parent.name + ("" if args.motion_modes == [1] else f" (K = {k})")
+        per = {f: frame_rows(ckpt, args.data, picked[f][: args.scenes_per_family], k) for f in families}
         rows[name] = {f: summarise(per[f]) for f in families}
-        rows[name]["all"] = summarise({k: np.concatenate([per[f][k] for f in families]) for k in per[families[0]]})
+        rows[name]["all"] = summarise({key: np.concatenate([per[f][key] for f in families]) for key in per[families[0]]})
     result = {"checkpoints": args.checkpoints, "data": args.data, "first_index": args.first_index,
-              "scenes_per_family": args.scenes_per_family, "rows": rows, "command": "python " + " ".join(sys.argv),
+              "scenes_per_family": args.scenes_per_family, "motion_modes": args.motion_modes, "rows": rows,
+              "command": "python " + " ".join(sys.argv),
               "seconds": time.perf_counter() - start, "commit": code_commit()}  # fmt: skip
     out = Path(args.out)
     write_json(result, out.with_suffix(".json"))
@@ -152,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
              f"Scenes {args.scenes_per_family} per family from index {args.first_index}, frames with a full 3 s GT "
              f"future, rescoring on. Commit `{result['commit']}`, command: `{result['command']}` "
              f"({result['seconds']:.0f} s, one thread). Collisions are "
-             "against the GT future boxes; flags are rescoring's (predicted motion). Shares in %; ADE in m.", "",
+             "against the GT future boxes; flags are rescoring's (predicted motion; K: each agent's most likely "
+             "motion modes checked, 1 = SparseDrive's rule). Shares in %; ADE in m.", "",
              "| family | model | frames | modes colliding (of 6) | safe option | top raw collides | chosen collides | "
              "flag recall | flag precision | all flagged | motion ADE |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip

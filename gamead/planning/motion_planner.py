@@ -622,26 +622,34 @@ def worst_case_risk(plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTo
 def plan_collisions(
     plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTokens, cfg: PlannerConfig
 ) -> torch.Tensor:
-    """(B, modes) bool: whether each plan's ego box meets a confident agent along its most likely motion."""
+    """(B, modes) bool: whether each plan's ego box meets a confident agent along one of its cfg.rescore_motion_modes
+    most likely motions (1: the most likely only, SparseDrive's rule)."""
     b, m, t, _ = plans.shape
     heading = geometry.trajectory_headings(plans)  # (B, modes, T)
     shift = cfg.ego_forward_shift * torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # (B, modes, T, 2)
     size = plans.new_tensor([RESCORE_EGO_LENGTH, RESCORE_EGO_WIDTH]) * cfg.ego_box_scale
     ego = torch.cat([plans + shift, size.expand(b, m, t, 2), heading[..., None]], -1)  # (B, modes, T, 5)
-    agents = agent_boxes_along_motion(pred, tokens, t)  # (B, N, T, 5)
-    hit = geometry.boxes_intersect(ego[:, :, None], agents[:, None])  # (B, modes, N, T)
+    agents = agent_boxes_along_motion(pred, tokens, t, cfg.rescore_motion_modes)  # (B, N, K, T, 5)
+    hit = geometry.boxes_intersect(ego[:, :, None, None], agents[:, None])  # (B, modes, N, K, T)
     valid = tokens.agent_mask & (tokens.agent_confidence >= cfg.rescore_confidence)  # (B, N)
-    return (hit & valid[:, None, :, None]).any(-1).any(-1)
+    return (hit.flatten(3) & valid[:, None, :, None]).any(-1).any(-1)
 
 
-def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps: int) -> torch.Tensor:
-    """(B, N, steps, 5) BEV boxes of each agent along its most likely motion mode (heading from the motion)."""
+def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps: int, modes: int = 1) -> torch.Tensor:
+    """(B, N, K, steps, 5) BEV boxes of each agent along its K = min(modes, A) most likely motion modes (heading from
+    the motion), the most likely first; an agent without motion modes stands (K = 1, at its position)."""
     b, n, a, tm, _ = pred.motion.shape
-    best = pred.motion_score.argmax(-1) if a else torch.zeros(b, n, dtype=torch.long, device=pred.motion.device)
-    idx = best[:, :, None, None, None].expand(-1, -1, 1, tm, 2)  # (B, N, 1, Tm, 2)
-    traj = pred.motion.detach().gather(2, idx)[:, :, 0, :steps]  # (B, N, T, 2)
-    pose = _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None]  # (B, N, 1, 3)
-    local = geometry.to_frame(traj, pose)  # (B, N, T, 2) in the agent's frame at t = 0
-    yaw = tokens.agent_yaw[..., None] + geometry.trajectory_headings(local)  # (B, N, T)
-    size = tokens.agent_size[:, :, None].expand(-1, -1, traj.shape[2], -1)  # (B, N, T, 2)
+    if a:
+        k = min(modes, a)
+        score = pred.motion_score
+        best = score.argmax(-1, keepdim=True) if k == 1 else score.topk(k, dim=-1).indices  # (B, N, K)
+        idx = best[..., None, None].expand(-1, -1, -1, tm, 2)  # (B, N, K, Tm, 2)
+        traj = pred.motion.detach().gather(2, idx)[:, :, :, :steps]  # (B, N, K, T, 2)
+    else:
+        k = 1
+        traj = tokens.agent_pos[:, :, None, None].expand(b, n, 1, steps, 2)
+    pose = _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None, None]  # (B, N, 1, 1, 3)
+    local = geometry.to_frame(traj, pose)  # (B, N, K, T, 2) in the agent's frame at t = 0
+    yaw = tokens.agent_yaw[:, :, None, None] + geometry.trajectory_headings(local)  # (B, N, K, T)
+    size = tokens.agent_size[:, :, None, None].expand(-1, -1, k, traj.shape[3], -1)  # (B, N, K, T, 2)
     return torch.cat([traj, size, yaw[..., None]], -1)

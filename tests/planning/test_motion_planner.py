@@ -264,3 +264,24 @@ def test_plan_queries_attend_to_the_ego_history_only() -> None:
     _, key, _, key_mask = seen[-1]
     torch.testing.assert_close(key, memory.planner.ego_feat[:, None])
     assert torch.equal(key_mask, memory.planner.ego_valid[:, None])
+
+
+def test_rescoring_checks_the_most_likely_motion_modes() -> None:
+    # A car 10 m ahead and 6 m to the left: standing in its most likely motion mode, cutting across the lane at 2 m/s
+    # in its second (its box, 4 m along its motion, reaches the ego's lane from t = 1.5 s and sits on x = 9..11 m).
+    plans = torch.stack([_straight(s) for s in (0, 2, 4, 6, 8, 10)] * 3)  # (18, T, 2)
+    tokens = _tokens([[10.0, 6.0]], [0.0], size=(4.0, 2.0))  # 6 m to the left, beside the lane
+    pred = _pred(plans, torch.zeros(18), tokens)
+    t = 0.5 * torch.arange(1, 13, dtype=torch.float32)
+    pred.motion[0, 0, 1] = torch.stack([torch.full_like(t, 10.0), 6.0 - 2.0 * t], -1)  # mode 1: cuts across
+    pred.motion_score[0, 0] = torch.tensor([2.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # mode 0 (standing) most likely
+    one = plan_collisions(plans[None, :6], pred, tokens, CFG)[0]
+    two = plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, rescore_motion_modes=2))[0]
+    assert not one.any()  # the standing car 6 m to the side meets no plan
+    # the ego box (4.49 m, centre 0.5 m ahead) meets it at 2-3 s only at 4 and 6 m/s: 8 and 10 m/s are past, 0-2 short
+    assert two.tolist() == [False, False, True, True, False, False]
+    assert bool((two | ~one).all())  # more modes checked never unflag a plan
+    with pytest.raises(ValueError, match="rescore_motion_modes"):
+        PlannerConfig(rescore_motion_modes=0)
+    with pytest.raises(ValueError, match="rescore_motion_modes"):
+        PlannerConfig(rescore_motion_modes=7)
