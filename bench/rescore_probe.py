@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         name = Path(ckpt).parent.name + ("" if args.motion_modes == [1] else f" (K = {k})")
         per = {f: frame_rows(ckpt, args.data, picked[f][: args.scenes_per_family], k) for f in families}
         rows[name] = {f: summarise(per[f]) for f in families}
-        rows[name]["all"] = summarise({key: np.concatenate([per[f][key] for f in families]) for key in per[families[0]]})
+        pooled = {key: np.concatenate([per[f][key] for f in families]) for key in per[families[0]]}
+        rows[name]["all"] = summarise(pooled)
     result = {"checkpoints": args.checkpoints, "data": args.data, "first_index": args.first_index,
               "scenes_per_family": args.scenes_per_family, "motion_modes": args.motion_modes, "rows": rows,
               "command": "python " + " ".join(sys.argv),
