@@ -37,9 +37,11 @@ KINDS = {
     "mrsa.cv_motion": lambda s: s.lower() in ("1", "true", "yes"),
     "rces.temperature": float,
     "planner.risk_select": float,
+    "planner.rescore_motion_modes": int,
 }
 """What an override may change: module.field (a bare field is MRSA's; "planner" is PlannerConfig, whose risk_select
-is the risk-aware mode choice, MRSA on or off). No field has weights. rces.temperature 1e-6
+is the risk-aware mode choice, MRSA on or off, and rescore_motion_modes how many of each agent's most likely motion
+modes rescoring checks). No field has weights. rces.temperature 1e-6
 makes RCES's match strength exp(-d / temperature) 0 for any past plan that is not identical: RCES off in effect."""
 
 
