@@ -1,0 +1,47 @@
+"""bench/paired_episodes.py: known paired differences, and episode files that would mix runs are refused (exit 2)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from paired_episodes import compare, load, main
+
+
+def _write(path: Path, rows: list[tuple[int, float, float]], run_key: str = "k", family: str = "merge") -> str:
+    with open(path, "w") as handle:
+        for seed, collision, rc in rows:
+            handle.write(json.dumps({"family": family, "seed": seed, "status": "ok", "collision": collision,
+                                     "driving_score": 100.0 * (1 - collision), "route_completion": rc,
+                                     "run_key": run_key}) + "\n")  # fmt: skip
+    return str(path)
+
+
+def test_known_difference(tmp_path):
+    a = _write(tmp_path / "a.jsonl", [(1, 0.0, 100.0), (2, 1.0, 50.0), (3, 0.0, 100.0), (4, 0.0, 100.0)])
+    # seed 1 collides in B only; seed 2 is a retry: its last record (no collision) counts; seed 9 has no pair
+    b = _write(tmp_path / "b.jsonl", [(1, 1.0, 40.0), (2, 1.0, 50.0), (2, 0.0, 100.0), (3, 0.0, 100.0), (9, 1.0, 0.0)])
+    row = compare(load(a), load(b))
+    assert row["pairs"] == 3 and row["families"] == ["merge"]
+    assert math.isclose(row["collision"]["a"], 100 / 3) and math.isclose(row["collision"]["b"], 100 / 3)
+    assert math.isclose(row["collision"]["diff"], 0.0)
+    assert row["mcnemar"] == {"only_b": 1, "only_a": 1, "p": 1.0}
+    assert math.isclose(row["route_completion"]["diff"], (-60.0 + 50.0 + 0.0) / 3)
+
+
+def test_mixed_runs_are_refused(tmp_path, capsys):
+    a = _write(tmp_path / "a.jsonl", [(1, 0.0, 100.0)])
+    _write(tmp_path / "a_norescore.jsonl", [(1, 1.0, 10.0)], run_key="other")  # the same episode, another run
+    mixed = _write(tmp_path / "mixed.jsonl", [(1, 0.0, 100.0)])
+    with open(mixed, "a") as handle:
+        handle.write(json.dumps({"family": "merge", "seed": 2, "status": "ok", "run_key": "other"}) + "\n")
+    out = str(tmp_path / "res")
+    for pattern, says in ((str(tmp_path / "a*.jsonl"), "both hold merge seed 1"), (mixed, "2 run keys"),
+                          (str(tmp_path / "none*.jsonl"), "matches no episode file")):  # fmt: skip
+        assert main(["--pair", "x", a, pattern, "--out", out]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("paired_episodes.py: error: --pair:") and says in err[0]
+    assert not Path(out + ".md").exists()
