@@ -67,8 +67,11 @@ class PlannerConfig:
             asks for every number with it on and off, `gamead eval --no-rescore`).
         rescore_confidence: collision-aware rescoring, agents with confidence >= this count.
         rescore_motion_modes: collision-aware rescoring checks each agent along its this many most likely motion
-            modes (1, the default: SparseDrive's rule, the most likely only; up to motion_modes: a worst case over
-            those modes, the paper's minimax reading applied to the check). Post-processing only, no weights.
+            modes, a worst case over them (the paper's minimax reading applied to the check); 1 is SparseDrive's
+            rule, the most likely only. Default 3, chosen on validation (issue 12, results/study_crowd/
+            probe_k_decision.md): in closed loop it cut GameAD's collisions 36.0 -> 21.6 % and left the baseline's at
+            25.6 %; 6 (every mode) flags every plan mode in 43-46 % of frames. More than motion_modes checks them all.
+            Post-processing only, no weights.
         ego_box_scale: collision-aware rescoring, ego box enlargement (4.08 x 1.73 m x 1.1).
         ego_forward_shift: metres the ego box centre sits ahead of the waypoint (the intended 0.5 m).
         use_ego_status: feed the 10-d ego status to the ego token (off by default, as the paper's comparison).
@@ -96,7 +99,7 @@ class PlannerConfig:
     max_map_keys: int = 10
     rescore: bool = True
     rescore_confidence: float = 0.5
-    rescore_motion_modes: int = 1
+    rescore_motion_modes: int = 3
     ego_box_scale: float = 1.1
     ego_forward_shift: float = 0.5
     use_ego_status: bool = False
@@ -107,11 +110,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.temporal_queue < 0:
             raise ValueError(f"config.planner.temporal_queue: expected >= 0, got {self.temporal_queue}")
-        if not 1 <= self.rescore_motion_modes <= self.motion_modes:
-            raise ValueError(
-                f"config.planner.rescore_motion_modes: expected 1 .. motion_modes ({self.motion_modes}), "
-                f"got {self.rescore_motion_modes}"
-            )
+        if self.rescore_motion_modes < 1:
+            raise ValueError(f"config.planner.rescore_motion_modes: expected >= 1, got {self.rescore_motion_modes}")
         if not self.risk_select >= 0:
             raise ValueError(f"config.planner.risk_select: expected >= 0 (0 = off), got {self.risk_select}")
 

@@ -275,13 +275,15 @@ def test_rescoring_checks_the_most_likely_motion_modes() -> None:
     t = 0.5 * torch.arange(1, 13, dtype=torch.float32)
     pred.motion[0, 0, 1] = torch.stack([torch.full_like(t, 10.0), 6.0 - 2.0 * t], -1)  # mode 1: cuts across
     pred.motion_score[0, 0] = torch.tensor([2.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # mode 0 (standing) most likely
-    one = plan_collisions(plans[None, :6], pred, tokens, CFG)[0]
+    one = plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, rescore_motion_modes=1))[0]
     two = plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, rescore_motion_modes=2))[0]
     assert not one.any()  # the standing car 6 m to the side meets no plan
     # the ego box (4.49 m, centre 0.5 m ahead) meets it at 2-3 s only at 4 and 6 m/s: 8 and 10 m/s are past, 0-2 short
     assert two.tolist() == [False, False, True, True, False, False]
     assert bool((two | ~one).all())  # more modes checked never unflag a plan
+    assert torch.equal(plan_collisions(plans[None, :6], pred, tokens, CFG)[0], two)  # the default (3) sees it too
+    every = plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, rescore_motion_modes=6))
+    more = plan_collisions(plans[None, :6], pred, tokens, dataclasses.replace(CFG, rescore_motion_modes=9))
+    assert torch.equal(every, more)  # beyond the agent's modes: all of them
     with pytest.raises(ValueError, match="rescore_motion_modes"):
         PlannerConfig(rescore_motion_modes=0)
-    with pytest.raises(ValueError, match="rescore_motion_modes"):
-        PlannerConfig(rescore_motion_modes=7)
