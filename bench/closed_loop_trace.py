@@ -130,7 +130,8 @@ def _script_commit() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gamead.io import atomic_open, write_json
+    from report_io import write_results
+
     from gamead.study.report import code_commit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -165,7 +166,6 @@ def main(argv: list[str] | None = None) -> int:
               "script_commit": _script_commit(),
               "seconds": time.perf_counter() - start}  # fmt: skip
     out = Path(args.out)
-    write_json(result, out.with_suffix(".json"))
     lines = ["# Collision-aware rescoring in closed loop, keyframe by keyframe", "",
              f"Episode seeds {seeds[0]}-{seeds[-1]} per family, ego `{args.ego}`, rescoring on. Code (gamead) at "
              f"`{result['commit']}`, this script at `{result['script_commit']}`; command: `{result['command']}` "
@@ -184,9 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(f"| {family} | {name} | {r['episodes']} | {r['collisions']} | {r['keyframes']} | "
                          f"{100 * r['any_flagged']:.1f} | {100 * r['all_flagged']:.1f} | {100 * r['override']:.1f} | "
                          f"{100 * r['flip']:.1f} | {r['speed']:.2f} | {endings} |")  # fmt: skip
-    with atomic_open(out.with_suffix(".md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(out, result, lines)
     return 0
 
 

@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from report_io import write_results
 
-from gamead.io import atomic_open, write_json
 from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
 
 SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
@@ -97,7 +97,6 @@ def main(argv: list[str] | None = None) -> int:
               "command": "python " + " ".join(sys.argv), "commit": code_commit(),
               "seconds": time.perf_counter() - start}  # fmt: skip
     out = Path(args.out)
-    write_json(result, out.with_suffix(".json"))
     lines = ["# Paired closed-loop comparisons (B − A on the same family and episode seed)", "",
              f"Commit `{result['commit']}`; command: `{result['command']}`. Bootstrap 95 % CI over the paired "
              "episodes; McNemar: exact two-sided, b = only B collides, c = only A.", "",
@@ -111,9 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         mc = row["mcnemar"]
         cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
         lines.append("| " + " | ".join(cells) + " |")
-    with atomic_open(out.with_suffix(".md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(out, result, lines)
     return 0
 
 

@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from gamead.io import atomic_open, write_json
+from report_io import heldout_scenes, write_results
 
 BRAKING = 0.85
 """A frame is a braking frame when the expert's 3 s travel is below this share of the constant-speed travel."""
@@ -73,7 +72,6 @@ def summarise(r: np.ndarray) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gamead.data.store import list_scenes
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
@@ -84,19 +82,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     start = time.perf_counter()
-    scenes = list_scenes(args.data)
-    families = list(dict.fromkeys(s.rsplit("-", 1)[0] for s in scenes))
-    picked = {f: [s for s in scenes if s.rsplit("-", 1)[0] == f and int(s.rsplit("-", 1)[1]) >= args.first_index]
-              for f in families}  # fmt: skip
+    picked = heldout_scenes(args.data, args.first_index, args.scenes_per_family)
+    families = list(picked)
     rows: dict[str, dict[str, dict[str, float]]] = {}
     for ckpt in args.checkpoints:
         name = Path(ckpt).parent.name
-        rows[name] = {f: summarise(frame_rows(ckpt, args.data, picked[f][: args.scenes_per_family])) for f in families}
+        rows[name] = {f: summarise(frame_rows(ckpt, args.data, picked[f])) for f in families}
     result = {"checkpoints": args.checkpoints, "data": args.data, "first_index": args.first_index,
               "scenes_per_family": args.scenes_per_family, "rows": rows, "command": "python " + " ".join(sys.argv),
               "seconds": time.perf_counter() - start}  # fmt: skip
     out = Path(args.out)
-    write_json(result, out.with_suffix(".json"))
     lines = ["# Plan modes on held-out frames: how far they go, and whether they brake", "",
              f"The first {args.scenes_per_family} scenes of each family from index {args.first_index}, frames with a "
              f"full 3 s GT future. Command: `{result['command']}` ({result['seconds']:.0f} s). d = 3 s travel (m); "
@@ -113,9 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                      if r["braking_frames"] else "- | -")  # fmt: skip
             lines.append(f"| {family} | {name} | {r['frames']} | {r['spread']:.2f} | {r['chosen_minus_gt']:+.2f} | "
                          f"{r['braking_frames']} | {brake} |")  # fmt: skip
-    with atomic_open(out.with_suffix(".md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(out, result, lines)
     return 0
 
 

@@ -33,8 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from gamead.io import atomic_open, write_json
+from report_io import heldout_scenes, write_results
 
 NEAR = 30.0
 """Metres: agents this close to the ego at t = 0 count in the motion ADE."""
@@ -121,7 +120,6 @@ def summarise(r: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gamead.data.store import list_scenes
     from gamead.study.report import code_commit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -145,15 +143,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(1)
     start = time.perf_counter()
-    scenes = list_scenes(args.data)
-    families = list(dict.fromkeys(s.rsplit("-", 1)[0] for s in scenes))
-    picked = {f: [s for s in scenes if s.rsplit("-", 1)[0] == f and int(s.rsplit("-", 1)[1]) >= args.first_index]
-              for f in families}  # fmt: skip
+    picked = heldout_scenes(args.data, args.first_index, args.scenes_per_family)
+    families = list(picked)
     rows: dict[str, dict[str, dict[str, float]]] = {}
     runs = [(c, k) for k in args.motion_modes for c in args.checkpoints]
     for ckpt, k in runs:
         name = Path(ckpt).parent.name + ("" if args.motion_modes == [1] else f" (K = {k})")
-        per = {f: frame_rows(ckpt, args.data, picked[f][: args.scenes_per_family], k) for f in families}
+        per = {f: frame_rows(ckpt, args.data, picked[f], k) for f in families}
         rows[name] = {f: summarise(per[f]) for f in families}
         pooled = {key: np.concatenate([per[f][key] for f in families]) for key in per[families[0]]}
         rows[name]["all"] = summarise(pooled)
@@ -162,7 +158,6 @@ def main(argv: list[str] | None = None) -> int:
               "command": "python " + " ".join(sys.argv),
               "seconds": time.perf_counter() - start, "commit": code_commit()}  # fmt: skip
     out = Path(args.out)
-    write_json(result, out.with_suffix(".json"))
     lines = ["# What collision-aware rescoring can do: candidates, flags and misses on held-out frames", "",
              f"Scenes {args.scenes_per_family} per family from index {args.first_index}, frames with a full 3 s GT "
              f"future, rescoring on. Commit `{result['commit']}`, command: `{result['command']}` "
@@ -179,9 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             cells = [f"{r['modes_colliding']:.2f}"] + [f"{100 * r[k]:.1f}" for k in COLUMNS[1:-1]]
             lines.append(f"| {family} | {name} | {r['frames']} | " + " | ".join(cells) + f" | {r['motion_ade']:.2f} |")
-    with atomic_open(out.with_suffix(".md"), "w") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(out, result, lines)
     return 0
 
 

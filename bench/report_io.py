@@ -1,0 +1,29 @@
+"""What the probe scripts under bench/ share: the held-out scenes they read and how they write their results."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from gamead.io import atomic_open, write_json
+
+
+def heldout_scenes(data: str | os.PathLike, first_index: int, per_family: int) -> dict[str, list[str]]:
+    """{family: its first `per_family` scenes `<family>-<index>` with index >= first_index}, families in store order."""
+    from gamead.data.store import list_scenes
+
+    scenes = list_scenes(data)
+    families = list(dict.fromkeys(s.rsplit("-", 1)[0] for s in scenes))
+    return {f: [s for s in scenes if s.rsplit("-", 1)[0] == f and int(s.rsplit("-", 1)[1]) >= first_index][:per_family]
+            for f in families}  # fmt: skip
+
+
+def write_results(out: str | os.PathLike, result: Mapping[str, Any], lines: Sequence[str]) -> None:
+    """OUT.json (the result) and OUT.md (the lines), each written atomically; the markdown is printed too."""
+    out = Path(out)
+    write_json(result, out.with_suffix(".json"))
+    with atomic_open(out.with_suffix(".md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
