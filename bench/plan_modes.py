@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from report_io import heldout_scenes, write_results
+from report_io import add_heldout_args, heldout_scenes, write_results
 
 BRAKING = 0.85
 """A frame is a braking frame when the expert's 3 s travel is below this share of the constant-speed travel."""
@@ -72,12 +72,8 @@ def summarise(r: np.ndarray) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--checkpoints", nargs="+", required=True)
-    parser.add_argument("--first-index", type=int, default=64, help="scenes <family>-<index> with index >= this")
-    parser.add_argument("--scenes-per-family", type=int, default=8)
+    add_heldout_args(parser)
     parser.add_argument("--out", required=True, help="writes OUT.json and OUT.md")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

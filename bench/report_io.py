@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from gamead.io import atomic_open, write_json
+
+
+def add_heldout_args(parser: argparse.ArgumentParser) -> None:
+    """--data, --checkpoints, --first-index and --scenes-per-family: the trained models and the held-out scenes."""
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--checkpoints", nargs="+", required=True)
+    parser.add_argument("--first-index", type=int, default=64, help="scenes <family>-<index> with index >= this")
+    parser.add_argument("--scenes-per-family", type=int, default=8)
 
 
 def heldout_scenes(data: str | os.PathLike, first_index: int, per_family: int) -> dict[str, list[str]]:

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from report_io import heldout_scenes, write_results
+from report_io import add_heldout_args, heldout_scenes, write_results
 
 NEAR = 30.0
 """Metres: agents this close to the ego at t = 0 count in the motion ADE."""
@@ -123,10 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     from gamead.study.report import code_commit
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--checkpoints", nargs="+", required=True)
-    parser.add_argument("--first-index", type=int, default=64, help="scenes <family>-<index> with index >= this")
-    parser.add_argument("--scenes-per-family", type=int, default=8)
+    add_heldout_args(parser)
     parser.add_argument(
         "--motion-modes",
         type=int,
