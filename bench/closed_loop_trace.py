@@ -100,11 +100,12 @@ def ending(episode: dict[str, Any]) -> str | None:
 
 def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     """The table's columns over the episodes of one (checkpoint, family) or more."""
-    flags = [np.asarray(e["flags"], dtype=bool).reshape(len(e["raw"]), -1) for e in episodes]
+    traced = [e for e in episodes if e["raw"]]  # an episode that ended before its first plan has no keyframe
+    flags = [np.asarray(e["flags"], dtype=bool) for e in traced]  # (keyframes, modes) each
     kf = sum(len(f) for f in flags)
     if not kf:
         return {"episodes": len(episodes), "keyframes": 0}
-    chosen = [np.asarray(e["chosen"]) for e in episodes]
+    chosen = [np.asarray(e["chosen"]) for e in traced]
     flips = sum(int((c[1:] != c[:-1]).sum()) for c in chosen)
     ends = [ending(e) for e in episodes]
     return {
@@ -113,24 +114,15 @@ def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "collisions": int(sum(e["collision"] for e in episodes)),
         "any_flagged": sum(int(f.any(1).sum()) for f in flags) / kf,
         "all_flagged": sum(int(f.all(1).sum()) for f in flags) / kf,
-        "override": sum(int((np.asarray(e["raw"]) != c).sum()) for e, c in zip(episodes, chosen, strict=True)) / kf,
-        "flip": flips / max(kf - len(episodes), 1),
-        "speed": float(np.mean(np.concatenate([np.asarray(e["speed"]) for e in episodes if e["speed"]]))),
+        "override": sum(int((np.asarray(e["raw"]) != c).sum()) for e, c in zip(traced, chosen, strict=True)) / kf,
+        "flip": flips / max(kf - len(traced), 1),  # over keyframe-to-keyframe transitions
+        "speed": float(np.mean(np.concatenate([np.asarray(e["speed"]) for e in traced]))),
         "collision_endings": {name: ends.count(name) for name in ENDINGS},
     }
 
 
-def _script_commit() -> str:
-    """The commit of this script's own checkout (it may run against another checkout's gamead)."""
-    import subprocess
-
-    here = str(Path(__file__).resolve().parent)
-    done = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return done.stdout.strip() or "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
-    from report_io import write_results
+    from report_io import checkout_commit, write_results
 
     from gamead.study.report import code_commit
 
@@ -163,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 "all": summarise([e for f in args.families for e in per[n][f]])} for n in names}  # fmt: skip
     result = {"checkpoints": args.checkpoints, "families": args.families, "seeds": seeds, "ego": args.ego,
               "rows": rows, "episodes": per, "command": "python " + " ".join(sys.argv), "commit": code_commit(),
-              "script_commit": _script_commit(),
+              "script_commit": checkout_commit(),
               "seconds": time.perf_counter() - start}  # fmt: skip
     out = Path(args.out)
     lines = ["# Collision-aware rescoring in closed loop, keyframe by keyframe", "",

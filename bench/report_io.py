@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,3 +37,11 @@ def write_results(out: str | os.PathLike, result: Mapping[str, Any], lines: Sequ
     with atomic_open(out.with_suffix(".md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def checkout_commit() -> str:
+    """The commit of bench/'s own checkout: a probe may run from this one against another checkout's gamead, whose
+    commit `gamead.study.report.code_commit` gives."""
+    here = str(Path(__file__).resolve().parent)
+    done = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return done.stdout.strip() or "unknown"

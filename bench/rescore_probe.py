@@ -50,7 +50,7 @@ def frame_rows(ckpt: str, data: str, scenes: list[str], motion_modes: int = 1) -
     from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import run_model
     from gamead.metrics.planning import PlanningMetricParams, collisions
-    from gamead.planning.motion_planner import NUM_COMMANDS, plan_collisions
+    from gamead.planning.motion_planner import NUM_COMMANDS, agent_boxes_along_motion, plan_collisions
 
     model = model_from_checkpoint(ckpt)[0]
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore_motion_modes=motion_modes)
@@ -67,12 +67,9 @@ def frame_rows(ckpt: str, data: str, scenes: list[str], motion_modes: int = 1) -
         boxes = batch.future_boxes[:, None].expand(-1, m, -1, -1, -1).reshape(b * m, *batch.future_boxes.shape[1:])
         mask = batch.future_box_mask[:, None].expand(-1, m, -1, -1).reshape(b * m, *batch.future_box_mask.shape[1:])
         gt = collisions(plans.reshape(b * m, t, 2), boxes, mask, params).any(-1).view(b, m)  # (B, M)
-        best = last.motion_score.argmax(-1)  # (B, N)
-        idx = best[:, :, None, None, None].expand(-1, -1, 1, *last.motion.shape[3:])
-        motion = last.motion.gather(2, idx)[:, :, 0]  # (B, N, Tm, 2)
-        steps = t  # the plan's horizon: the steps rescoring checks
-        err = (motion[:, :, :steps] - batch.agent_future[:, :, :steps]).norm(dim=-1)  # (B, N, Tm)
-        ok = batch.agent_future_mask[:, :, :steps] & batch.agent_mask[..., None]
+        motion = agent_boxes_along_motion(last, out.tokens, t)[:, :, 0, :, :2]  # (B, N, T, 2) the most likely
+        err = (motion - batch.agent_future[:, :, :t]).norm(dim=-1)  # (B, N, T) over the plan's horizon
+        ok = batch.agent_future_mask[:, :, :t] & batch.agent_mask[..., None]
         ok = ok & (batch.agent_boxes[:, :, None, :2].norm(dim=-1) <= NEAR)
         for i in keep:
             if not bool(batch.ego_future_mask[i].all()):

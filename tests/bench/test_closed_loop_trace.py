@@ -37,3 +37,13 @@ def test_endings():
 
 def test_no_keyframes():
     assert summarise([]) == {"episodes": 0, "keyframes": 0}
+
+
+def test_an_episode_without_keyframes_counts_no_transitions():
+    # one that collided before its first plan: no keyframe, so it adds neither keyframes nor transitions
+    clean = _episode(flags=[[0, 0], [1, 0], [0, 0]], raw=[0, 0, 1], chosen=[0, 1, 1])
+    early = _episode(flags=[], raw=[], chosen=[], collision=1.0)
+    r = summarise([clean, early])
+    assert r["episodes"] == 2 and r["keyframes"] == 3 and r["collisions"] == 1
+    assert math.isclose(r["flip"], 1 / 2)  # clean's 2 transitions, one change
+    assert r["collision_endings"] == {"none flagged": 0, "some flagged": 0, "all flagged": 0}
