@@ -642,6 +642,7 @@ def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps:
     if a:
         k = min(modes, a)
         score = pred.motion_score
+        # K = 1 keeps argmax's tie-breaking (the first best), so SparseDrive's rule drives exactly as it did before
         best = score.argmax(-1, keepdim=True) if k == 1 else score.topk(k, dim=-1).indices  # (B, N, K)
         idx = best[..., None, None].expand(-1, -1, -1, tm, 2)  # (B, N, K, Tm, 2)
         traj = pred.motion.detach().gather(2, idx)[:, :, :, :steps]  # (B, N, K, T, 2)
