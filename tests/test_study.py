@@ -141,6 +141,22 @@ def test_plan_order_and_dependencies() -> None:
     assert {t.variant for t in val} == {"gamead"} | {n for n, v in study.VARIANTS.items() if v.group == "choice"}
 
 
+@pytest.mark.parametrize("name", sorted(study.VARIANTS))
+def test_every_variant_sets_what_it_names(name):
+    """Each variant builds a valid config; it sets the fields its changes name, and only GameAD itself equals GameAD."""
+    from gamead.study.plan import variant_config
+
+    base = variant_config("small-object", "gamead", 0, 10, 2)
+    cfg = variant_config("small-object", name, 0, 10, 2)
+    changes = dict(study.VARIANTS[name].changes)
+    for key, value in changes.items():
+        node = cfg
+        for part in key.split("__"):
+            node = getattr(node, part)
+        assert node == value, key
+    assert (cfg == base) == (not changes)
+
+
 # --- paired comparison on hand-made episodes --------------------------------------------------------------------------
 
 

@@ -47,6 +47,8 @@ VARIANTS: dict[str, Variant] = {
                 "MRSA risk normalised over the whole matrix (modes x agents)"),
         Variant("norm_absolute", (("modules__mrsa__normalise", "absolute"),), "choice",
                 "MRSA absolute risk (no normalisation)"),
+        Variant("cv_motion", (("modules__mrsa__cv_motion", True),), "choice",
+                "MRSA layer 0's risk from each agent's constant-velocity roll-out"),
         Variant("rces_consistency", (("modules__rces__consistency_weight", 1.0),
                                      ("modules__rces__consistency_scale", "logit_spread")), "choice",
                 "RCES consistency term on, scaled to the logits' spread"),

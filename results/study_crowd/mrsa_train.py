@@ -1,13 +1,35 @@
-"""Train study choice variants at a training seed with the study's own train task (frozen code on PYTHONPATH)."""
-import json, sys, time
+"""Train a study variant at a training seed with the study's own train task (the frozen code on PYTHONPATH).
+
+usage (from /work/main): PYTHONPATH=/tmp/study_code .venv/bin/python results/study_crowd/mrsa_train.py VARIANT SEED
+"""
+
+import json
+import sys
+import time
+
+from gamead.study import plan
 from gamead.study.plan import StudyConfig, Task
 from gamead.study.tasks import run_task
 
+# Variants added after the frozen code (ccdfe33), defined as main's gamead/study/plan.py defines them.
+EXTRA = {
+    "cv_motion": (("modules__mrsa__cv_motion", True),),
+    "abs_cv": (("modules__mrsa__normalise", "absolute"), ("modules__mrsa__cv_motion", True)),
+}
+for name, changes in EXTRA.items():
+    plan.VARIANTS.setdefault(name, plan.Variant(name, changes, "choice", name))
+
 variant, seed = sys.argv[1], int(sys.argv[2])
-cfg = StudyConfig(data="runs/study/world", out="runs/study", results="results/study_crowd", steps=3000, chunk=250,
-                  variants=("gamead", "baseline", variant) if variant not in ("gamead", "baseline") else ("gamead", "baseline"),
-                  main_seeds=(0, 1, 2), other_seeds=(0, 1, 2))
-t0 = time.time()
+cfg = StudyConfig(
+    data="runs/study/world",
+    out="runs/study",
+    results="results/study_crowd",
+    steps=3000,
+    chunk=250,
+    variants=tuple(dict.fromkeys(("gamead", "baseline", variant))),
+    main_seeds=(0, 1, 2),
+    other_seeds=(0, 1, 2),
+)
 row = run_task(cfg, Task("train", variant, seed))
 row["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
 with open("runs/mrsa/timings.jsonl", "a") as f:

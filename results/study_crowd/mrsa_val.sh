@@ -1,6 +1,6 @@
 #!/bin/bash
 # MRSA candidates (issue 12 Part 1 points 4-5), each trained by the study's own train task at ccdfe33
-# (runs/mrsa/train.py), driven at rescore_motion_modes = 3 on validation seeds 30000-30024 (25 per family), the seeds
+# (results/study_crowd/mrsa_train.py), driven at rescore_motion_modes = 3 on validation seeds 30000-30024 (25 per family), the seeds
 # GameAD, the baseline and GameAD without MRSA were driven on at K = 3; code = ccdfe33 + probe_k_code.patch.
 # usage: mrsa_val.sh VARIANT [SEED]
 set -e
