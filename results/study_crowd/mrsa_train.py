@@ -7,17 +7,16 @@ import json
 import sys
 import time
 
-from gamead.study import plan
-from gamead.study.plan import StudyConfig, Task
+from gamead.study.plan import VARIANTS, StudyConfig, Task, Variant
 from gamead.study.tasks import run_task
 
 # Variants added after the frozen code (ccdfe33), defined as main's gamead/study/plan.py defines them.
 EXTRA = {
     "cv_motion": (("modules__mrsa__cv_motion", True),),
-    "abs_cv": (("modules__mrsa__normalise", "absolute"), ("modules__mrsa__cv_motion", True)),
+    "top_m_32": (("modules__mrsa__top_m", 32),),
 }
 for name, changes in EXTRA.items():
-    plan.VARIANTS.setdefault(name, plan.Variant(name, changes, "choice", name))
+    VARIANTS.setdefault(name, Variant(name, changes, "choice", name))
 
 variant, seed = sys.argv[1], int(sys.argv[2])
 cfg = StudyConfig(
