@@ -179,9 +179,13 @@ def _saved(name: str) -> dict:
     return json.loads((DATA / f"config_v1_{name}.json").read_text())
 
 
+# The flat files were saved when RCES's consistency weight defaulted to 1.0 (metres; today's default is 0) and MRSA
+# kept 8 agents per mode (today 32): a saved value is kept, never replaced by today's default.
+FLAT_FILES_OLD_DEFAULTS = {"modules__rces": RCESConfig(consistency_weight=1.0), "modules__mrsa__top_m": 8}
+
+
 def test_the_saved_flat_presets_migrate_to_todays() -> None:
-    # the flat files were saved when RCES's consistency weight defaulted to 1.0 (metres; today's default is 0)
-    old = {"modules__rces": RCESConfig(consistency_weight=1.0)}
+    old = FLAT_FILES_OLD_DEFAULTS
     assert ExperimentConfig.from_dict(migrate_config(_saved("tiny_object"))) == ExperimentConfig().replace(**old)
     assert ExperimentConfig.from_dict(migrate_config(_saved("tiny_camera"))) == get_config("tiny-camera").replace(**old)
 
@@ -257,7 +261,7 @@ def test_the_flat_layout_is_read_only_through_the_migration(tmp_path) -> None:
         ExperimentConfig.from_dict(_saved("tiny_object"))
     path = tmp_path / "old.json"
     path.write_text(json.dumps(_saved("tiny_camera")))
-    old = {"modules__rces": RCESConfig(consistency_weight=1.0)}  # the flat files' RCES weight (today's default: 0)
+    old = FLAT_FILES_OLD_DEFAULTS
     assert get_config(str(path)) == get_config("tiny-camera").replace(**old)
 
 

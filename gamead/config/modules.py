@@ -63,21 +63,28 @@ class MRSAConfig:
     """Minimax Risk-aware Sparse Attention (planning/sparse_attention.py) for the plan queries.
 
     Attributes:
-        top_m: agents M kept per plan mode (the sparse game graph).
-        beta: weight of the normalised risk prior in the attention logits (paper: risk_beta = 2.0).
+        top_m: agents M kept per plan mode (the sparse game graph; the paper gives no M). 32 by default, chosen on
+            validation seeds in the crowded world (results/study_crowd/mrsa_decision.md): with M = 8 of ~40
+            agents per keyframe, MRSA cost collisions (21.6 % vs 16.0 % without MRSA), with M = 32 it did not
+            (15.2 %). There M = 32 prunes only where a frame holds more than 32 agents (city, highway).
+        beta: weight of the normalised risk prior in the attention logits (paper: risk_beta = 2.0). Kept at 2: beta 0
+            drove like beta 2 on validation (20.8 vs 21.6 % collisions at M = 8).
         norm_eps: below this, max - min of the kept risks counts as "all equal" (normalised risk 0).
         normalise: how the kept risks become R_bar before beta multiplies them (the paper: "the resulting risk matrix
-            is then normalized", axis not given). "per_mode" (default, unchanged until the issue-12 study picks one):
-            min-max per sample and plan mode over its kept agents; scale-free, so each mode's top kept agent gets
-            +beta even when nothing is closing. "per_sample": min-max over the whole kept modes x agents matrix of a
-            sample, so a mode far from every threat gets little bias when another mode meets one. "absolute": the
-            risk as it is (the kernel is in [0, 1]), no min-max: a threat-free scene gets almost no bias.
+            is then normalized", axis not given). "per_mode" (default): min-max per sample and plan mode over its
+            kept agents; scale-free, so each mode's top kept agent gets +beta even when nothing is closing.
+            "per_sample": min-max over the whole kept modes x agents matrix of a sample, so a mode far from every
+            threat gets little bias when another mode meets one. "absolute": the risk as it is (the kernel is in
+            [0, 1]), no min-max: a threat-free scene gets almost no bias. "per_mode" stays the default because
+            "absolute" drove no better on validation (24.0 vs 21.6 % at M = 8) and the bias itself showed no effect
+            (beta above); "per_sample" was not driven.
         risk: the risk kernel; the planner evaluates the 64 most confident agents by default.
         cv_motion: layer 0's risk sees each agent's constant-velocity roll-out (its estimated velocity) instead of
-            its class's k-means motion anchors (off by default; later layers use the predicted motion either way).
+            its class's k-means motion anchors. Off by default: on validation it raised collisions (29.6 vs 21.6 %
+            at M = 8). Later layers use the predicted motion either way.
     """
 
-    top_m: int = 8
+    top_m: int = 32
     beta: float = 2.0
     norm_eps: float = 1e-6
     normalise: Literal["per_mode", "per_sample", "absolute"] = "per_mode"

@@ -49,13 +49,14 @@ VARIANTS: dict[str, Variant] = {
                 "MRSA absolute risk (no normalisation)"),
         Variant("cv_motion", (("modules__mrsa__cv_motion", True),), "choice",
                 "MRSA layer 0's risk from each agent's constant-velocity roll-out"),
-        Variant("top_m_32", (("modules__mrsa__top_m", 32),), "choice", "MRSA keeps 32 agents per mode instead of 8"),
+        Variant("top_m_8", (("modules__mrsa__top_m", 8),), "choice",
+                "MRSA keeps 8 agents per mode (the default before the crowded-world study chose 32)"),
         Variant("rces_consistency", (("modules__rces__consistency_weight", 1.0),
                                      ("modules__rces__consistency_scale", "logit_spread")), "choice",
                 "RCES consistency term on, scaled to the logits' spread"),
     )
 }  # fmt: skip
-"""Every variant the study knows; GameAD's defaults are the preset's (beta 2, per-mode normalisation, no RCES
+"""Every variant the study knows; GameAD's defaults are the preset's (M = 32, beta 2, per-mode normalisation, no RCES
 consistency term)."""
 
 BASELINE = "baseline"
