@@ -8,6 +8,11 @@ B - A with a bootstrap 95 % CI over the paired episodes, and the exact McNemar t
 collides, c = only A). A file holding records of more than one run key, or two files holding the same episode, is
 refused (the episodes would mix runs).
 
+Training seeds: A and B may each hold several groups separated by ";" (one per training seed, in the same order on
+both sides: group i of A pairs with group i of B). The difference is then bootstrapped over the groups and, within
+each drawn group, over its episodes (`paired_bootstrap`, as `gamead study` does); the side means and the McNemar
+counts pool every pair.
+
     .venv/bin/python bench/paired_episodes.py \
         --pair "GameAD, K=3 vs as trained" 'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0_*_pid.jsonl' \
             'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0__k3_*_pid.jsonl' \
@@ -64,18 +69,30 @@ def load(patterns: str) -> dict[tuple[str, int], dict[str, Any]]:
     return out
 
 
-def compare(a: dict, b: dict) -> dict[str, Any]:
-    """B minus A over their common keys: means of each side, paired differences with CIs, McNemar."""
-    common = sorted(set(a) & set(b))
-    row: dict[str, Any] = {"pairs": len(common), "families": sorted({k[0] for k in common})}
+def load_groups(patterns: str) -> list[dict[tuple[str, int], dict[str, Any]]]:
+    """One `load` per ";"-separated group (a training seed each)."""
+    return [load(group) for group in patterns.split(";")]
+
+
+def compare(a: dict | list[dict], b: dict | list[dict]) -> dict[str, Any]:
+    """B minus A over their common keys (per group when given lists of groups, one per training seed): means of each
+    side, paired differences with CIs (over groups and episodes), McNemar over every pair."""
+    groups_a, groups_b = (x if isinstance(x, list) else [x] for x in (a, b))
+    if len(groups_a) != len(groups_b):
+        raise BadInput(f"A has {len(groups_a)} training-seed groups and B {len(groups_b)}; expected as many")
+    commons = [sorted(set(ga) & set(gb)) for ga, gb in zip(groups_a, groups_b, strict=True)]
+    row: dict[str, Any] = {"pairs": sum(map(len, commons)), "pairs_per_group": [len(c) for c in commons],
+                           "families": sorted({k[0] for c in commons for k in c})}  # fmt: skip
     for key, _, scale in SCORES:
-        va = np.asarray([scale * paired_score(a[k], key) for k in common])
-        vb = np.asarray([scale * paired_score(b[k], key) for k in common])
-        mean, low, high = paired_bootstrap({0: vb - va})
-        means = [float(v.mean()) if common else float("nan") for v in (va, vb)]
+        va, vb = ([np.asarray([scale * paired_score(g[k], key) for k in c]) for g, c in zip(side, commons, strict=True)]
+                  for side in (groups_a, groups_b))  # fmt: skip
+        mean, low, high = paired_bootstrap({i: y - x for i, (x, y) in enumerate(zip(va, vb, strict=True))})
+        means = [float(np.concatenate(v).mean()) if row["pairs"] else float("nan") for v in (va, vb)]
         row[key] = {"a": means[0], "b": means[1], "diff": mean, "ci_low": low, "ci_high": high}
-    only_b = sum(paired_score(b[k], "collision") > paired_score(a[k], "collision") for k in common)
-    only_a = sum(paired_score(b[k], "collision") < paired_score(a[k], "collision") for k in common)
+    only_b = only_a = 0
+    for ga, gb, common in zip(groups_a, groups_b, commons, strict=True):
+        only_b += sum(paired_score(gb[k], "collision") > paired_score(ga[k], "collision") for k in common)
+        only_a += sum(paired_score(gb[k], "collision") < paired_score(ga[k], "collision") for k in common)
     row["mcnemar"] = {"only_b": int(only_b), "only_a": int(only_a), "p": mcnemar_exact(int(only_b), int(only_a))}
     return row
 
@@ -89,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        rows = {name: compare(load(a), load(b)) for name, a, b in args.pair}
+        rows = {name: compare(load_groups(a), load_groups(b)) for name, a, b in args.pair}
     except BadInput as err:
         print(f"paired_episodes.py: error: --pair: {err}", file=sys.stderr)
         return 2
@@ -99,11 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     lines = ["# Paired closed-loop comparisons (B − A on the same family and episode seed)", "",
              f"Commit `{result['commit']}`; command: `{result['command']}`. Bootstrap 95 % CI over the paired "
-             "episodes; McNemar: exact two-sided, b = only B collides, c = only A.", "",
+             "episodes (and the training seeds, where a side names several \";\"-separated groups); McNemar: exact "
+             "two-sided over every pair, b = only B collides, c = only A.", "",
              "| comparison | pairs | col % A → B | Δcol [95 % CI] | DS A → B | ΔDS [95 % CI] | RC % A → B | "
              "ΔRC [95 % CI] | McNemar b / c, p |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, row in rows.items():
-        cells = [name, str(row["pairs"])]
+        groups = row["pairs_per_group"]
+        cells = [name, str(row["pairs"]) + (f" ({' + '.join(map(str, groups))})" if len(groups) > 1 else "")]
         for key, _, _ in SCORES:
             r = row[key]
             cells += [f"{r['a']:.1f} → {r['b']:.1f}", f"{r['diff']:+.1f} [{r['ci_low']:+.1f}, {r['ci_high']:+.1f}]"]

@@ -45,3 +45,28 @@ def test_mixed_runs_are_refused(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("paired_episodes.py: error: --pair:") and says in err[0]
     assert not Path(out + ".md").exists()
+
+
+def test_training_seed_groups_pool_the_pairs(tmp_path):
+    """Two groups (training seeds) reuse the same episode seeds without mixing: means and McNemar pool every pair, the
+    point difference is the mean of the groups' mean differences."""
+    a0 = _write(tmp_path / "a0.jsonl", [(1, 0.0, 100.0), (2, 0.0, 100.0)])
+    b0 = _write(tmp_path / "b0.jsonl", [(1, 1.0, 100.0), (2, 0.0, 100.0)])  # group 0: +50 points of collisions
+    a1 = _write(tmp_path / "a1.jsonl", [(1, 1.0, 100.0), (2, 1.0, 100.0), (3, 1.0, 100.0), (4, 1.0, 100.0)])
+    b1 = _write(tmp_path / "b1.jsonl", [(1, 1.0, 100.0), (2, 1.0, 100.0), (3, 1.0, 100.0), (4, 0.0, 100.0)])  # -25
+    row = compare([load(a0), load(a1)], [load(b0), load(b1)])
+    assert row["pairs"] == 6 and row["pairs_per_group"] == [2, 4]
+    assert math.isclose(row["collision"]["diff"], (50.0 - 25.0) / 2)
+    assert math.isclose(row["collision"]["a"], 100 * 4 / 6) and math.isclose(row["collision"]["b"], 100 * 4 / 6)
+    assert row["mcnemar"]["only_b"] == 1 and row["mcnemar"]["only_a"] == 1
+    assert row["collision"]["ci_low"] <= row["collision"]["diff"] <= row["collision"]["ci_high"]
+    out = str(tmp_path / "res")
+    assert main(["--pair", "x", f"{a0};{a1}", f"{b0};{b1}", "--out", out]) == 0
+    assert "| x | 6 (2 + 4) |" in Path(out + ".md").read_text()
+
+
+def test_unequal_groups_are_refused(tmp_path, capsys):
+    a = _write(tmp_path / "a.jsonl", [(1, 0.0, 100.0)])
+    b = _write(tmp_path / "b.jsonl", [(1, 0.0, 100.0)])
+    assert main(["--pair", "x", a, f"{b};{b}", "--out", str(tmp_path / "res")]) == 2
+    assert "1 training-seed groups and B 2" in capsys.readouterr().err
