@@ -14,6 +14,9 @@ from gamead.study.tasks import run_task
 EXTRA = {
     "cv_motion": (("modules__mrsa__cv_motion", True),),
     "top_m_32": (("modules__mrsa__top_m", 32),),
+    # the ablations of today's GameAD (M = 32), which the frozen code's no_spa / no_rces are not (they keep M = 8)
+    "no_spa_m32": (("modules__spa", None), ("modules__mrsa__top_m", 32)),
+    "no_rces_m32": (("modules__rces", None), ("modules__mrsa__top_m", 32)),
 }
 for name, changes in EXTRA.items():
     VARIANTS.setdefault(name, Variant(name, changes, "choice", name))
