@@ -75,8 +75,11 @@ def test_a_checkpoint_whose_config_has_the_flat_layout_loads(tmp_path) -> None:
     model = build_model(get_config("tiny-object"))
     torch.save({"model": model.state_dict(), "config": flat, "step": 3}, tmp_path / "old.pt")
     again, cfg, _ = model_from_checkpoint(tmp_path / "old.pt")
-    # an old checkpoint keeps its RCES consistency weight (1.0 metres then; today's default is 0)
-    assert cfg == get_config("tiny-object").replace(modules__rces=RCESConfig(consistency_weight=1.0))
+    # an old checkpoint keeps its RCES consistency weight (1.0 metres then; today's default is 0) and its MRSA M (8
+    # then; today's default is 32)
+    assert cfg == get_config("tiny-object").replace(
+        modules__rces=RCESConfig(consistency_weight=1.0), modules__mrsa__top_m=8
+    )
     assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), model.state_dict().values()))
     mixed = {"config": {"modules": {"top_m": 4, "mrsa": {"beta": 1.0}}}}
     with pytest.raises(ValueError, match=r"run/checkpoint.pt: its config .* mixes the flat layout"):
