@@ -4,8 +4,6 @@ state-dict layout of the presets stays the one older checkpoints were written wi
 from __future__ import annotations
 
 import hashlib
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,11 +17,12 @@ from gamead.checkpoint import (
     load_checkpoint,
     model_from_checkpoint,
 )
-from gamead.config import ExperimentConfig, RCESConfig, get_config
+from gamead.config import ExperimentConfig, get_config
 from gamead.model import build_model
 from gamead.outputs import Memory
 from gamead.testing.fakes import random_frame
 from gamead.types import collate
+from tests.flat_configs import OLD_DEFAULTS, saved
 
 
 def _small_camera() -> ExperimentConfig:
@@ -68,18 +67,13 @@ def test_checkpoint_config_names_the_file() -> None:
 def test_a_checkpoint_whose_config_has_the_flat_layout_loads(tmp_path) -> None:
     """Checkpoints written before the configs were nested hold the flat layout (tests/data/config_v1_*.json, saved by
     that code): checkpoint_config migrates it; a config that mixes both layouts is refused naming the file."""
-    data = next(p / "data" for p in Path(__file__).resolve().parents if p.name == "tests")
-    flat = json.loads((data / "config_v1_tiny_object.json").read_text())
+    flat = saved("tiny_object")
     assert "top_m" in flat["modules"] and flat["modules"]["spa"] is True
     torch.manual_seed(0)
     model = build_model(get_config("tiny-object"))
     torch.save({"model": model.state_dict(), "config": flat, "step": 3}, tmp_path / "old.pt")
     again, cfg, _ = model_from_checkpoint(tmp_path / "old.pt")
-    # an old checkpoint keeps its RCES consistency weight (1.0 metres then; today's default is 0) and its MRSA M (8
-    # then; today's default is 32)
-    assert cfg == get_config("tiny-object").replace(
-        modules__rces=RCESConfig(consistency_weight=1.0), modules__mrsa__top_m=8
-    )
+    assert cfg == get_config("tiny-object").replace(**OLD_DEFAULTS)  # an old checkpoint keeps its saved values
     assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), model.state_dict().values()))
     mixed = {"config": {"modules": {"top_m": 4, "mrsa": {"beta": 1.0}}}}
     with pytest.raises(ValueError, match=r"run/checkpoint.pt: its config .* mixes the flat layout"):

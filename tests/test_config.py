@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import pytest
 
@@ -31,6 +30,7 @@ from gamead.config import (
     migrate_config,
 )
 from gamead.types import KEYFRAME_DT
+from tests.flat_configs import OLD_DEFAULTS, saved
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -169,30 +169,18 @@ def test_the_risk_defaults_have_one_home() -> None:
     assert risk.dt == KEYFRAME_DT and RCESConfig().dt == KEYFRAME_DT
 
 
-# --- configs saved in the flat layout of before the nesting (tests/data, written by that code) -------------------
-
-DATA = next(p / "data" for p in Path(__file__).resolve().parents if p.name == "tests")
-"""tests/data, from this file wherever it sits under tests/."""
-
-
-def _saved(name: str) -> dict:
-    return json.loads((DATA / f"config_v1_{name}.json").read_text())
-
-
-# The flat files were saved when RCES's consistency weight defaulted to 1.0 (metres; today's default is 0) and MRSA
-# kept 8 agents per mode (today 32): a saved value is kept, never replaced by today's default.
-FLAT_FILES_OLD_DEFAULTS = {"modules__rces": RCESConfig(consistency_weight=1.0), "modules__mrsa__top_m": 8}
+# --- configs saved in the flat layout of before the nesting (tests/flat_configs.py) -----------------------------------
 
 
 def test_the_saved_flat_presets_migrate_to_todays() -> None:
-    old = FLAT_FILES_OLD_DEFAULTS
-    assert ExperimentConfig.from_dict(migrate_config(_saved("tiny_object"))) == ExperimentConfig().replace(**old)
-    assert ExperimentConfig.from_dict(migrate_config(_saved("tiny_camera"))) == get_config("tiny-camera").replace(**old)
+    old = OLD_DEFAULTS
+    assert ExperimentConfig.from_dict(migrate_config(saved("tiny_object"))) == ExperimentConfig().replace(**old)
+    assert ExperimentConfig.from_dict(migrate_config(saved("tiny_camera"))) == get_config("tiny-camera").replace(**old)
 
 
 def test_every_flat_field_lands_in_its_nested_home() -> None:
     """The fixture sets every modules / camera field of the flat layout off its default."""
-    cfg = ExperimentConfig.from_dict(migrate_config(_saved("every_field")))
+    cfg = ExperimentConfig.from_dict(migrate_config(saved("every_field")))
     cam = CameraConfig(
         embed_dim=96, image_height=160, image_width=320, front_camera=1, planner_agents=30, stage=1,
         backbone=BackboneConfig(depth=34, frozen_bn=True, frozen_stages=1, grad_checkpoint=True, weights="w.pth",
@@ -213,7 +201,7 @@ def test_every_flat_field_lands_in_its_nested_home() -> None:
 
 
 def test_the_flat_mrsa_and_rta_settings_land_in_theirs() -> None:
-    data = _saved("every_field")
+    data = saved("every_field")
     data["modules"].update(mrsa=True, rta=True)
     modules = ExperimentConfig.from_dict(migrate_config(data)).modules
     assert modules.mrsa == MRSAConfig(top_m=5, beta=1.5, risk=RiskConfig(tau=2.5, sigma=4.0, max_agents=32))
@@ -258,10 +246,10 @@ def test_a_mixed_layout_is_refused_naming_the_section() -> None:
 def test_the_flat_layout_is_read_only_through_the_migration(tmp_path) -> None:
     """from_dict reads today's layout only; get_config and checkpoint_config (the readers of saved dicts) migrate."""
     with pytest.raises(ValueError, match=r"config\.modules: unknown field\(s\) \['beta', "):
-        ExperimentConfig.from_dict(_saved("tiny_object"))
+        ExperimentConfig.from_dict(saved("tiny_object"))
     path = tmp_path / "old.json"
-    path.write_text(json.dumps(_saved("tiny_camera")))
-    old = FLAT_FILES_OLD_DEFAULTS
+    path.write_text(json.dumps(saved("tiny_camera")))
+    old = OLD_DEFAULTS
     assert get_config(str(path)) == get_config("tiny-camera").replace(**old)
 
 
