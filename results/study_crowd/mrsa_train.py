@@ -6,6 +6,7 @@ usage (from /work/main): PYTHONPATH=/tmp/study_code .venv/bin/python results/stu
 import json
 import sys
 import time
+from pathlib import Path
 
 from gamead.study.plan import VARIANTS, StudyConfig, Task, Variant
 from gamead.study.tasks import run_task
@@ -34,6 +35,8 @@ cfg = StudyConfig(
 )
 row = run_task(cfg, Task("train", variant, seed))
 row["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-with open("runs/mrsa/timings.jsonl", "a") as f:
+timings = Path("runs/mrsa/timings.jsonl")
+timings.parent.mkdir(parents=True, exist_ok=True)
+with open(timings, "a") as f:
     f.write(json.dumps(row) + "\n")
 print(row)
