@@ -13,6 +13,12 @@ both sides: group i of A pairs with group i of B). The difference is then bootst
 each drawn group, over its episodes (`paired_bootstrap`, as `gamead study` does); the side means and the McNemar
 counts pool every pair.
 
+Where route completion goes: a collision ends an episode, so a lower RC is either earlier crashes or slower driving.
+Each pair falls in one of four outcomes (neither collides, only A, only B, both); per outcome the number of pairs and
+its mean RC difference, whose share-weighted sum is the pooled mean RC difference over every pair. For the pairs
+where neither side collides, the time-out rate and the efficiency (ego speed over the surrounding traffic's, %) of
+each side, and the RC difference's CI: there RC is lost only by driving too slowly to finish.
+
     .venv/bin/python bench/paired_episodes.py \
         --pair "GameAD, K=3 vs as trained" 'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0_*_pid.jsonl' \
             'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0__k3_*_pid.jsonl' \
@@ -94,7 +100,50 @@ def compare(a: dict | list[dict], b: dict | list[dict]) -> dict[str, Any]:
         only_b += sum(paired_score(gb[k], "collision") > paired_score(ga[k], "collision") for k in common)
         only_a += sum(paired_score(gb[k], "collision") < paired_score(ga[k], "collision") for k in common)
     row["mcnemar"] = {"only_b": int(only_b), "only_a": int(only_a), "p": mcnemar_exact(int(only_b), int(only_a))}
+    row["rc_by_outcome"] = rc_by_outcome(groups_a, groups_b, commons)
     return row
+
+
+OUTCOMES = ("neither", "only_a", "only_b", "both")
+"""Pair outcomes by who collides: neither side, only A, only B, both."""
+
+
+def rc_by_outcome(groups_a: list[dict], groups_b: list[dict], commons: list[list]) -> dict[str, Any]:
+    """The RC difference B - A split by pair outcome (OUTCOMES): per outcome its pairs, mean difference and
+    contribution (share of all pairs x mean difference; the contributions sum to `pooled_diff`, the mean over every
+    pair). The "neither" outcome adds each side's time-out rate and efficiency and a CI of its difference (over
+    training-seed groups and episodes)."""
+    diffs: dict[str, list[list[float]]] = {o: [[] for _ in commons] for o in OUTCOMES}
+    extra: dict[str, list[float]] = {f"{k}_{s}": [] for k in ("timeout", "efficiency") for s in "ab"}
+    for i, (ga, gb, common) in enumerate(zip(groups_a, groups_b, commons, strict=True)):
+        for key in common:
+            ca, cb = (paired_score(g[key], "collision") > 0 for g in (ga, gb))
+            outcome = OUTCOMES[int(ca) + 2 * int(cb)]
+            rc_a, rc_b = (paired_score(g[key], "route_completion") for g in (ga, gb))
+            diffs[outcome][i].append(rc_b - rc_a)
+            if outcome == "neither":
+                for side, g in (("a", ga), ("b", gb)):
+                    extra[f"timeout_{side}"].append(100.0 * paired_score(g[key], "timeout"))
+                    extra[f"efficiency_{side}"].append(paired_score(g[key], "efficiency"))
+    total = sum(map(len, commons))
+    out: dict[str, Any] = {"pairs": total}
+    pooled = 0.0
+    for outcome in OUTCOMES:
+        flat = [d for group in diffs[outcome] for d in group]
+        mean = float(np.mean(flat)) if flat else float("nan")
+        share = len(flat) / total if total else float("nan")
+        out[outcome] = {"pairs": len(flat), "share": share, "mean_diff": mean,
+                        "contribution": share * mean if flat else 0.0}  # fmt: skip
+        pooled += out[outcome]["contribution"]
+    neither = out["neither"]
+    neither["diff"], neither["ci_low"], neither["ci_high"] = paired_bootstrap(
+        {i: np.asarray(g) for i, g in enumerate(diffs["neither"])}
+    )
+    for name, values in extra.items():
+        finite = [v for v in values if np.isfinite(v)]
+        neither[name] = float(np.mean(finite)) if finite else float("nan")
+    out["pooled_diff"] = pooled if total else float("nan")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,8 +178,35 @@ def main(argv: list[str] | None = None) -> int:
         mc = row["mcnemar"]
         cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
         lines.append("| " + " | ".join(cells) + " |")
+    lines += _outcome_table(rows)
     write_results(out, result, lines)
     return 0
+
+
+def _outcome_table(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """Markdown: where each comparison's RC difference comes from (rc_by_outcome)."""
+    lines = ["", "## Where route completion goes (B − A by who collides)", "",
+             "Per outcome: pairs and mean ΔRC (its contribution to the pooled ΔRC over every pair). Where neither "
+             "collides, RC is lost only by not finishing in time: time-out % and efficiency (ego speed / traffic "
+             "speed, %) of each side.", "",
+             "| comparison | pooled ΔRC | neither collides: pairs, ΔRC [95 % CI] | time-out % A → B | "
+             "efficiency A → B | only A collides: pairs, ΔRC (contr.) | only B collides: pairs, ΔRC (contr.) | "
+             "both: pairs, ΔRC (contr.) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, row in rows.items():
+        r = row["rc_by_outcome"]
+        n = r["neither"]
+        cells = [
+            name,
+            f"{r['pooled_diff']:+.2f}",
+            f"{n['pairs']}, {n['mean_diff']:+.2f} [{n['ci_low']:+.2f}, {n['ci_high']:+.2f}] "
+            f"(contr. {n['contribution']:+.2f})",
+            f"{n['timeout_a']:.1f} → {n['timeout_b']:.1f}",
+            f"{n['efficiency_a']:.1f} → {n['efficiency_b']:.1f}",
+        ]
+        cells += [f"{r[o]['pairs']}, {r[o]['mean_diff']:+.2f} ({r[o]['contribution']:+.2f})"
+                  for o in ("only_a", "only_b", "both")]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 if __name__ == "__main__":

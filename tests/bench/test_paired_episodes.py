@@ -70,3 +70,45 @@ def test_unequal_groups_are_refused(tmp_path, capsys):
     b = _write(tmp_path / "b.jsonl", [(1, 0.0, 100.0)])
     assert main(["--pair", "x", a, f"{b};{b}", "--out", str(tmp_path / "res")]) == 2
     assert "1 training-seed groups and B 2" in capsys.readouterr().err
+
+
+def test_route_completion_split_by_who_collides(tmp_path):
+    """The outcome split of ΔRC: pair counts, mean differences, contributions that sum to the pooled ΔRC, and each
+    side's time-out rate and efficiency where neither collides."""
+
+    def write(path: Path, rows: list[tuple[int, float, float, float, float]]) -> str:
+        with open(path, "w") as handle:
+            for seed, collision, rc, timeout, eff in rows:
+                handle.write(json.dumps({"family": "city", "seed": seed, "status": "ok", "collision": collision,
+                                         "driving_score": rc, "route_completion": rc, "timeout": timeout,
+                                         "efficiency": eff, "run_key": "k"}) + "\n")  # fmt: skip
+        return str(path)
+
+    # seed 1: only B collides (-60); seed 2: only A (+50); seeds 3, 4: neither (B times out on 4: -30); seed 5: both
+    a = write(tmp_path / "a.jsonl", [(1, 0, 100, 0, 90), (2, 1, 50, 0, 80), (3, 0, 100, 0, 100), (4, 0, 100, 0, 80),
+                                     (5, 1, 20, 0, 50)])  # fmt: skip
+    b = write(tmp_path / "b.jsonl", [(1, 1, 40, 0, 70), (2, 0, 100, 0, 90), (3, 0, 100, 0, 90), (4, 0, 70, 1, 40),
+                                     (5, 1, 30, 0, 60)])  # fmt: skip
+    row = compare(load(a), load(b))
+    split = row["rc_by_outcome"]
+    assert [split[o]["pairs"] for o in ("neither", "only_a", "only_b", "both")] == [2, 1, 1, 1]
+    assert math.isclose(split["only_b"]["mean_diff"], -60.0) and math.isclose(split["only_a"]["mean_diff"], 50.0)
+    assert math.isclose(split["neither"]["mean_diff"], -15.0) and math.isclose(split["both"]["mean_diff"], 10.0)
+    assert math.isclose(split["neither"]["contribution"], 2 / 5 * -15.0)
+    assert math.isclose(split["pooled_diff"], row["route_completion"]["diff"])  # one group: the same mean
+    assert math.isclose(split["pooled_diff"], (-60 + 50 + 0 - 30 + 10) / 5)
+    neither = split["neither"]
+    assert (neither["timeout_a"], neither["timeout_b"]) == (0.0, 50.0)
+    assert (neither["efficiency_a"], neither["efficiency_b"]) == (90.0, 65.0)
+    assert neither["ci_low"] <= -15.0 <= neither["ci_high"]
+    out = str(tmp_path / "res")
+    assert main(["--pair", "x", a, b, "--out", out]) == 0
+    assert "| x | -6.00 | 2, -15.00 [" in Path(out + ".md").read_text()
+
+
+def test_route_completion_split_without_pairs(tmp_path):
+    a = _write(tmp_path / "a.jsonl", [(1, 0.0, 100.0)])
+    b = _write(tmp_path / "b.jsonl", [(2, 0.0, 100.0)])
+    split = compare(load(a), load(b))["rc_by_outcome"]
+    assert split["pairs"] == 0 and all(split[o]["pairs"] == 0 for o in ("neither", "only_a", "only_b", "both"))
+    assert math.isnan(split["pooled_diff"]) and math.isnan(split["neither"]["ci_low"])
