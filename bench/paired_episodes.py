@@ -95,12 +95,10 @@ def compare(a: dict | list[dict], b: dict | list[dict]) -> dict[str, Any]:
         mean, low, high = paired_bootstrap({i: y - x for i, (x, y) in enumerate(zip(va, vb, strict=True))})
         means = [float(np.concatenate(v).mean()) if row["pairs"] else float("nan") for v in (va, vb)]
         row[key] = {"a": means[0], "b": means[1], "diff": mean, "ci_low": low, "ci_high": high}
-    only_b = only_a = 0
-    for ga, gb, common in zip(groups_a, groups_b, commons, strict=True):
-        only_b += sum(paired_score(gb[k], "collision") > paired_score(ga[k], "collision") for k in common)
-        only_a += sum(paired_score(gb[k], "collision") < paired_score(ga[k], "collision") for k in common)
-    row["mcnemar"] = {"only_b": int(only_b), "only_a": int(only_a), "p": mcnemar_exact(int(only_b), int(only_a))}
-    row["rc_by_outcome"] = rc_by_outcome(groups_a, groups_b, commons)
+    split = rc_by_outcome(groups_a, groups_b, commons)
+    only_b, only_a = split["only_b"]["pairs"], split["only_a"]["pairs"]
+    row["mcnemar"] = {"only_b": only_b, "only_a": only_a, "p": mcnemar_exact(only_b, only_a)}
+    row["rc_by_outcome"] = split
     return row
 
 
@@ -127,14 +125,12 @@ def rc_by_outcome(groups_a: list[dict], groups_b: list[dict], commons: list[list
                     extra[f"efficiency_{side}"].append(paired_score(g[key], "efficiency"))
     total = sum(map(len, commons))
     out: dict[str, Any] = {"pairs": total}
-    pooled = 0.0
     for outcome in OUTCOMES:
         flat = [d for group in diffs[outcome] for d in group]
         mean = float(np.mean(flat)) if flat else float("nan")
         share = len(flat) / total if total else float("nan")
         out[outcome] = {"pairs": len(flat), "share": share, "mean_diff": mean,
                         "contribution": share * mean if flat else 0.0}  # fmt: skip
-        pooled += out[outcome]["contribution"]
     neither = out["neither"]
     neither["diff"], neither["ci_low"], neither["ci_high"] = paired_bootstrap(
         {i: np.asarray(g) for i, g in enumerate(diffs["neither"])}
@@ -142,7 +138,7 @@ def rc_by_outcome(groups_a: list[dict], groups_b: list[dict], commons: list[list
     for name, values in extra.items():
         finite = [v for v in values if np.isfinite(v)]
         neither[name] = float(np.mean(finite)) if finite else float("nan")
-    out["pooled_diff"] = pooled if total else float("nan")
+    out["pooled_diff"] = sum(out[o]["contribution"] for o in OUTCOMES) if total else float("nan")
     return out
 
 
