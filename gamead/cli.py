@@ -7,11 +7,12 @@ Heavy imports happen inside the run functions so that `gamead --help` stays fast
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import zipfile
 from collections.abc import Sequence
 
-from gamead.errors import EpisodesFailed, GameadError
+from gamead.errors import EpisodesFailed, GameadError, Terminated
 
 
 def _add_eval_planning(sub: argparse._SubParsersAction) -> None:
@@ -526,7 +527,7 @@ _OUTPUT_DIRS = {
 }  # fmt: skip
 _OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out")}
 
-# What an interrupted verb leaves behind, and how to go on (Ctrl-C).
+# What an interrupted verb leaves behind, and how to go on (Ctrl-C or SIGTERM).
 _KEPT = {
     "train": "the last checkpoint in {out} is kept; rerun with --resume to continue from it",
     "record": "finished scenes in {out} are kept; rerun the same command to record the rest",
@@ -534,6 +535,7 @@ _KEPT = {
     "convert-bench2drive": "converted clips in {out} are kept; rerun the same command to convert the rest",
     "closed-loop": "finished episodes in {out} are kept; rerun the same command to run the rest",
     "demo": "finished stages in {out} are kept; rerun the same command to go on",
+    "study": "finished models, evaluations and episodes in {out} are kept; rerun the same command to go on",
 }
 _NOTHING_KEPT = "no output was written (outputs are written atomically, at the end); rerun the same command"
 
@@ -562,16 +564,21 @@ def _describe(err: BaseException) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one verb. Expected failures print `gamead VERB: error: MESSAGE` (exit 2; 3 when closed-loop episodes
-    failed); Ctrl-C prints what was kept and how to resume (exit 130). Anything else is a bug: it keeps its traceback.
+    failed); Ctrl-C prints what was kept and how to resume (exit 130), and so does SIGTERM (exit 143). Anything else
+    is a bug: it keeps its traceback.
     """
+    from gamead.workers import sigterm_as_interrupt
+
     args = build_parser().parse_args(argv)
     try:
-        _check_outputs(args)
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
+        with sigterm_as_interrupt():
+            _check_outputs(args)
+            return int(args.func(args) or 0)
+    except KeyboardInterrupt as err:
         kept = _KEPT.get(args.verb, _NOTHING_KEPT).format(out=getattr(args, "out", "OUT"))
-        print(f"\ngamead {args.verb}: interrupted; {kept}", file=sys.stderr)
-        return 130
+        cause = "terminated (SIGTERM)" if isinstance(err, Terminated) else "interrupted"
+        print(f"\ngamead {args.verb}: {cause}; {kept}", file=sys.stderr)
+        return 128 + (err.signum if isinstance(err, Terminated) else signal.SIGINT)
     except GameadError as err:
         print(f"gamead {args.verb}: error: {err}", file=sys.stderr)
         return err.exit_code

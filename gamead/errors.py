@@ -27,3 +27,10 @@ class EpisodesFailed(GameadError):
     """A closed-loop run finished, but some episodes failed (they are recorded and score 0); exit code 3."""
 
     exit_code = 3
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived (inside `gamead.workers.sigterm_as_interrupt`). A KeyboardInterrupt, so that a killed job ends
+    the way Ctrl-C ends it (what was kept is kept and named), with the exit status 128 + `signum`."""
+
+    signum = 15

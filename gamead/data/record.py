@@ -17,7 +17,6 @@ import dataclasses
 import json
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from gamead import io
@@ -25,6 +24,7 @@ from gamead.data import store
 from gamead.world import expert as expert_lib
 from gamead.world.families import FAMILIES, WorldConfig, family_config
 from gamead.world.world import World
+from gamead.workers import worker_pool
 
 EXPERT_LOG = "expert_log"
 """Sub-directory of the output holding one expert-statistics JSON per recorded scene."""
@@ -261,7 +261,7 @@ def record_dataset(
     _write_meta(out, seed, cameras, resolution, overrides)
     bar = tqdm(total=len(todo), desc="record", disable=not progress)
     if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with worker_pool(workers, context=None) as pool:  # the platform's start method, as before
             for _ in pool.map(record_scene, todo):
                 bar.update(1)
     else:

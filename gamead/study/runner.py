@@ -12,6 +12,7 @@ from typing import Any
 from gamead.study.plan import StudyConfig, Task, plan, split_scenes, store_families, training_view
 from gamead.study.report import code_commit, write_report
 from gamead.study.tasks import run_task
+from gamead.workers import worker_pool
 
 # --- the scheduler --------------------------------------------------------------------------------------------------
 
@@ -20,7 +21,6 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     """Run every unfinished task of the plan in cfg.workers processes, rewriting the report after each; returns the
     report's data. `stop_after` (seconds): start no new task after this much wall time (the running ones finish)."""
     import concurrent.futures as cf
-    import multiprocessing
 
     splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
     families = list(cfg.families or store_families(splits["train"]))
@@ -33,9 +33,8 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     failed: dict[str, str] = {}
     pending = list(tasks)
     running: dict[cf.Future, Task] = {}
-    context = multiprocessing.get_context("spawn")
     report, last_report = write_report(cfg, families, command), time.perf_counter()
-    with cf.ProcessPoolExecutor(max_workers=cfg.workers, mp_context=context) as pool:
+    with worker_pool(cfg.workers) as pool:  # a killed study ends its workers: no orphan keeps running its task
         while pending or running:
             late = stop_after is not None and time.perf_counter() - started > stop_after
             while not late and len(running) < cfg.workers:

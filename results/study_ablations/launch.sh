@@ -1,0 +1,8 @@
+#!/bin/bash
+# The ablations at today's defaults on the study's world (fifth session, 2026-12-23): training seed 0 of GameAD, the
+# baseline and GameAD without each of SPA, MRSA and RCES, 50 test episodes per family each (seeds 40000-40049, the
+# first half of results/study.md's seed-0 episodes), code frozen at 29ae6ea like results/study.md
+# (git worktree add /tmp/study_code 29ae6ea); run from /work/main. It shares runs/study with results/study_launch.sh
+# (same world, same keys), so a model or episode either of them finished is never redone.
+exec bash results/study_launch.sh --variants gamead baseline no_spa no_mrsa no_rces --main-seeds 0 \
+    --main-episodes 50 --other-episodes 50 --results results/study_ablations "$@"
