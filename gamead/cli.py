@@ -248,12 +248,16 @@ def _run_eval(args: argparse.Namespace) -> int:
         args.ckpt, args.data, args.out, scenes, args.convention, args.batch_size, nuscenes=args.nuscenes,
         rescore=args.rescore, risk_select=args.risk_select,
     )  # fmt: skip
-    print(f"collision-aware rescoring: {'on' if args.rescore else 'off'}")
-    print(format_table(result))
-    for key in ("motion", "map", "detection"):  # camera checkpoints
+    if result.get("stage") != 1:
+        print(f"collision-aware rescoring: {'on' if args.rescore else 'off'}")
+        print(format_table(result))
+    for key in ("motion", "map", "detection_ap", "detection"):  # camera checkpoints
         if key in result:
             print(f"{key}: " + ", ".join(f"{k}={v:.3f}" for k, v in result[key].items() if isinstance(v, float)))
-    print(f"wrote {Path(args.out) / 'planning.npz'} and {Path(args.out) / 'metrics.json'}")
+    if result.get("stage") == 1:
+        print(f"stage-1 checkpoint: perception metrics only; wrote {Path(args.out) / 'metrics.json'}")
+    else:
+        print(f"wrote {Path(args.out) / 'planning.npz'} and {Path(args.out) / 'metrics.json'}")
     return 0
 
 

@@ -64,7 +64,8 @@ def run_model(
     device: str = "cpu", progress: bool = True, on_batch: Callable[[Batch, Outputs, list[int]], None] | None = None,
     amp: bool = False,
 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order.
+    """Planning results (metrics format, plus frame_index) of `model` over the store's scenes, in dataset order; {}
+    for a model without a planner (stage 1).
 
     The store is loaded with its images when the model reads them. `on_batch(batch, out, keep)` sees every batch's
     output and the slots recorded from it (perception samples are collected this way, `CameraSamples.add`). `amp`:
@@ -89,9 +90,11 @@ def run_model(
                 keep.append(slot)
         if keep and on_batch is not None:
             on_batch(batch, out, keep)
-        if keep:
+        if keep and out.planner is not None:
             parts.append(result_rows(batch, out.plan, keep))
             order += [items[slot][0] for slot in keep]
+    if not parts:  # a perception-only (stage-1) model: on_batch saw everything there is
+        return {}
     rank = np.argsort(np.asarray(order), kind="stable")
     merged = {}
     for key in parts[0]:
@@ -143,10 +146,12 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate checkpoint `ckpt` on the store `data`; write out/planning.npz and out/metrics.json; return metrics.
 
-    Models with perception outputs (camera checkpoints) add motion and map metrics; with `nuscenes` = (dataroot,
-    version, split) of the nuScenes data the store was converted from, detection too, through the devkit
-    (`evaluate_camera_detection`). `rescore=False` switches the planner's collision-aware rescoring off (its
-    chosen plan, and so RCES's history, is then the best-scoring mode as it is); the metrics record which.
+    Models with perception outputs (camera checkpoints) add motion, map and centre-distance detection metrics
+    (`CameraSamples.metrics`); with `nuscenes` = (dataroot, version, split) of the nuScenes data the store was
+    converted from, the devkit's detection too (`evaluate_camera_detection`). A stage-1 checkpoint (no planner) gets
+    the perception metrics only, in out/metrics.json (no planning .npz). `rescore=False` switches the planner's
+    collision-aware rescoring off (its chosen plan, and so RCES's history, is then the best-scoring mode as it is);
+    the metrics record which.
     `risk_select` sets the weight of the risk-aware mode choice (PlannerConfig.risk_select; None: the checkpoint's).
     """
     from gamead.checkpoint import model_from_checkpoint
@@ -154,12 +159,12 @@ def evaluate(
     from gamead.metrics import planning
 
     model, cfg, state = model_from_checkpoint(ckpt)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
     if model.planner is None:
-        raise ValueError(f"{ckpt}: a stage-1 (perception-only) camera checkpoint has no planner; evaluate stage 2")
+        return _evaluate_perception_only(model, cfg, state, ckpt, data, out, scenes, batch_size, device, progress)
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
     if risk_select is not None:  # PlannerConfig refuses a negative or NaN weight
         model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
     model = place_model(model, cfg, device)
     samples = CameraSamples()
     rows = run_model(model, data, scenes, batch_size, device, progress, samples.add, amp=cfg.train.amp)
@@ -169,12 +174,39 @@ def evaluate(
     result = planning.evaluate_planning(inputs, convention=convention)
     result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data),
                    "rescore": rescore, "risk_select": model.planner.cfg.risk_select})  # fmt: skip
-    if samples.motion:
+    if samples.map:
         result.update(samples.metrics())
         if nuscenes is not None:
             result["detection"] = evaluate_camera_detection(samples.detections, *nuscenes, out)
     planning.write_json(result, out / METRICS_JSON)
     return result
+
+
+def _evaluate_perception_only(
+    model: GameAD, cfg: Any, state: dict, ckpt: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike,
+    scenes: Sequence[str] | None, batch_size: int, device: str, progress: bool,
+) -> dict[str, Any]:  # fmt: skip
+    from gamead.io import write_json
+
+    result = {"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data), "stage": 1}
+    result.update(evaluate_perception(place_model(model, cfg, device), data, scenes, batch_size, device, progress,
+                                      amp=cfg.train.amp))  # fmt: skip
+    write_json(result, Path(out) / METRICS_JSON)
+    return result
+
+
+def evaluate_perception(
+    model: GameAD, data: str | os.PathLike, scenes: Sequence[str] | None = None, batch_size: int = 8,
+    device: str = "cpu", progress: bool = False, amp: bool = False, max_range: float = 30.0,
+) -> dict[str, Any]:  # fmt: skip
+    """Detection AP by centre distance within `max_range` m (metrics.center_ap) and map AP (metrics.online_map) of a
+    camera model, stage 1 or 2, on the store's `scenes` walked in time order with the memory carried."""
+    samples = CameraSamples(max_range=max_range)
+    run_model(model, data, scenes, batch_size, device, progress, samples.add, amp=amp)
+    if not samples.map:
+        raise ValueError(f"{data}: the model has no perception outputs (an object-mode checkpoint?)")
+    metrics = samples.metrics()
+    return {"detection_ap": metrics["detection_ap"], "map": metrics["map"]}
 
 
 # --- camera mode: motion, map and detection samples -----------------------------------------------------------------
@@ -186,38 +218,47 @@ class CameraSamples:
     (frames without perception outputs are skipped).
 
     Attributes:
-        motion: metrics.motion samples (the planner's agent tokens and their final-layer motion modes vs the GT).
+        motion: metrics.motion samples (the planner's agent tokens and their final-layer motion modes vs the GT);
+            empty for a model without a planner.
         map: metrics.online_map samples (decoded top-k polylines vs the GT polylines).
-        detections: metrics.detection FrameDetections (decoded top-k boxes) for the devkit on converted nuScenes.
+        detections: metrics.detection FrameDetections (decoded top-k boxes): for the devkit on converted nuScenes,
+            and for the centre-distance AP against `gt`.
+        gt: the frames' GT boxes as FrameDetections, with `gt_points` (N,) their point counts.
         detection_top_k: boxes kept per frame.
+        max_range: metres around the ego within which the centre-distance AP counts boxes.
     """
 
     motion: list = dataclasses.field(default_factory=list)
     map: list = dataclasses.field(default_factory=list)
     detections: list = dataclasses.field(default_factory=list)
+    gt: list = dataclasses.field(default_factory=list)
+    gt_points: list = dataclasses.field(default_factory=list)
     detection_top_k: int = 300
+    max_range: float = 30.0
 
     def add(self, batch: Batch, out: Outputs, keep: list[int]) -> None:
-        """Record the kept slots of one batch (nothing when `out` holds no perception outputs or no planner)."""
+        """Record the kept slots of one batch (nothing when `out` holds no perception outputs)."""
         from gamead.metrics.detection import FrameDetections
         from gamead.metrics.motion import MotionSample
         from gamead.metrics.online_map import MapSample
         from gamead.perception.detection import decode_detections
         from gamead.perception.online_map import decode_map
 
-        if out.perception is None or out.planner is None:
+        if out.perception is None:
             return
         det = decode_detections(out.perception.detection, self.detection_top_k)
         mp = decode_map(out.perception.map, top_k=out.perception.map.feature.shape[1])
-        tokens, final = out.tokens, out.planner.final
+        tokens = out.tokens
         cpu = lambda x: x.detach().float().cpu().numpy()  # noqa: E731
         for i in keep:
             agents, lines = batch.agent_mask[i], batch.map_mask[i]
-            self.motion.append(MotionSample(
-                cpu(tokens.agent_pos[i]), tokens.agent_class[i].cpu().numpy(), cpu(tokens.agent_confidence[i]),
-                cpu(final.motion[i]), cpu(batch.agent_boxes[i, agents, :2]), batch.agent_class[i, agents].numpy(),
-                cpu(batch.agent_future[i, agents]), batch.agent_future_mask[i, agents].numpy(),
-            ))  # fmt: skip
+            if out.planner is not None:
+                self.motion.append(MotionSample(
+                    cpu(tokens.agent_pos[i]), tokens.agent_class[i].cpu().numpy(), cpu(tokens.agent_confidence[i]),
+                    cpu(out.planner.final.motion[i]), cpu(batch.agent_boxes[i, agents, :2]),
+                    batch.agent_class[i, agents].numpy(), cpu(batch.agent_future[i, agents]),
+                    batch.agent_future_mask[i, agents].numpy(),
+                ))  # fmt: skip
             self.map.append(MapSample(
                 cpu(mp.polylines[i]), mp.label[i].cpu().numpy(), cpu(mp.score[i]), cpu(batch.map_polylines[i, lines]),
                 batch.map_class[i, lines].numpy(),
@@ -227,13 +268,24 @@ class CameraSamples:
                 cpu(det.velocity[i]).astype(np.float64), det.label[i].cpu().numpy(), cpu(det.score[i]),
                 det.track_id[i].cpu().numpy(),
             ))  # fmt: skip
+            self.gt.append(FrameDetections(
+                batch.scene_id[i], int(batch.frame_index[i]), batch.agent_boxes[i, agents].numpy().astype(np.float64),
+                batch.agent_velocity[i, agents].numpy().astype(np.float64), batch.agent_class[i, agents].numpy(),
+                np.ones(int(agents.sum())), batch.agent_track_id[i, agents].numpy(),
+            ))  # fmt: skip
+            self.gt_points.append(batch.agent_num_points[i, agents].numpy())
 
     def metrics(self) -> dict[str, Any]:
-        """{"motion": evaluate_motion(...), "map": evaluate_map(...)} (detection goes through the devkit)."""
+        """{"motion": evaluate_motion(...) (with a planner), "map": evaluate_map(...), "detection_ap":
+        evaluate_detection_ap(...) within `max_range`} (the devkit's detection is `evaluate_camera_detection`)."""
+        from gamead.metrics.center_ap import evaluate_detection_ap
         from gamead.metrics.motion import evaluate_motion
         from gamead.metrics.online_map import evaluate_map
 
-        return {"motion": evaluate_motion(self.motion), "map": evaluate_map(self.map)}
+        out = {"motion": evaluate_motion(self.motion)} if self.motion else {}
+        out["map"] = evaluate_map(self.map)
+        out["detection_ap"] = evaluate_detection_ap(zip(self.detections, self.gt, self.gt_points), self.max_range)
+        return out
 
 
 def evaluate_camera_detection(

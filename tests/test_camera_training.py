@@ -79,8 +79,12 @@ def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> Non
     assert groups[1]["initial_lr"] == pytest.approx(0.1 * groups[0]["initial_lr"])
     assert cli.main(["train", "--config", "tiny-object", "--data", world, "--out", str(tmp_path / "o"), "--stage", "1"])
     assert "two-stage training is for camera configs" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="stage-1"):
-        evaluate(tmp_path / "s1" / CHECKPOINT, world, tmp_path / "eval", progress=False)
+    assert cli.main(["eval", "--ckpt", str(tmp_path / "s1" / CHECKPOINT), "--data", world,
+                     "--out", str(tmp_path / "eval")]) == 0  # fmt: skip
+    saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert saved["stage"] == 1 and set(saved) >= {"detection_ap", "map"} and "motion" not in saved
+    assert not (tmp_path / "eval" / "planning.npz").exists()
+    assert "stage-1 checkpoint: perception metrics only" in capsys.readouterr().out
 
 
 def test_camera_resume_is_exact(world: str, tmp_path) -> None:
@@ -96,8 +100,11 @@ def test_evaluate_a_camera_checkpoint(world: str, tmp_path) -> None:
     torch.set_num_threads(1)
     train(_cfg(1), world, tmp_path / "run", progress=False)
     metrics = evaluate(tmp_path / "run" / CHECKPOINT, world, tmp_path / "eval", progress=False)
-    assert "motion" in metrics and "map" in metrics
+    assert "motion" in metrics and "map" in metrics and "detection_ap" in metrics
     assert set(metrics["motion"]) >= {"minADE", "minFDE", "MR", "EPA"}
+    ap = metrics["detection_ap"]
+    assert ap["frames"] == len(FrameDataset(world)) and ap["max_range"] == 30.0 and "car" in ap["num_gt"]
+    assert 0.0 <= ap["AP_car"] <= 1.0
     assert "mAP" in metrics["map"]
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert saved["config"] == "tiny-camera"
