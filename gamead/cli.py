@@ -492,6 +492,57 @@ def _run_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_camera_study(sub: argparse._SubParsersAction) -> None:
+    from gamead.study.camera import CAMERA_VARIANTS, CameraStudyConfig
+
+    d = CameraStudyConfig(data="")
+    p = sub.add_parser("camera-study", help="camera perception on the world's cameras, RTA off / on / bidirectional "
+                       "(stage 1, resumable)")  # fmt: skip
+    p.add_argument("--data", required=True, help="record store with cameras (gamead record ... --cameras)")
+    p.add_argument("--out", default=d.out, help="run directory: models, curves, test metrics, timings")
+    p.add_argument("--results", default=d.results, help="writes RESULTS/camera_study.md, .json, _curves.png")
+    p.add_argument("--preset", default=d.preset)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--chunk", type=int, default=d.chunk, help="steps between validation passes")
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--train-per-family", type=int, default=d.train_per_family)
+    p.add_argument("--val-per-family", type=int, default=d.val_per_family)
+    p.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(CAMERA_VARIANTS))
+    p.add_argument("--seeds", type=int, nargs="+", default=list(d.seeds), help="training seeds")
+    p.add_argument("--max-range", type=float, default=d.max_range, help="detection AP counts boxes within this (m)")
+    p.add_argument("--eval-batch-size", type=int, default=d.eval_batch_size)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--stop-after", type=float, default=None, help="minutes: start no new task after this")
+    p.add_argument("--report-only", action="store_true", help="rewrite the report from what is on disk; run nothing")
+    p.set_defaults(func=_run_camera_study)
+
+
+def _run_camera_study(args: argparse.Namespace) -> int:
+    import shlex
+
+    from gamead.study import camera
+
+    cfg = camera.CameraStudyConfig(
+        data=args.data, out=args.out, results=args.results, preset=args.preset, steps=args.steps, chunk=args.chunk,
+        batch_size=args.batch_size, train_per_family=args.train_per_family, val_per_family=args.val_per_family,
+        variants=tuple(dict.fromkeys(args.variants)), seeds=tuple(args.seeds), max_range=args.max_range,
+        eval_batch_size=args.eval_batch_size, workers=args.workers,
+    )  # fmt: skip
+    command = "gamead " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["camera-study"] else ""
+    camera.check_camera_store(cfg.data)
+    camera.camera_variant_config(cfg, camera.REFERENCE, cfg.seeds[0])  # a non-camera preset fails before any work
+    if args.report_only:
+        camera.write_camera_report(cfg, command)
+    else:
+        stop = None if args.stop_after is None else 60.0 * args.stop_after
+        report = camera.run_camera_study(cfg, command, stop_after=stop)
+        if report.get("failed"):
+            raise EpisodesFailed(f"camera-study: {len(report['failed'])} task(s) failed: " + "; ".join(
+                f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+    print(f"wrote {cfg.results}/camera_study.md and camera_study.json")
+    return 0
+
+
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
 _VERBS = [
     _add_eval_planning,
@@ -508,6 +559,7 @@ _VERBS = [
     _add_closed_loop,
     _add_replay,
     _add_study,
+    _add_camera_study,
     # -- verbs end --
 ]
 
@@ -528,6 +580,7 @@ _OUTPUT_DIRS = {
     "closed-loop": ("out", "--out"), "convert-nuscenes": ("out", "--out"),
     "eval-nuscenes-detection": ("out", "--out"), "make-nuscenes-fixture": ("out", "OUT"),
     "convert-bench2drive": ("out", "--out"), "make-bench2drive-fixture": ("out", "--out"),
+    "study": ("out", "--out"), "camera-study": ("out", "--out"),
 }  # fmt: skip
 _OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out")}
 
@@ -540,6 +593,7 @@ _KEPT = {
     "closed-loop": "finished episodes in {out} are kept; rerun the same command to run the rest",
     "demo": "finished stages in {out} are kept; rerun the same command to go on",
     "study": "finished models, evaluations and episodes in {out} are kept; rerun the same command to go on",
+    "camera-study": "finished training chunks and evaluations in {out} are kept; rerun the same command to go on",
 }
 _NOTHING_KEPT = "no output was written (outputs are written atomically, at the end); rerun the same command"
 

@@ -198,15 +198,33 @@ def _evaluate_perception_only(
 def evaluate_perception(
     model: GameAD, data: str | os.PathLike, scenes: Sequence[str] | None = None, batch_size: int = 8,
     device: str = "cpu", progress: bool = False, amp: bool = False, max_range: float = 30.0,
+    loss_cfg: Any = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Detection AP by centre distance within `max_range` m (metrics.center_ap) and map AP (metrics.online_map) of a
-    camera model, stage 1 or 2, on the store's `scenes` walked in time order with the memory carried."""
+    camera model, stage 1 or 2, on the store's `scenes` walked in time order with the memory carried. With the
+    model's training config `loss_cfg`, also every loss term in the same pass ("loss": frame-weighted means over
+    the batches that hold no padding repeat of the sampler; `heldout_loss` counts the repeats instead)."""
+    from gamead.losses import compute_losses
+
     samples = CameraSamples(max_range=max_range)
-    run_model(model, data, scenes, batch_size, device, progress, samples.add, amp=amp)
+    sums: dict[str, float] = {}
+    count = [0]
+
+    def on_batch(batch: Batch, out: Outputs, keep: list[int]) -> None:
+        samples.add(batch, out, keep)
+        if loss_cfg is not None and len(keep) == len(batch.scene_id):  # a padded batch would weigh repeats
+            for key, value in compute_losses(out, batch, loss_cfg).scalars().items():
+                sums[key] = sums.get(key, 0.0) + value * len(keep)
+            count[0] += len(keep)
+
+    run_model(model, data, scenes, batch_size, device, progress, on_batch, amp=amp)
     if not samples.map:
         raise ValueError(f"{data}: the model has no perception outputs (an object-mode checkpoint?)")
     metrics = samples.metrics()
-    return {"detection_ap": metrics["detection_ap"], "map": metrics["map"]}
+    result = {"detection_ap": metrics["detection_ap"], "map": metrics["map"]}
+    if loss_cfg is not None:
+        result["loss"] = {key: total / count[0] for key, total in sums.items()} if count[0] else {}
+    return result
 
 
 # --- camera mode: motion, map and detection samples -----------------------------------------------------------------

@@ -1,0 +1,405 @@
+"""`gamead camera-study`: camera-mode perception trained on the world's rendered cameras, with RTA off, on (the
+paper's unidirectional map -> detection gate) and bidirectional, paired by training seed (issue 14 sections 1-2).
+
+1. **Data.** A record store with cameras (`gamead record --family all --scenes N --cameras --resolution W H`; the
+   model reads the images at the size they were rendered), split by scene index within each family as `gamead study`
+   splits it: training scenes, validation scenes (the curves), test scenes (the table). The k-means anchors come from
+   a view of the store holding only the training scenes.
+2. **Training.** Stage 1 (perception only, the stage's backbone learning rate) of every variant at every training
+   seed, in chunks of `chunk` steps; after each chunk one pass over the validation scenes gives the detection AP
+   within `max_range` m (centre distance, gamead.metrics.center_ap), the map AP and every loss term, appended to
+   RUN/val_curve.json.
+3. **Test.** Each final model's detection and map AP on the test scenes (RUN/test_metrics.json, reused while the
+   step and the scene list are the same).
+4. **Report.** RESULTS/camera_study.md, camera_study.json and camera_study_curves.png: per variant the test metrics
+   per seed and their mean, the difference to RTA off at the same training seed, the train and validation curves,
+   the training throughput and the wall time of every task, and every start's command and commit.
+
+Every task is resumable (a finished chunk, evaluation or test is never redone) and runs in `workers` processes
+(`gamead.study.runner.run_tasks`, one thread each).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gamead.io import atomic_open, write_json
+from gamead.study.plan import split_scenes, training_view
+from gamead.study.report import code_commit
+from gamead.study.runner import append_start, run_tasks
+
+CAMERA_VARIANTS: dict[str, tuple[tuple[str, Any], ...]] = {
+    "rta_off": (("modules__rta", None),),
+    "rta": (),
+    "rta_bidir": (("modules__rta__bidirectional", True),),
+}
+"""The perception variants: RTA off (the SparseDrive baseline's perception), the preset's RTA (unidirectional, the
+paper's), and the bidirectional ablation."""
+REFERENCE = "rta_off"
+VAL_CURVE = "val_curve.json"
+TEST_METRICS = "test_metrics.json"
+HEADLINE = (("vehicle_AP", "vehicle AP"), ("AP_car", "car AP"), ("AP_pedestrian", "pedestrian AP"),
+            ("mAP", "det mAP"))  # fmt: skip
+"""Detection numbers in the table (keys of center_ap.evaluate_detection_ap); the map's mAP comes after them."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraStudyConfig:
+    """What the camera study runs.
+
+    Attributes:
+        data: the record store, recorded with cameras.
+        out: run directory (models, curves, test metrics, timings).
+        results: where camera_study.md, camera_study.json and camera_study_curves.png go.
+        preset: camera preset every variant trains (its stage-1 form).
+        steps, chunk, batch_size: training steps, steps between validation passes, batch size.
+        train_per_family, val_per_family: the scene split by index within each family (the rest is the test split).
+        variants: CAMERA_VARIANTS to run; RTA off must be among them (everything is compared with it).
+        seeds: training seeds (every variant trains at each; pairs are by seed).
+        max_range: metres around the ego within which detection AP counts boxes.
+        eval_batch_size: batch size of the validation and test passes.
+        workers: processes running tasks at once.
+    """
+
+    data: str
+    out: str = "runs/camera_study"
+    results: str = "results"
+    preset: str = "tiny-camera"
+    steps: int = 2000
+    chunk: int = 250
+    batch_size: int = 2
+    train_per_family: int = 50
+    val_per_family: int = 2
+    variants: tuple[str, ...] = tuple(CAMERA_VARIANTS)
+    seeds: tuple[int, ...] = (0, 1)
+    max_range: float = 30.0
+    eval_batch_size: int = 4
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "chunk", "batch_size", "train_per_family", "val_per_family", "eval_batch_size",
+                     "workers"):  # fmt: skip
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"camera_study.{name} (--{name.replace('_', '-')}): expected an integer >= 1, "
+                                 f"got {value!r}")  # fmt: skip
+        unknown = [v for v in self.variants if v not in CAMERA_VARIANTS]
+        if unknown:
+            raise ValueError(f"--variants: unknown {unknown}; expected some of {list(CAMERA_VARIANTS)}")
+        if REFERENCE not in self.variants:
+            raise ValueError(f"--variants: the camera study compares against {REFERENCE!r}; include it")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds: expected distinct training seeds, got {list(self.seeds)}")
+        if not (math.isfinite(self.max_range) and self.max_range > 0):
+            raise ValueError(f"--max-range: expected metres > 0, got {self.max_range}")
+
+    @property
+    def root(self) -> Path:
+        return Path(self.out)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraTask:
+    """`train` (stage 1 in chunks, a validation pass after each) or `test` (the final model on the test scenes)."""
+
+    kind: str
+    variant: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind} {self.variant}-seed{self.seed}"
+
+    @property
+    def needs(self) -> str | None:
+        return None if self.kind == "train" else CameraTask("train", self.variant, self.seed).name
+
+
+def camera_plan(cfg: CameraStudyConfig) -> list[CameraTask]:
+    """Seed by seed (a cut-short study has whole pairs), RTA off first; each model's test right after it."""
+    order = [REFERENCE, *[v for v in cfg.variants if v != REFERENCE]]
+    return [CameraTask(kind, v, s) for s in cfg.seeds for v in order for kind in ("train", "test")]
+
+
+def camera_variant_config(cfg: CameraStudyConfig, variant: str, seed: int):
+    """The stage-1 ExperimentConfig of a variant at a training seed."""
+    from gamead.config import get_config
+    from gamead.perception.sparse_perception import with_stage
+
+    base = get_config(cfg.preset)
+    if base.mode != "camera":
+        raise ValueError(f"--preset {cfg.preset}: the camera study trains camera presets, got mode {base.mode!r}")
+    base = with_stage(base, 1).replace(train__steps=cfg.steps, train__batch_size=cfg.batch_size, train__seed=seed)
+    return base.replace(**dict(CAMERA_VARIANTS[variant]))
+
+
+def camera_run_dir(cfg: CameraStudyConfig, variant: str, seed: int) -> Path:
+    return cfg.root / "models" / f"{variant}-seed{seed}"
+
+
+def check_camera_store(data: str) -> None:
+    """The store must hold rendered cameras (dataset.json's `cameras`)."""
+    meta_path = Path(data) / "dataset.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    if not meta.get("cameras"):
+        raise ValueError(f"--data {data}: {meta_path} does not say the store has cameras; record it with "
+                         "`gamead record ... --cameras --resolution W H`")  # fmt: skip
+
+
+# --- tasks (run in worker processes) --------------------------------------------------------------------------------
+
+
+def run_camera_task(cfg: CameraStudyConfig, task: CameraTask) -> dict[str, Any]:
+    """Run (or find finished) one task; returns {"task", "seconds", "worked"} (and the steps a training ran)."""
+    import torch
+
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    if task.kind == "train":
+        worked, steps, train_seconds = _train(cfg, task)
+        return {"task": task.name, "seconds": time.perf_counter() - start, "worked": worked, "steps": steps,
+                "train_seconds": train_seconds}  # fmt: skip
+    worked = _test(cfg, task)
+    return {"task": task.name, "seconds": time.perf_counter() - start, "worked": worked}
+
+
+def _evaluate(cfg: CameraStudyConfig, ckpt: Path, scenes: Sequence[str], losses: bool) -> dict[str, Any]:
+    from gamead.checkpoint import model_from_checkpoint
+    from gamead.evaluate import evaluate_perception
+
+    model, model_cfg, state = model_from_checkpoint(ckpt)
+    metrics = evaluate_perception(model, cfg.data, scenes, cfg.eval_batch_size, max_range=cfg.max_range,
+                                  loss_cfg=model_cfg if losses else None)  # fmt: skip
+    return {"step": int(state["step"]), **metrics}
+
+
+def _train(cfg: CameraStudyConfig, task: CameraTask) -> tuple[bool, int, float]:
+    """Train to cfg.steps in chunks with a validation pass after each; (whether anything ran, the steps trained, the
+    seconds spent training them, validation passes not included)."""
+    from gamead.checkpoint import CHECKPOINT, load_checkpoint
+    from gamead.train import train
+
+    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    view = training_view(cfg.data, splits["train"], cfg.root / "train_store")
+    exp = camera_variant_config(cfg, task.variant, task.seed)
+    run = camera_run_dir(cfg, task.variant, task.seed)
+    curve_path = run / VAL_CURVE
+    worked, trained, seconds = False, 0, 0.0
+    while True:
+        curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
+        step = int(load_checkpoint(run / CHECKPOINT)["step"]) if (run / CHECKPOINT).is_file() else 0
+        if step and step not in {row["step"] for row in curve}:
+            row = _evaluate(cfg, run / CHECKPOINT, splits["val"], losses=True)
+            write_json(sorted([*curve, row], key=lambda r: r["step"]), curve_path)
+            worked = True
+        if step >= cfg.steps:
+            return worked, trained, seconds
+        chunk = cfg.chunk - step % cfg.chunk
+        began = time.perf_counter()
+        train(exp, view, run, resume=True, steps=cfg.steps, progress=False, stop_after=chunk)
+        worked, trained = True, trained + min(chunk, cfg.steps - step)
+        seconds += time.perf_counter() - began
+
+
+def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
+    from gamead.checkpoint import CHECKPOINT, load_checkpoint
+
+    scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["test"]
+    run = camera_run_dir(cfg, task.variant, task.seed)
+    path = run / TEST_METRICS
+    cached = json.loads(path.read_text()) if path.is_file() else {}
+    step = int(load_checkpoint(run / CHECKPOINT)["step"])
+    if cached.get("step") == step and cached.get("scenes") == scenes and cached.get("max_range") == cfg.max_range:
+        return False
+    write_json({**_evaluate(cfg, run / CHECKPOINT, scenes, losses=False), "scenes": scenes,
+                "max_range": cfg.max_range}, path)  # fmt: skip
+    return True
+
+
+# --- the scheduler and the report -----------------------------------------------------------------------------------
+
+
+def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool = True,
+                     stop_after: float | None = None) -> dict[str, Any]:  # fmt: skip
+    """Run every unfinished task; rewrite the report as tasks finish; return the report's data."""
+    check_camera_store(cfg.data)
+    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
+    append_start(cfg.root, command)
+    rewrite = functools.partial(write_camera_report, cfg, command)
+    failed = run_tasks(camera_plan(cfg), functools.partial(run_camera_task, cfg), cfg.workers, cfg.root, rewrite,
+                       progress, stop_after, label="camera-study")  # fmt: skip
+    report = write_camera_report(cfg, command)
+    if failed:
+        report["failed"] = failed
+    return report
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _num(value: Any) -> float:
+    """A metric read back from JSON, where NaN (no GT of a class) was written as null."""
+    return float("nan") if value is None else float(value)
+
+
+def _headline(metrics: Mapping[str, Any]) -> dict[str, float]:
+    det = metrics["detection_ap"]
+    return {**{key: _num(det.get(key)) for key, _ in HEADLINE}, "map_mAP": _num(metrics["map"]["mAP"])}
+
+
+def gather_camera(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
+    """Everything the report shows, from what is on disk."""
+    from gamead.train import LOSS_LOG
+
+    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    runs: dict[str, dict[str, Any]] = {}
+    for variant in cfg.variants:
+        for seed in cfg.seeds:
+            run = camera_run_dir(cfg, variant, seed)
+            losses = _read(run / LOSS_LOG) or []
+            window = cfg.chunk
+            train_curve = [[losses[end - 1]["step"], float(np.mean([r["total"] for r in losses[end - window : end]]))]
+                           for end in range(window, len(losses) + 1, window)]  # fmt: skip
+            val = [{"step": r["step"], **_headline(r), "loss": r.get("loss", {}).get("total")}
+                   for r in _read(run / VAL_CURVE) or []]  # fmt: skip
+            test = _read(run / TEST_METRICS)
+            runs[f"{variant}-seed{seed}"] = {
+                "variant": variant, "seed": seed, "train_curve": train_curve, "val_curve": val,
+                "test": None if test is None else {"step": test["step"], **_headline(test),
+                                                   "num_gt": test["detection_ap"]["num_gt"]},
+            }  # fmt: skip
+    keys = [k for k, _ in HEADLINE] + ["map_mAP"]
+    table: dict[str, Any] = {}
+    for variant in cfg.variants:
+        per_seed = {s: runs[f"{variant}-seed{s}"]["test"] for s in cfg.seeds if runs[f"{variant}-seed{s}"]["test"]}
+        ref = {s: runs[f"{REFERENCE}-seed{s}"]["test"] for s in cfg.seeds}
+        row: dict[str, Any] = {"seeds": sorted(per_seed)}
+        for key in keys:
+            values = [per_seed[s][key] for s in sorted(per_seed)]
+            diffs = [per_seed[s][key] - ref[s][key] for s in sorted(per_seed) if ref.get(s)]
+            row[key] = {"mean": _mean(values), "per_seed": values,
+                        "diff_mean": _mean(diffs), "diff_per_seed": diffs}  # fmt: skip
+        table[variant] = row
+    timings = [json.loads(line) for line in (cfg.root / "timings.jsonl").read_text().splitlines()] \
+        if (cfg.root / "timings.jsonl").is_file() else []  # fmt: skip
+    samples_per_s = [t["steps"] * cfg.batch_size / t["train_seconds"] for t in timings
+                     if t.get("steps") and t.get("train_seconds", 0) > 0]  # fmt: skip
+    starts = (cfg.root / "starts.jsonl").read_text().splitlines() if (cfg.root / "starts.jsonl").is_file() else []
+    return {
+        "config": dataclasses.asdict(cfg), "commit": code_commit(), "command": command,
+        "starts": [json.loads(line) for line in starts],
+        "split": {name: len(ids) for name, ids in splits.items()},
+        "runs": runs, "table": table, "timings": timings,
+        "samples_per_s": {"median": float(np.median(samples_per_s)) if samples_per_s else None,
+                          "chunks": len(samples_per_s)},
+    }  # fmt: skip
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
+def write_camera_report(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
+    """RESULTS/camera_study.json, camera_study_curves.png and camera_study.md, each written atomically."""
+    data = gather_camera(cfg, command)
+    results = Path(cfg.results)
+    results.mkdir(parents=True, exist_ok=True)
+    write_json(data, results / "camera_study.json")
+    curves = _plot(data, results / "camera_study_curves.png")
+    with atomic_open(results / "camera_study.md", "w") as handle:
+        handle.write(camera_markdown(data, curves))
+    return data
+
+
+def _cell(value: float | None, digits: int = 3, signed: bool = False) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+
+
+def camera_markdown(data: Mapping[str, Any], curves: Path | None) -> str:
+    cfg = data["config"]
+    names = [label for _, label in HEADLINE] + ["map mAP"]
+    keys = [k for k, _ in HEADLINE] + ["map_mAP"]
+    lines = [
+        "# Camera-mode perception on the world's cameras: RTA off, on and bidirectional", "",
+        f"Preset `{cfg['preset']}` stage 1, {cfg['steps']} steps at batch {cfg['batch_size']}, training seeds "
+        f"{cfg['seeds']}. Scenes: {data['split']['train']} training, {data['split']['val']} validation (the curves), "
+        f"{data['split']['test']} test (this table). Detection AP by centre distance within {cfg['max_range']:g} m "
+        "(gamead.metrics.center_ap: the devkit's matching and AP; vehicle AP = mean over the vehicle classes with GT); "
+        "map AP by Chamfer distance (0.5 / 1 / 1.5 m).", "",
+        "## Test scenes (mean over seeds; per seed in brackets)", "",
+        "| variant | seeds | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names),
+    ]  # fmt: skip
+    for variant, row in data["table"].items():
+        cells = [f"{_cell(row[k]['mean'])} [{', '.join(_cell(v) for v in row[k]['per_seed'])}]" for k in keys]
+        lines.append(f"| {variant} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
+    lines += ["", f"## Difference to {REFERENCE} at the same training seed (mean; per seed in brackets)", "",
+              "| variant | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]  # fmt: skip
+    for variant, row in data["table"].items():
+        if variant == REFERENCE:
+            continue
+        cells = [f"{_cell(row[k]['diff_mean'], signed=True)} "
+                 f"[{', '.join(_cell(v, signed=True) for v in row[k]['diff_per_seed'])}]" for k in keys]  # fmt: skip
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    lines += ["", "With two or three training seeds the per-seed differences are the evidence; no interval is "
+              "claimed from so few.", ""]  # fmt: skip
+    if curves is not None:
+        lines += [f"![train and validation curves]({curves.name})", ""]
+    rate = data["samples_per_s"]["median"]
+    lines += ["## Timings", "", f"Training throughput: {_cell(rate, 2)} samples/s per worker (median over "
+              f"{data['samples_per_s']['chunks']} training runs' parts, one thread each).", "",
+              "| task | seconds | finished |", "|---|---|---|"]  # fmt: skip
+    lines += [f"| {t['task']} | {t['seconds']:.0f} | {t.get('finished', '')} |" for t in data["timings"]]
+    by = lambda command: f"`{command}`" if command else "a call from Python"  # noqa: E731
+    lines += ["", "## Commands", "", f"Report written at commit `{data['commit']}` by {by(data['command'])}.", ""]
+    lines += [f"- {by(s['command'])} (commit {s['commit']}, {s['started']})" for s in data["starts"]]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(data: Mapping[str, Any], path: Path) -> Path | None:
+    runs = [r for r in data["runs"].values() if r["val_curve"] or r["train_curve"]]
+    if not runs:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    colours = dict(zip(CAMERA_VARIANTS, ("tab:grey", "tab:blue", "tab:orange")))
+    for r in runs:
+        style = {"color": colours[r["variant"]], "linestyle": "-" if r["seed"] == data["config"]["seeds"][0] else "--",
+                 "label": f"{r['variant']} seed {r['seed']}"}  # fmt: skip
+        if r["train_curve"]:
+            axes[0].plot(*zip(*r["train_curve"]), **style)
+        val = r["val_curve"]
+        if val:
+            steps = [v["step"] for v in val]
+            axes[0].plot(steps, [v["loss"] for v in val], marker="o", **{**style, "label": None})
+            axes[1].plot(steps, [v["vehicle_AP"] for v in val], marker="o", **style)
+            axes[2].plot(steps, [v["map_mAP"] for v in val], marker="o", **style)
+    for ax, title in zip(axes, ("loss (lines: train, chunk means; dots: validation)", "validation vehicle AP",
+                                "validation map mAP")):  # fmt: skip
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
