@@ -173,11 +173,16 @@ def run_camera_task(cfg: CameraStudyConfig, task: CameraTask) -> dict[str, Any]:
 
 
 def _evaluate(cfg: CameraStudyConfig, ckpt: Path, scenes: Sequence[str], losses: bool) -> dict[str, Any]:
+    import torch
+
     from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import evaluate_perception
+    from gamead.model import place_model
 
     model, model_cfg, state = model_from_checkpoint(ckpt)
-    metrics = evaluate_perception(model, cfg.data, scenes, cfg.eval_batch_size, max_range=cfg.max_range,
+    device = "cuda" if torch.cuda.is_available() else "cpu"  # as gamead eval and gamead train choose
+    metrics = evaluate_perception(place_model(model, model_cfg, device), cfg.data, scenes, cfg.eval_batch_size,
+                                  device=device, amp=model_cfg.train.amp, max_range=cfg.max_range,
                                   loss_cfg=model_cfg if losses else None)  # fmt: skip
     return {"step": int(state["step"]), **metrics}
 
