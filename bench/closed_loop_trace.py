@@ -29,6 +29,7 @@ import concurrent.futures as cf
 import multiprocessing
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -68,20 +69,26 @@ class TracingPlanner:
         return plan
 
 
-def trace_episodes(ckpt: str, family: str, seeds: list[int], ego: str) -> list[dict[str, Any]]:
-    """Drive `seeds` of `family` with the checkpoint; one dict per episode (its record's outcome and its trace)."""
+def drive_wrapped(ckpt: str, family: str, seeds: list[int], ego: str, wrap: Callable[[Any], Any]) -> Iterator:
+    """Drive `seeds` of `family` with the checkpoint's planner wrapped by `wrap` (as `gamead closed-loop` drives:
+    make_world, planner_factory, run_episode); yields (the episode's record, the wrapper) per seed."""
     import torch
 
     from gamead.sim.closed_loop import ClosedLoopConfig, make_world, run_episode
     from gamead.sim.planners import planner_factory
 
     torch.set_num_threads(1)
-    out = []
     for seed in seeds:
         cfg = ClosedLoopConfig(planner=ckpt, family=family, out="", episodes=1, seed=seed, ego=ego)
         world = make_world(cfg)
-        planner = TracingPlanner(planner_factory(ckpt, cfg.rescore)(world))
-        record = run_episode(world, planner, seed, cfg)
+        planner = wrap(planner_factory(ckpt, cfg.rescore)(world))
+        yield run_episode(world, planner, seed, cfg), planner
+
+
+def trace_episodes(ckpt: str, family: str, seeds: list[int], ego: str) -> list[dict[str, Any]]:
+    """Drive `seeds` of `family` with the checkpoint; one dict per episode (its record's outcome and its trace)."""
+    out = []
+    for (record, planner), seed in zip(drive_wrapped(ckpt, family, seeds, ego, TracingPlanner), seeds, strict=True):
         flags = np.asarray([s[0] for s in planner.steps], dtype=bool)
         out.append({"seed": seed, "collision": float(record["collision"]), "collided_with": record["collided_with"],
                     "route_completion": float(record["route_completion"]), "flags": flags.tolist(),
@@ -121,13 +128,11 @@ def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    from report_io import checkout_commit, write_results
-
-    from gamead.study.report import code_commit
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoints", nargs="+", required=True)
+def probe_args(doc: str, argv: list[str] | None, script: str, checkpoints_help: str) -> argparse.Namespace | None:
+    """The arguments of a closed-loop probe (checkpoints, families, episodes per family from a first seed, ego,
+    workers, out); None after printing `SCRIPT: error: ...` when a checkpoint is missing or a count is below 1."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--checkpoints", nargs="+", required=True, help=checkpoints_help or None)
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
     parser.add_argument("--episodes", type=int, default=20, help="per family")
     parser.add_argument("--seed", type=int, default=30000, help="the first episode seed (validation: 30000+)")
@@ -138,7 +143,18 @@ def main(argv: list[str] | None = None) -> int:
     missing = [c for c in args.checkpoints if not Path(c).is_file()]
     if missing or args.episodes < 1 or args.workers < 1:
         problem = f"--checkpoints: no such file {missing[0]}" if missing else "--episodes and --workers must be >= 1"
-        print(f"closed_loop_trace.py: error: {problem}", file=sys.stderr)
+        print(f"{script}: error: {problem}", file=sys.stderr)
+        return None
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from report_io import checkout_commit, write_results
+
+    from gamead.study.report import code_commit
+
+    args = probe_args(__doc__, argv, "closed_loop_trace.py", "")
+    if args is None:
         return 2
     start = time.perf_counter()
     seeds = list(range(args.seed, args.seed + args.episodes))

@@ -28,7 +28,6 @@ study ran (docs/study.md), so that the world is the study's:
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -89,18 +88,10 @@ class StallTracer:
 
 def trace_episodes(ckpt: str, family: str, seeds: list[int], ego: str) -> list[dict[str, Any]]:
     """Drive `seeds` of `family` with the checkpoint; one dict per episode (its outcome and its keyframes)."""
-    import torch
+    from closed_loop_trace import drive_wrapped
 
-    from gamead.sim.closed_loop import ClosedLoopConfig, make_world, run_episode
-    from gamead.sim.planners import planner_factory
-
-    torch.set_num_threads(1)
     out = []
-    for seed in seeds:
-        cfg = ClosedLoopConfig(planner=ckpt, family=family, out="", episodes=1, seed=seed, ego=ego)
-        world = make_world(cfg)
-        planner = StallTracer(planner_factory(ckpt, cfg.rescore)(world))
-        record = run_episode(world, planner, seed, cfg)
+    for (record, planner), seed in zip(drive_wrapped(ckpt, family, seeds, ego, StallTracer), seeds, strict=True):
         out.append({"seed": seed, "family": family, "collision": float(record["collision"]),
                     "timeout": float(record["timeout"]), "route_completion": float(record["route_completion"]),
                     "speed": [s[0] for s in planner.steps], "reach": [s[1] for s in planner.steps],
@@ -143,6 +134,7 @@ def _row_cells(r: Mapping[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from closed_loop_trace import probe_args
     from report_io import checkout_commit, write_results
 
     from gamead.study.report import code_commit
@@ -156,19 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         def worker_pool(workers: int) -> cf.ProcessPoolExecutor:
             return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoints", nargs="+", required=True, help="the first two are compared pair by pair")
-    parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
-    parser.add_argument("--episodes", type=int, default=20, help="per family")
-    parser.add_argument("--seed", type=int, default=30000, help="the first episode seed (validation: 30000+)")
-    parser.add_argument("--ego", default="pid")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--out", required=True, help="writes OUT.json and OUT.md")
-    args = parser.parse_args(argv)
-    missing = [c for c in args.checkpoints if not Path(c).is_file()]
-    if missing or args.episodes < 1 or args.workers < 1:
-        problem = f"--checkpoints: no such file {missing[0]}" if missing else "--episodes and --workers must be >= 1"
-        print(f"stall_probe.py: error: {problem}", file=sys.stderr)
+    args = probe_args(__doc__, argv, "stall_probe.py", "the first two are compared pair by pair")
+    if args is None:
         return 2
     start = time.perf_counter()
     seeds = list(range(args.seed, args.seed + args.episodes))

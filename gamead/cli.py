@@ -11,6 +11,7 @@ import signal
 import sys
 import zipfile
 from collections.abc import Sequence
+from typing import Any
 
 from gamead.errors import EpisodesFailed, GameadError, Terminated
 
@@ -427,20 +428,35 @@ def _run_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_study_common(p: argparse.ArgumentParser, d: Any, data: str, out: str, results: str, chunk: str) -> None:
+    """The flags `gamead study` and `gamead camera-study` share (defaults from their config `d`)."""
+    p.add_argument("--data", required=True, help=data)
+    p.add_argument("--out", default=d.out, help=out)
+    p.add_argument("--results", default=d.results, help=results)
+    p.add_argument("--preset", default=d.preset)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--chunk", type=int, default=d.chunk, help=chunk)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--train-per-family", type=int, default=d.train_per_family)
+    p.add_argument("--val-per-family", type=int, default=d.val_per_family)
+
+
+def _raise_failed(verb: str, report: dict) -> None:
+    """A study that finished with failed tasks exits 3, naming the first three."""
+    if report.get("failed"):
+        raise EpisodesFailed(f"{verb}: {len(report['failed'])} task(s) failed: " + "; ".join(
+            f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+
+
 def _add_study(sub: argparse._SubParsersAction) -> None:
     from gamead.study import VARIANTS, StudyConfig
 
     d = StudyConfig(data="")
     p = sub.add_parser("study", help="GameAD vs the baseline and each module off: paired open/closed loop (resumable)")
-    p.add_argument("--data", required=True, help="record store of every family (gamead record --family all ...)")
-    p.add_argument("--out", default=d.out, help="run directory: models, evaluations, episodes, timings")
-    p.add_argument("--results", default=d.results, help="writes RESULTS/study.md, study.json, study_curves.png")
-    p.add_argument("--preset", default=d.preset)
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--chunk", type=int, default=d.chunk, help="steps between held-out loss evaluations")
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--train-per-family", type=int, default=d.train_per_family)
-    p.add_argument("--val-per-family", type=int, default=d.val_per_family)
+    _add_study_common(p, d, "record store of every family (gamead record --family all ...)",
+                      "run directory: models, evaluations, episodes, timings",
+                      "writes RESULTS/study.md, study.json, study_curves.png",
+                      "steps between held-out loss evaluations")  # fmt: skip
     p.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(VARIANTS))
     p.add_argument("--main-seeds", type=int, nargs="+", default=list(d.main_seeds))
     p.add_argument("--other-seeds", type=int, nargs="+", default=list(d.other_seeds))
@@ -481,10 +497,7 @@ def _run_study(args: argparse.Namespace) -> int:
         study.write_report(cfg, families, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after
-        report = study.run_study(cfg, command, stop_after=stop)
-        if report.get("failed"):
-            raise EpisodesFailed(f"study: {len(report['failed'])} task(s) failed: " + "; ".join(
-                f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+        _raise_failed("study", study.run_study(cfg, command, stop_after=stop))
     if args.replays > 0:
         study.make_replays(cfg, families, args.replays)
         study.write_report(cfg, families, command)
@@ -498,15 +511,14 @@ def _add_camera_study(sub: argparse._SubParsersAction) -> None:
     d = CameraStudyConfig(data="")
     p = sub.add_parser("camera-study", help="camera perception on the world's cameras, RTA off / on / bidirectional "
                        "(stage 1, resumable)")  # fmt: skip
-    p.add_argument("--data", required=True, help="record store with cameras (gamead record ... --cameras)")
-    p.add_argument("--out", default=d.out, help="run directory: models, curves, test metrics, timings")
-    p.add_argument("--results", default=d.results, help="writes RESULTS/camera_study.md, .json, _curves.png")
-    p.add_argument("--preset", default=d.preset)
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--chunk", type=int, default=d.chunk, help="steps between validation passes")
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--train-per-family", type=int, default=d.train_per_family)
-    p.add_argument("--val-per-family", type=int, default=d.val_per_family)
+    _add_study_common(
+        p,
+        d,
+        "record store with cameras (gamead record ... --cameras)",
+        "run directory: models, curves, test metrics, timings",
+        "writes RESULTS/camera_study.md, .json, _curves.png",
+        "steps between validation passes",
+    )
     p.add_argument("--variants", nargs="+", default=list(d.variants), choices=list(CAMERA_VARIANTS))
     p.add_argument("--seeds", type=int, nargs="+", default=list(d.seeds), help="training seeds")
     p.add_argument("--max-range", type=float, default=d.max_range, help="detection AP counts boxes within this (m)")
@@ -535,10 +547,7 @@ def _run_camera_study(args: argparse.Namespace) -> int:
         camera.write_camera_report(cfg, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after
-        report = camera.run_camera_study(cfg, command, stop_after=stop)
-        if report.get("failed"):
-            raise EpisodesFailed(f"camera-study: {len(report['failed'])} task(s) failed: " + "; ".join(
-                f"{k}: {v}" for k, v in list(report["failed"].items())[:3]))  # fmt: skip
+        _raise_failed("camera-study", camera.run_camera_study(cfg, command, stop_after=stop))
     print(f"wrote {cfg.results}/camera_study.md and camera_study.json")
     return 0
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.study.plan import split_scenes, training_view
+from gamead.study.plan import require_integers, split_scenes, training_view
 from gamead.study.report import code_commit
 from gamead.study.runner import append_start, run_tasks
 
@@ -86,12 +86,8 @@ class CameraStudyConfig:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("steps", "chunk", "batch_size", "train_per_family", "val_per_family", "eval_batch_size",
-                     "workers"):  # fmt: skip
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"camera_study.{name} (--{name.replace('_', '-')}): expected an integer >= 1, "
-                                 f"got {value!r}")  # fmt: skip
+        require_integers(self, "camera_study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
+                                                "eval_batch_size", "workers"), minimum=1)  # fmt: skip
         unknown = [v for v in self.variants if v not in CAMERA_VARIANTS]
         if unknown:
             raise ValueError(f"--variants: unknown {unknown}; expected some of {list(CAMERA_VARIANTS)}")

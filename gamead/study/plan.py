@@ -124,14 +124,10 @@ class StudyConfig:
     workers: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("steps", "chunk", "batch_size", "train_per_family", "val_per_family", "workers"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"study.{name} (--{name.replace('_', '-')}): expected an integer >= 1, got {value!r}")
-        for name in ("main_episodes", "other_episodes", "norescore_episodes", "val_episodes", "test_seed", "val_seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"study.{name} (--{name.replace('_', '-')}): expected an integer >= 0, got {value!r}")
+        require_integers(self, "study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
+                                         "workers"), minimum=1)  # fmt: skip
+        require_integers(self, "study", ("main_episodes", "other_episodes", "norescore_episodes", "val_episodes",
+                                         "test_seed", "val_seed"), minimum=0)  # fmt: skip
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
             raise ValueError(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
@@ -155,6 +151,16 @@ class StudyConfig:
     @property
     def root(self) -> Path:
         return Path(self.out)
+
+
+def require_integers(cfg: Any, scope: str, names: Sequence[str], minimum: int) -> None:
+    """Each field in `names` of `cfg` must be an integer (not a bool) >= minimum; the error names the field and its
+    flag (`study.steps (--steps)`)."""
+    for name in names:
+        value = getattr(cfg, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{scope}.{name} (--{name.replace('_', '-')}): expected an integer >= {minimum}, "
+                             f"got {value!r}")  # fmt: skip
 
 
 def _overlap(a: int, na: int, b: int, nb: int) -> str:
