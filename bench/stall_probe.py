@@ -13,9 +13,10 @@ ahead and whether anything crosses in front. A keyframe where the ego stands (sp
 - `clear`    nothing of the above: it stands with its way free.
 
 and `plan stands` when its own plan covers less than PLAN_STANDS m in 3 s (the planner chose to stand; otherwise it
-asks to go and the ego has not started yet). Per checkpoint: the share of standing keyframes and their kinds, the
-time-outs, and, over the episode seeds where neither collides and only one of the first two checkpoints times out,
-how the one that timed out spent its standing keyframes.
+asks to go and the ego has not started yet). A keyframe crawls below CRAWL m/s, and an episode crawls when at least
+CRAWL_EPISODE of its keyframes do. Per checkpoint: the mean speed, the crawling and standing keyframes, the kinds of
+the standing ones, the time-outs, and the same over the episode seeds where neither collides and only one of the
+first two checkpoints times out. `--from-json OUT.json` rebuilds OUT.md from a run's episodes without driving.
 
 Run on validation episode seeds (30000+), never on a study's test seeds, from a checkout of the code the checkpoints'
 study ran (docs/study.md), so that the world is the study's:
@@ -28,6 +29,7 @@ study ran (docs/study.md), so that the world is the study's:
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -44,6 +46,8 @@ CROSS_AHEAD = 20.0
 CROSS_SIDE = 8.0
 CROSS_SPEED = 0.5
 PLAN_STANDS = 2.0
+CRAWL = 2.0
+CRAWL_EPISODE = 0.5
 KINDS = ("queued", "crossing", "clear")
 VULNERABLE = ("pedestrian", "bicycle", "motorcycle")
 
@@ -100,8 +104,9 @@ def trace_episodes(ckpt: str, family: str, seeds: list[int], ego: str) -> list[d
 
 
 def summarise(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Standing keyframes and their kinds over some episodes (shares of all keyframes and of the standing ones)."""
+    """Standing and crawling keyframes over some episodes: counts, the kinds of the standing ones, mean speed."""
     kinds = [k for e in episodes for k in e["kind"]]
+    speeds = np.asarray([v for e in episodes for v in e["speed"]], dtype=float)
     reach = [r for e in episodes for r, k in zip(e["reach"], e["kind"], strict=True) if k is not None]
     standing = [k for k in kinds if k is not None]
     row: dict[str, Any] = {"episodes": len(episodes), "keyframes": len(kinds), "standing": len(standing),
@@ -111,6 +116,10 @@ def summarise(episodes: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     for kind in KINDS:
         row[kind] = standing.count(kind)
     row["plan_stands"] = int(sum(r < PLAN_STANDS for r in reach))
+    row["mean_speed"] = float(speeds.mean()) if len(speeds) else float("nan")
+    row["crawl_share"] = float((speeds < CRAWL).mean()) if len(speeds) else float("nan")
+    row["crawling_episodes"] = int(sum(np.mean(np.asarray(e["speed"]) < CRAWL) >= CRAWL_EPISODE
+                                       for e in episodes if e["speed"]))  # fmt: skip
     return row
 
 
@@ -126,11 +135,61 @@ def only_one_times_out(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, 
     return out
 
 
+COLUMNS = ("episodes", "col", "time-outs", "keyframes", "mean speed m/s", f"below {CRAWL:g} m/s %",
+           "crawling episodes", "standing %", "queued %", "crossing %", "clear %", "plan stands %")  # fmt: skip
+
+
 def _row_cells(r: Mapping[str, Any]) -> str:
     stand = max(r["standing"], 1)
     kinds = " | ".join(f"{100 * r[k] / stand:.0f}" for k in KINDS)
-    return (f"{r['episodes']} | {r['collisions']} | {r['timeouts']} | {r['keyframes']} | "
-            f"{100 * r['standing_share']:.1f} | {kinds} | {100 * r['plan_stands'] / stand:.0f}")  # fmt: skip
+    return (f"{r['episodes']} | {r['collisions']} | {r['timeouts']} | {r['keyframes']} | {r['mean_speed']:.2f} | "
+            f"{100 * r['crawl_share']:.0f} | {r['crawling_episodes']} | {100 * r['standing_share']:.1f} | {kinds} | "
+            f"{100 * r['plan_stands'] / stand:.0f}")  # fmt: skip
+
+
+def report(result: dict[str, Any]) -> list[str]:
+    """Fill `result` (checkpoints, families, seeds, ego, episodes per model, command, commits, seconds) with its rows
+    and return the markdown lines."""
+    names = list(result["episodes"])
+    per, families, seeds = result["episodes"], result["families"], result["seeds"]
+    result["rows"] = {n: {"all": summarise(per[n]), **{f: summarise([e for e in per[n] if e["family"] == f])
+                                                       for f in families}} for n in names}  # fmt: skip
+    head = "| family | model | "
+    lines = ["# Where a planner stands or crawls: closed-loop keyframes where the ego is slow", "",
+             f"Episode seeds {seeds[0]}-{seeds[-1]} per family, ego `{result['ego']}`, rescoring on. Crawling: "
+             f"speed < {CRAWL:g} m/s (a crawling episode spends >= {100 * CRAWL_EPISODE:.0f} % of its keyframes so). "
+             f"Standing: speed < {STAND} m/s, then queued (an agent within {QUEUE:g} m ahead in the lane), "
+             f"crossing (something crossing or a vulnerable road user within {CROSS_AHEAD:g} m ahead, "
+             f"{CROSS_SIDE:g} m aside) or clear (neither); `plan stands`: the plan covers < {PLAN_STANDS:g} m in "
+             "3 s. The kinds and `plan stands` are shares of the standing keyframes.", "",
+             head + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
+    for family in ["all", *families]:
+        lines += [f"| {family} | {n} | {_row_cells(result['rows'][n][family])} |" for n in names]
+    if len(names) >= 2:
+        a, b = names[0], names[1]
+        pairs = only_one_times_out(per[a], per[b])
+        result["only_one_times_out"] = pairs
+        lines += ["", f"## Seeds where neither collides and only one times out ({a}: {len(pairs['a'])}, "
+                  f"{b}: {len(pairs['b'])})", "", "| who times out | model | " + " | ".join(COLUMNS) + " |",
+                  "|---|---|" + "---|" * len(COLUMNS)]  # fmt: skip
+        result["only_one_rows"] = {}
+        for who, label in (("a", a), ("b", b)):
+            keys = set(pairs[who])
+            for n in (a, b):
+                chosen = [e for e in per[n] if f"{e['family']}:{e['seed']}" in keys]
+                if chosen:
+                    result["only_one_rows"][f"{label} times out/{n}"] = summarise(chosen)
+                    lines.append(f"| {label} | {n} | {_row_cells(summarise(chosen))} |")
+        listed = {who: ", ".join(pairs[who]) or "none" for who in ("a", "b")}
+        lines += ["", f"Seeds: {a} only: {listed['a']}; {b} only: {listed['b']}."]
+    lines += [
+        "",
+        f"Code (gamead) at `{result['commit']}`, this script at `{result['script_commit']}`; command: "
+        f"`{result['command']}` ({result['seconds']:.0f} s of driving, {result.get('workers', 1)} workers).",
+    ]
+    if result.get("reported_by"):
+        lines.append(f"Report rebuilt from the episodes by `{result['reported_by']}`.")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,6 +198,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from gamead.study.report import code_commit
 
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--from-json"]:  # rebuild the report from a run's episodes, driving nothing
+        if len(argv) != 2 or not Path(argv[1]).is_file():
+            print("stall_probe.py: error: --from-json: expected one existing OUT.json", file=sys.stderr)
+            return 2
+        result = json.loads(Path(argv[1]).read_text())
+        result["reported_by"] = "python " + " ".join(sys.argv)
+        write_results(Path(argv[1]).with_suffix(""), result, report(result))
+        return 0
     try:
         from gamead.workers import worker_pool
     except ImportError:  # a study checkout older than gamead.workers: a plain spawn pool
@@ -161,43 +229,11 @@ def main(argv: list[str] | None = None) -> int:
     names = [Path(c).parent.name for c in args.checkpoints]
     per = {n: sorted((e for (c, _, _), eps in traced.items() if Path(c).parent.name == n for e in eps),
                      key=lambda e: (e["family"], e["seed"])) for n in names}  # fmt: skip
-    rows = {n: {"all": summarise(per[n]), **{f: summarise([e for e in per[n] if e["family"] == f])
-                                             for f in args.families}} for n in names}  # fmt: skip
     result: dict[str, Any] = {"checkpoints": args.checkpoints, "families": args.families, "seeds": seeds,
-                              "ego": args.ego, "rows": rows, "episodes": per,
-                              "command": "python " + " ".join(sys.argv), "commit": code_commit(),
-                              "script_commit": checkout_commit()}  # fmt: skip
-    lines = ["# Where a planner stands: the keyframes of a closed-loop episode where the ego does not move", "",
-             f"Episode seeds {seeds[0]}-{seeds[-1]} per family, ego `{args.ego}`, rescoring on. A keyframe stands at "
-             f"speed < {STAND} m/s: queued (an agent within {QUEUE:g} m ahead in the lane), crossing (something "
-             f"crossing or a vulnerable road user within {CROSS_AHEAD:g} m ahead, {CROSS_SIDE:g} m aside), clear "
-             f"(neither); `plan stands`: the plan covers < {PLAN_STANDS:g} m in 3 s.", "",
-             "| family | model | episodes | col | time-outs | keyframes | standing % | queued % | crossing % | "
-             "clear % | plan stands % |", "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for family in ["all", *args.families]:
-        lines += [f"| {family} | {n} | {_row_cells(rows[n][family])} |" for n in names]
-    if len(names) >= 2:
-        a, b = names[0], names[1]
-        pairs = only_one_times_out(per[a], per[b])
-        result["only_one_times_out"] = pairs
-        lines += ["", f"## Seeds where neither collides and only one times out ({a}: {len(pairs['a'])}, "
-                  f"{b}: {len(pairs['b'])})", "",
-                  "| who times out | model | " + " | ".join(("episodes", "col", "time-outs", "keyframes",
-                  "standing %", "queued %", "crossing %", "clear %", "plan stands %")) + " |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for who, label in (("a", a), ("b", b)):
-            keys = set(pairs[who])
-            for n in (a, b):
-                chosen = [e for e in per[n] if f"{e['family']}:{e['seed']}" in keys]
-                result.setdefault("only_one_rows", {})[f"{label} times out/{n}"] = summarise(chosen)
-                if chosen:
-                    lines.append(f"| {label} | {n} | {_row_cells(summarise(chosen))} |")
-        listed = {who: ", ".join(pairs[who]) or "none" for who in ("a", "b")}
-        lines += ["", f"Seeds: {a} only: {listed['a']}; {b} only: {listed['b']}."]
-    result["seconds"] = time.perf_counter() - start
-    lines += ["", f"Code (gamead) at `{result['commit']}`, this script at `{result['script_commit']}`; command: "
-              f"`{result['command']}` ({result['seconds']:.0f} s, {args.workers} workers)."]  # fmt: skip
-    write_results(Path(args.out), result, lines)
+                              "ego": args.ego, "episodes": per, "command": "python " + " ".join(sys.argv),
+                              "commit": code_commit(), "script_commit": checkout_commit(), "workers": args.workers,
+                              "seconds": time.perf_counter() - start}  # fmt: skip
+    write_results(Path(args.out), result, report(result))
     return 0
 
 

@@ -41,6 +41,10 @@ def test_summary_counts_standing_keyframes_by_kind() -> None:
     assert (row["episodes"], row["keyframes"], row["standing"], row["collisions"], row["timeouts"]) == (2, 6, 3, 1, 1)
     assert [row[k] for k in KINDS] == [1, 0, 2] and row["plan_stands"] == 2
     assert row["standing_share"] == 0.5
+    assert row["mean_speed"] == 1.5 and row["crawl_share"] == 0.5  # speeds 0, 3, 0, 0 and 3, 3
+    assert row["crawling_episodes"] == 1  # 3 of 4 keyframes below 2 m/s: at least half the episode crawls
+    crawl = dict(_episode("city", 3, 0, 1, [None] * 5), speed=[1.0, 1.5, 0.9, 1.9, 3.0])
+    assert summarise([crawl])["crawling_episodes"] == 1 and summarise([crawl])["standing"] == 0
     assert summarise([])["keyframes"] == 0
 
 
