@@ -113,32 +113,6 @@ def test_evaluate_a_camera_checkpoint(world: str, tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_path, monkeypatch) -> None:
-    """Stage 1 on the two fixture scenes, evaluated on a scene recorded with another seed: the map AP rises and the
-    detection losses fall on it. (Detection AP itself stays at 0 within a test's budget: after 300 steps on three
-    176 x 64 scenes no car scored above 0.01, docs/camera.md.)"""
-    from gamead.checkpoint import model_from_checkpoint
-    from gamead.evaluate import evaluate_perception
-
-    torch.set_num_threads(1)
-    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
-    held = tmp_path / "held"
-    record.record_dataset("intersection", 1, held, cameras=True, resolution=RESOLUTION, seed=7,
-                          world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
-    cfg = _cfg(60, stage=1).replace(train__lr=3e-3)
-    scores = {}
-    for steps in (1, 60):
-        train(cfg.replace(train__steps=steps), world, tmp_path / f"s{steps}", progress=False)
-        model, model_cfg, _ = model_from_checkpoint(tmp_path / f"s{steps}" / CHECKPOINT)
-        scores[steps] = evaluate_perception(model, held, batch_size=2, loss_cfg=model_cfg)
-    before, after = scores[1], scores[60]
-    assert after["map"]["mAP"] > before["map"]["mAP"] + 0.02
-    for term in ("det_cls", "map_cls"):
-        assert after["loss"][term] < before["loss"][term], term
-    assert before["detection_ap"]["frames"] == after["detection_ap"]["frames"] == len(FrameDataset(held))
-
-
-@pytest.mark.slow
 def test_detection_through_the_devkit_on_converted_nuscenes(tmp_path, capsys) -> None:
     """`gamead eval --nuscenes` on a converted store: planning, motion, map, and the devkit's DetectionEval of the
     decoded boxes (an untrained model: the pipeline is checked, not the score)."""

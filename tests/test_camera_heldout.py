@@ -1,0 +1,54 @@
+"""A tiny stage-1 camera model learns something it can show on a scene it never saw: held-out map AP rises and the
+held-out detection and map losses fall against the untrained model (issue 14). Its own file, so that the test
+runner can place it beside the other camera tests instead of after them."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gamead.checkpoint import CHECKPOINT
+from gamead.data import anchors as anchors_mod
+from gamead.data import record
+from gamead.data.loader import FrameDataset
+from gamead.train import train
+from tests.test_camera_training import RESOLUTION, _cfg
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Two rendered intersection scenes of 8 keyframes at 96x32 with small k-means anchors (the training set)."""
+    root = tmp_path_factory.mktemp("camera_world")
+    record.record_dataset("intersection", 2, root, cameras=True, resolution=RESOLUTION,
+                          world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
+    found = anchors_mod.compute_anchors(root, num_detection=16, num_map=8, progress=False)
+    anchors_mod.save_anchors(found, root / "anchors.npz")
+    return str(root)
+
+
+@pytest.mark.slow
+def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_path, monkeypatch) -> None:
+    """Stage 1 on the two fixture scenes, evaluated on a scene recorded with another seed: the map AP rises and the
+    detection losses fall on it. (Detection AP itself stays at 0 within a test's budget: after 300 steps on three
+    176 x 64 scenes no car scored above 0.01, docs/camera.md.)"""
+    from gamead.checkpoint import model_from_checkpoint
+    from gamead.evaluate import evaluate_perception
+
+    torch.set_num_threads(1)
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    held = tmp_path / "held"
+    record.record_dataset("intersection", 1, held, cameras=True, resolution=RESOLUTION, seed=7,
+                          world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
+    cfg = _cfg(60, stage=1).replace(train__lr=3e-3)
+    scores = {}
+    for steps in (1, 60):
+        train(cfg.replace(train__steps=steps), world, tmp_path / f"s{steps}", progress=False)
+        model, model_cfg, _ = model_from_checkpoint(tmp_path / f"s{steps}" / CHECKPOINT)
+        scores[steps] = evaluate_perception(model, held, batch_size=2, loss_cfg=model_cfg)
+    before, after = scores[1], scores[60]
+    assert after["map"]["mAP"] > before["map"]["mAP"] + 0.02
+    for term in ("det_cls", "map_cls"):
+        assert after["loss"][term] < before["loss"][term], term
+    assert before["detection_ap"]["frames"] == after["detection_ap"]["frames"] == len(FrameDataset(held))
