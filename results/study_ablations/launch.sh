@@ -7,6 +7,8 @@
 # Run on 2026-12-23 as `bash results/study_ablations/launch.sh --stop-after 140` (recording 29 min 52 s, the two
 # main trainings), then stopped by hand after the first three closed-loop tasks and restarted as
 # `bash results/study_ablations/launch.sh --norescore-episodes 0 --stop-after 78` so that the ablations fit the
-# session (the rescoring-off episodes were left out).
+# session (the rescoring-off episodes were left out); stopped again during the ablation trainings and restarted as
+# `bash results/study_ablations/launch.sh --norescore-episodes 0 --variants gamead baseline no_spa no_mrsa
+# --stop-after 41`: RCES's ablation did not fit this session (rerun without the last --variants to add it).
 exec bash results/study_launch.sh --variants gamead baseline no_spa no_mrsa no_rces --main-seeds 0 \
     --main-episodes 50 --other-episodes 50 --results results/study_ablations "$@"
