@@ -168,25 +168,32 @@ def run_camera_task(cfg: CameraStudyConfig, task: CameraTask) -> dict[str, Any]:
     return {"task": task.name, "seconds": time.perf_counter() - start, "worked": worked}
 
 
-def _evaluate(cfg: CameraStudyConfig, ckpt: Path, scenes: Sequence[str], losses: bool) -> dict[str, Any]:
+def _load(ckpt: Path) -> tuple[Any, Any, int]:
+    """(model, its config, its step) of a checkpoint, read once for both the resume decision and the evaluation."""
+    from gamead.checkpoint import model_from_checkpoint
+
+    model, model_cfg, state = model_from_checkpoint(ckpt)
+    return model, model_cfg, int(state["step"])
+
+
+def _evaluate(cfg: CameraStudyConfig, model: Any, model_cfg: Any, step: int, scenes: Sequence[str],
+              losses: bool) -> dict[str, Any]:  # fmt: skip
     import torch
 
-    from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import evaluate_perception
     from gamead.model import place_model
 
-    model, model_cfg, state = model_from_checkpoint(ckpt)
     device = "cuda" if torch.cuda.is_available() else "cpu"  # as gamead eval and gamead train choose
     metrics = evaluate_perception(place_model(model, model_cfg, device), cfg.data, scenes, cfg.eval_batch_size,
                                   device=device, amp=model_cfg.train.amp, max_range=cfg.max_range,
                                   loss_cfg=model_cfg if losses else None)  # fmt: skip
-    return {"step": int(state["step"]), **metrics}
+    return {"step": step, **metrics}
 
 
 def _train(cfg: CameraStudyConfig, task: CameraTask) -> tuple[bool, int, float]:
     """Train to cfg.steps in chunks with a validation pass after each; (whether anything ran, the steps trained, the
     seconds spent training them, validation passes not included)."""
-    from gamead.checkpoint import CHECKPOINT, load_checkpoint
+    from gamead.checkpoint import CHECKPOINT
     from gamead.train import train
 
     splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
@@ -197,11 +204,13 @@ def _train(cfg: CameraStudyConfig, task: CameraTask) -> tuple[bool, int, float]:
     worked, trained, seconds = False, 0, 0.0
     while True:
         curve = json.loads(curve_path.read_text()) if curve_path.is_file() else []
-        step = int(load_checkpoint(run / CHECKPOINT)["step"]) if (run / CHECKPOINT).is_file() else 0
-        if step and step not in {row["step"] for row in curve}:
-            row = _evaluate(cfg, run / CHECKPOINT, splits["val"], losses=True)
-            write_json(sorted([*curve, row], key=lambda r: r["step"]), curve_path)
-            worked = True
+        step = 0
+        if (run / CHECKPOINT).is_file():
+            model, model_cfg, step = _load(run / CHECKPOINT)
+            if step not in {row["step"] for row in curve}:
+                row = _evaluate(cfg, model, model_cfg, step, splits["val"], losses=True)
+                write_json(sorted([*curve, row], key=lambda r: r["step"]), curve_path)
+                worked = True
         if step >= cfg.steps:
             return worked, trained, seconds
         chunk = cfg.chunk - step % cfg.chunk
@@ -212,16 +221,16 @@ def _train(cfg: CameraStudyConfig, task: CameraTask) -> tuple[bool, int, float]:
 
 
 def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
-    from gamead.checkpoint import CHECKPOINT, load_checkpoint
+    from gamead.checkpoint import CHECKPOINT
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["test"]
     run = camera_run_dir(cfg, task.variant, task.seed)
     path = run / TEST_METRICS
     cached = json.loads(path.read_text()) if path.is_file() else {}
-    step = int(load_checkpoint(run / CHECKPOINT)["step"])
+    model, model_cfg, step = _load(run / CHECKPOINT)
     if cached.get("step") == step and cached.get("scenes") == scenes and cached.get("max_range") == cfg.max_range:
         return False
-    write_json({**_evaluate(cfg, run / CHECKPOINT, scenes, losses=False), "scenes": scenes,
+    write_json({**_evaluate(cfg, model, model_cfg, step, scenes, losses=False), "scenes": scenes,
                 "max_range": cfg.max_range}, path)  # fmt: skip
     return True
 
