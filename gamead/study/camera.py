@@ -34,7 +34,7 @@ import numpy as np
 
 from gamead.io import atomic_open, write_json
 from gamead.study.plan import require_integers, split_scenes, training_view
-from gamead.study.report import code_commit
+from gamead.study.report import chunk_means, code_commit
 from gamead.study.runner import append_start, run_tasks
 
 CAMERA_VARIANTS: dict[str, tuple[tuple[str, Any], ...]] = {
@@ -277,10 +277,7 @@ def gather_camera(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
     for variant in cfg.variants:
         for seed in cfg.seeds:
             run = camera_run_dir(cfg, variant, seed)
-            losses = _read(run / LOSS_LOG) or []
-            window = cfg.chunk
-            train_curve = [[losses[end - 1]["step"], float(np.mean([r["total"] for r in losses[end - window : end]]))]
-                           for end in range(window, len(losses) + 1, window)]  # fmt: skip
+            train_curve = chunk_means(_read(run / LOSS_LOG) or [], cfg.chunk)
             val = [{"step": r["step"], **_headline(r), "loss": r.get("loss", {}).get("total")}
                    for r in _read(run / VAL_CURVE) or []]  # fmt: skip
             test = _read(run / TEST_METRICS)

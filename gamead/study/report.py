@@ -49,18 +49,20 @@ def loss_curves(cfg: StudyConfig, variant: str, seed: int) -> dict[str, list]:
     from gamead.train import LOSS_LOG
 
     run = run_dir(cfg, variant, seed)
-    train_curve, val_curve = [], []
-    if (run / LOSS_LOG).is_file():
-        losses = json.loads((run / LOSS_LOG).read_text())
-        for end in range(cfg.chunk, len(losses) + 1, cfg.chunk):
-            window = [r["total"] for r in losses[end - cfg.chunk : end]]
-            train_curve.append([losses[end - 1]["step"], float(np.mean(window))])
+    val_curve = []
+    train_curve = chunk_means(json.loads((run / LOSS_LOG).read_text()), cfg.chunk) if (run / LOSS_LOG).is_file() else []
     plan_l1 = []
     if (run / VAL_LOSSES).is_file():
         rows = json.loads((run / VAL_LOSSES).read_text())
         val_curve = [[r["step"], r["total"]] for r in rows]
         plan_l1 = [[r["step"], r["plan_reg"]] for r in rows if "plan_reg" in r]
     return {"train": train_curve, "val": val_curve, "val_plan_reg": plan_l1}
+
+
+def chunk_means(losses: Sequence[Mapping[str, Any]], chunk: int) -> list[list[float]]:
+    """[last step, mean total loss] of each whole chunk of a run's loss log (train.LOSS_LOG rows)."""
+    return [[losses[end - 1]["step"], float(np.mean([r["total"] for r in losses[end - chunk : end]]))]
+            for end in range(chunk, len(losses) + 1, chunk)]  # fmt: skip
 
 
 def choose_defaults(rows: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
