@@ -3,7 +3,9 @@
 Compares the fast path (`sample_multiview`: one embedding_bag gather over a channels-last FeatureTable) with the
 naive path (`sample_per_camera`: one grid_sample per camera and level), all measured in this run on the same inputs
 with their repeats interleaved, and prints the naive / fast ratio of the minimum times. "fast" includes building the
-FeatureTable; "shared" reuses a prebuilt table, as the 6 decoder layers of both heads do within one frame.
+FeatureTable from (B, V, C, H, W) levels (one copy per level); "inplace" builds it from the same levels stored
+channels-last, as the FPN emits them when the backbone runs channels_last (no copy); "shared" reuses a prebuilt
+(copied) table, as the 6 decoder layers of both heads do within one frame.
 
 Peak memory: each (path, batch) step runs once in its own subprocess (glibc's mmap threshold fixed, so freed blocks
 leave the resident set), and the peak resident memory it adds (VmHWM after the step, reset just before it, minus the
@@ -27,7 +29,9 @@ from collections.abc import Callable
 
 import torch
 
-IMPLS = ("naive", "fast", "shared")
+from gamead.perception.deformable import DeformableConfig
+
+IMPLS = ("naive", "fast", "inplace", "shared")
 
 
 def _inputs(batch: int, queries: int, args: argparse.Namespace, device: str):
@@ -64,6 +68,8 @@ def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], Non
 
     device = args.device
     levels, uv, weights = _inputs(batch, args.queries, args, device)
+    if impl == "inplace":  # the same values, stored channels-last (B, V, H, W, C) in memory
+        levels = [lvl.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3) for lvl in levels]
     if args.backward:
         levels = [lvl.requires_grad_() for lvl in levels]
         weights.requires_grad_()
@@ -75,7 +81,7 @@ def _runner(impl: str, batch: int, args: argparse.Namespace) -> Callable[[], Non
             out = sample_per_camera(levels, uv, weights)
         else:
             table = shared if shared is not None else FeatureTable.from_levels(levels, args.groups)
-            out = sample_multiview(table, uv, weights)
+            out = sample_multiview(table, uv, weights, args.max_elements)
         if args.backward:
             out.sum().backward(retain_graph=shared is not None)
         if device.startswith("cuda"):
@@ -144,6 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=704)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument(
+        "--max-elements",
+        type=int,
+        default=DeformableConfig.max_elements,
+        help="the fast paths' chunk bound (default: DeformableConfig.max_elements, no chunking)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--backward", action="store_true", help="time forward + backward")
     parser.add_argument("--out", default="", help="write the results as JSON here (atomically)")
@@ -194,31 +206,18 @@ def _print(results: list[dict], args: argparse.Namespace) -> None:
         f"P={args.points}, image {args.height}x{args.width}, 4 levels, backward={args.backward}, "
         f"threads={torch.get_num_threads()}, {args.repeats} interleaved repeats (min / median ms)"
     )
-    head = [
-        "batch",
-        "naive ms",
-        "fast ms",
-        "shared ms",
-        "naive/fast",
-        "naive/shared",
-        "naive MiB",
-        "fast MiB",
-        "shared MiB",
-    ]
+    others = IMPLS[1:]
+    head = ["batch", *(f"{i} ms" for i in IMPLS), *(f"naive/{i}" for i in others), *(f"{i} MiB" for i in IMPLS)]
     print(" ".join(f"{h:>14}" for h in head))
     by = {(r["impl"], r["batch"]): r for r in results}
     for b in args.batch_sizes:
-        n, f, s = by[("naive", b)], by[("fast", b)], by[("shared", b)]
+        row = {impl: by[(impl, b)] for impl in IMPLS}
+        naive = row["naive"]["ms_min"]
         cells = [
             str(b),
-            f"{n['ms_min']:.0f}/{n['ms_median']:.0f}",
-            f"{f['ms_min']:.0f}/{f['ms_median']:.0f}",
-            f"{s['ms_min']:.0f}/{s['ms_median']:.0f}",
-            f"{n['ms_min'] / f['ms_min']:.2f}",
-            f"{n['ms_min'] / s['ms_min']:.2f}",
-            f"{n['peak_mib']:.0f}",
-            f"{f['peak_mib']:.0f}",
-            f"{s['peak_mib']:.0f}",
+            *(f"{row[i]['ms_min']:.0f}/{row[i]['ms_median']:.0f}" for i in IMPLS),
+            *(f"{naive / row[i]['ms_min']:.2f}" for i in others),
+            *(f"{row[i]['peak_mib']:.0f}" for i in IMPLS),
         ]
         print(" ".join(f"{c:>14}" for c in cells))
     print("ratios use the minimum over repeats (least disturbed by other load); MiB = peak added by one step")

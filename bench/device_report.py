@@ -153,10 +153,15 @@ def _latency_section(parts: Path) -> list[str]:
     return out
 
 
+_DEFORMABLE_PATHS = ("naive", "fast", "inplace", "shared")
+
+
 def _deformable_section(parts: Path) -> list[str]:
     out = ["## Deformable aggregation (bench/deformable_speed.py; Q = 900 on CUDA, 16 in the dry run)", ""]
-    out += ["| pass | batch | naive ms | fast ms | shared ms | naive / fast | naive / shared | naive MiB | fast MiB | "
-            "shared MiB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    others = _DEFORMABLE_PATHS[1:]
+    head = ["pass", "batch", *(f"{i} ms" for i in _DEFORMABLE_PATHS), *(f"naive / {i}" for i in others),
+            *(f"{i} MiB" for i in _DEFORMABLE_PATHS)]  # fmt: skip
+    out += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     found = False
     for path in sorted(parts.glob("deformable*.json")):
         data = _load(path)
@@ -166,15 +171,18 @@ def _deformable_section(parts: Path) -> list[str]:
         by = {(r["impl"], r["batch"]): r for r in data["results"]}
         kind = "forward + backward" if data["args"]["backward"] else "forward"
         for b in data["args"]["batch_sizes"]:
-            n, f, s = by[("naive", b)], by[("fast", b)], by[("shared", b)]
-            out.append(
-                f"| {kind} | {b} | {n['ms_min']:.2f} | {f['ms_min']:.2f} | {s['ms_min']:.2f} | "
-                f"{n['ms_min'] / f['ms_min']:.2f} | {n['ms_min'] / s['ms_min']:.2f} | {n['peak_mib']:.0f} | "
-                f"{f['peak_mib']:.0f} | {s['peak_mib']:.0f} |"
-            )
+            row = {i: by.get((i, b)) for i in _DEFORMABLE_PATHS}  # a path the run did not have: "-"
+            naive = row["naive"]["ms_min"]
+            cells = [kind, str(b)]
+            cells += [f"{r['ms_min']:.2f}" if r else "-" for r in row.values()]
+            cells += [f"{naive / row[i]['ms_min']:.2f}" if row[i] else "-" for i in others]
+            cells += [f"{r['peak_mib']:.0f}" if r else "-" for r in row.values()]
+            out.append("| " + " | ".join(cells) + " |")
     if not found:
-        out.append("| (no results: the part failed or was skipped) | | | | | | | | | |")
-    out += ["", "ms = minimum over repeats; MiB = peak allocated by one step on top of its inputs.", ""]
+        out.append("| (no results: the part failed or was skipped) |" + " |" * (len(head) - 1))
+    out += ["", "ms = minimum over repeats; MiB = peak allocated by one step on top of its inputs. fast builds the "
+            "table from NCHW levels (a copy), inplace from channels-last levels (no copy), shared reuses a table.",
+            ""]  # fmt: skip
     return out
 
 

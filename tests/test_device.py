@@ -18,6 +18,7 @@ from gamead import train as train_mod
 from gamead.config import ExperimentConfig, get_config
 from gamead.model import build_model, place_model
 from gamead.perception.backbone import ImageEncoder
+from gamead.perception.deformable import FeatureTable
 from gamead.testing.fakes import random_frame, random_store
 from gamead.types import collate
 
@@ -58,7 +59,8 @@ def test_channels_last_is_a_no_op_on_cpu() -> None:
 
 def test_channels_last_applied_when_the_device_is_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
     """The decision for "cuda" converts the encoder's conv weights (the move itself is stubbed: no GPU here), the
-    encoder's forward then runs NHWC and gives the same features as the NCHW encoder."""
+    encoder's forward then runs NHWC and gives the same features as the NCHW encoder, which the frame's FeatureTable
+    then uses without a copy."""
     cfg = get_config("tiny-camera").replace(camera__embed_dim=16, camera__image_height=32, camera__image_width=64)
     model = build_model(cfg)
     monkeypatch.setattr(type(model), "to", lambda self, *args, **kwargs: self)  # stands in for .to("cuda")
@@ -74,6 +76,10 @@ def test_channels_last_applied_when_the_device_is_cuda(monkeypatch: pytest.Monke
     assert not got[0].is_contiguous()  # NHWC strides reached the FPN output
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w, atol=1e-4, rtol=1e-4)  # another summation order
+    table = FeatureTable.from_levels(got, groups=cfg.camera.decoder.num_groups)  # as the frame builds it
+    assert table.groups == (1,) * len(got) and len(table.spans) == len(got)  # the gather reads the FPN output
+    assert [t.data_ptr() for t in table.segments] == [lvl.data_ptr() for lvl in got]
+    assert all(t.data_ptr() != lvl.data_ptr() for t, lvl in zip(FeatureTable.from_levels(want).segments, want))
     off = build_model(cfg.replace(camera__backbone__channels_last=False))
     monkeypatch.setattr(type(off), "to", lambda self, *args, **kwargs: self)
     place_model(off, cfg.replace(camera__backbone__channels_last=False), "cuda")

@@ -8,10 +8,11 @@ cameras x levels x points within each channel group. Features are sampled biline
 padding, align_corners=False); points behind a camera or outside (0, 1) contribute nothing.
 
 The fast path (`sample_multiview`) gathers the 4 bilinear neighbours of every point from channels-last tables of
-pixel rows built once per frame (`FeatureTable`, one table per channel group) and sums them with F.embedding_bag,
-weighted by attention weight x bilinear coefficient: the same arithmetic as grid_sample (checked against it and
-against an explicit loop in the tests) without materialising a (B, V, C, Q, P) tensor per level. One row index serves
-every group (int32 where the table fits, int64 beyond), and `max_elements` bounds memory by chunking the queries.
+pixel rows built once per frame (`FeatureTable`: the FPN map itself where it is stored channels-last, else one copy
+of the levels grouped by channel group) and sums them with F.embedding_bag, weighted by attention weight x bilinear
+coefficient: the same arithmetic as grid_sample (checked against it and against an explicit loop in the tests)
+without materialising a (B, V, C, Q, P) tensor per level. One row index per table serves every group (int32 where
+the table fits, int64 beyond), and `max_elements` bounds memory by chunking the queries.
 `sample_per_camera` (one grid_sample per camera and level) is the naive baseline of bench/deformable_speed.py.
 """
 
@@ -44,8 +45,10 @@ class DeformableConfig:
         num_points: key points P per instance (from the key-point generator).
         camera_embed: add an embedding of each camera's projection matrix before the weight layer (Sparse4D).
         dropout: dropout on the output projection.
-        max_elements: largest number of gathered entries (B * Q * G * V * L * P * 4) built at once; bigger inputs
-            are processed in chunks of queries (bounds the transient memory; indices are int64 in any case).
+        max_elements: largest number of gathered entries of one table segment (B * Q * k * V * L_s * P * 4, k = G
+            for a level used in place while gradients flow, else 1) built at once; bigger inputs are processed in
+            chunks of queries (bounds the transient memory; a chunk's backward makes a whole table gradient of its
+            own, so chunking raises the peak of training).
         recompute: rebuild the gather in the backward pass instead of keeping it (see sample_multiview); for
             large training batches, the map head above all.
     """
@@ -185,31 +188,36 @@ def project_points(
 
 @dataclasses.dataclass
 class FeatureTable:
-    """Multi-camera, multi-level features as channels-last tables of pixel rows, one per channel group, built once
-    per frame.
+    """Multi-camera, multi-level features as channels-last tables of pixel rows, built once per frame.
 
-    Every layer of every head samples the same frame, so the (B, V, C, H, W) -> rows copy is paid once. The rows are
-    stored group-major, (G, N, C / G), so that the gather of group g reads one contiguous (N, C / G) table with
-    indices shared by every group (no per-group copy of the index; see sample_multiview).
+    Every layer of every head samples the same frame, so the rows are made once. A level whose (B, V, C, H, W) map is
+    stored channels-last (the FPN's output when the backbone runs channels_last, see gamead/device.py) is used as it
+    is: its rows are a view, nothing is copied, and the gather reads each channel group as rows of the (N * G, C / G)
+    view. Consecutive other levels are copied once into one table, group-major, (G, N, C / G), so that the gather of
+    group g reads one contiguous (N, C / G) table with indices shared by every group and levels.
 
     Attributes:
-        rows: (G, N, C / G) with N = B * V * sum_l H_l * W_l; row order level-major, then batch, camera, row, column.
+        segments: the row tables, each (G_s, N_s, C / G_s) for a run of consecutive levels; rows in level, batch,
+            camera, row, column order. G_s = 1 for a level used in place (a segment of its own).
+        spans: (first level, end level) of each segment.
+        offsets: first row of each level within its segment.
         batch: B.  cameras: V.  channels: C.
         shapes: (H_l, W_l) of each level.
-        offsets: first row of each level.
     """
 
-    rows: torch.Tensor
+    segments: tuple[torch.Tensor, ...]
+    spans: tuple[tuple[int, int], ...]
+    offsets: tuple[int, ...]
     batch: int
     cameras: int
     channels: int
     shapes: tuple[tuple[int, int], ...]
-    offsets: tuple[int, ...]
 
     @classmethod
     def from_levels(cls, levels: Sequence[torch.Tensor], groups: int = 1) -> FeatureTable:
-        """levels: per level (B, V, C, H_l, W_l), finest first; `groups` G divides C (the aggregation's num_groups:
-        weights with G' groups need G' to be a multiple of G, and G' = G reads the least memory)."""
+        """levels: per level (B, V, C, H_l, W_l), finest first; `groups` G divides C and sets the copied tables'
+        groups (the aggregation's num_groups: weights with G' groups need G' to be a multiple of G, and G' = G reads
+        the least memory). Levels stored channels-last are not copied and have one group whatever `groups` is."""
         if not levels or any(lvl.ndim != 5 for lvl in levels):
             raise ValueError("FeatureTable.from_levels: expected a non-empty list of (B, V, C, H, W) feature maps")
         b, v, c = levels[0].shape[:3]
@@ -218,50 +226,72 @@ class FeatureTable:
             raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {shapes}")
         if groups < 1 or c % groups:
             raise ValueError(f"FeatureTable.from_levels: groups {groups} must be >= 1 and divide the channels {c}")
-        sizes = [b * v * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
-        offsets = tuple(sum(sizes[:i]) for i in range(len(sizes)))
-        grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
-        if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
-            # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
-            # would clone the whole gradient once per level)
-            rows = torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1)  # (G, N, C/G)
-        else:  # inference: each level straight into its slice, no per-level copy (half the peak)
-            rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # (G, N, C/G)
-            for x, first, size in zip(grouped, offsets, sizes):
-                rows[:, first : first + size].view(x.shape).copy_(x)  # (G, B, V, H_l, W_l, C/G)
+        in_place = [lvl.permute(0, 1, 3, 4, 2).is_contiguous() for lvl in levels]  # (B, V, H, W, C) in memory
+        segments, spans, offsets = [], [], [0] * len(levels)
+        first = 0
+        while first < len(levels):
+            end = first + 1
+            if in_place[first]:
+                segments.append(levels[first].permute(0, 1, 3, 4, 2).view(1, -1, c))  # (1, N, C), a view
+            else:
+                while end < len(levels) and not in_place[end]:
+                    end += 1
+                segments.append(_copy_rows(levels[first:end], groups, offsets, first))
+            spans.append((first, end))
+            first = end
         shapes = tuple((int(lvl.shape[-2]), int(lvl.shape[-1])) for lvl in levels)
-        return cls(rows, b, v, c, shapes, offsets)
+        return cls(tuple(segments), tuple(spans), tuple(offsets), b, v, c, shapes)
 
     @property
     def num_levels(self) -> int:
         return len(self.shapes)
 
     @property
-    def groups(self) -> int:
-        return self.rows.shape[0]
+    def groups(self) -> tuple[int, ...]:
+        """G_s of each segment."""
+        return tuple(t.shape[0] for t in self.segments)
+
+
+def _copy_rows(levels: Sequence[torch.Tensor], groups: int, offsets: list[int], first: int) -> torch.Tensor:
+    """Levels (B, V, C, H_l, W_l) -> one group-major table (G, N, C / G); writes each level's first row into
+    offsets[first + i]."""
+    c = levels[0].shape[2]
+    sizes = [lvl.shape[0] * lvl.shape[1] * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
+    for i in range(len(levels)):
+        offsets[first + i] = sum(sizes[:i])
+    grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
+    if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
+        # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
+        # would clone the whole gradient once per level)
+        return torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1)  # (G, N, C/G)
+    rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # inference: each level straight into its slice
+    for x, start, size in zip(grouped, offsets[first:], sizes):
+        rows[:, start : start + size].view(x.shape).copy_(x)  # (G, B, V, H_l, W_l, C/G)
+    return rows
 
 
 def sample_multiview(
     table: FeatureTable,
     uv: torch.Tensor,
     weights: torch.Tensor,
-    max_elements: int = INT32_MAX,
+    max_elements: int = DeformableConfig.max_elements,
     recompute: bool = False,
 ) -> torch.Tensor:
     """Weighted bilinear sampling of multi-camera, multi-level features (the fast path).
 
     Bilinear interpolation with zero padding and align_corners=False (grid_sample's convention), written as one
-    weighted sum of gathered pixel rows per (batch, query, group): per table group, F.embedding_bag over the 4
-    neighbours of every projected point in every camera and level, each weighted by attention weight x bilinear
-    coefficient. The (B, Q, V, L, P, 4) row index is shared by the groups; it is int32 when the table's rows fit,
-    else int64. `max_elements` bounds the gathered entries by chunking the queries.
+    weighted sum of gathered pixel rows per (batch, query, group): per table segment and group, F.embedding_bag over
+    the 4 neighbours of every projected point in every camera and level of the segment, each weighted by attention
+    weight x bilinear coefficient. A segment's (B, Q, V, L_s, P, 4) row index is shared by its groups; it is int32
+    when the segment's rows fit, else int64. `max_elements` bounds the entries gathered at once (per segment) by
+    chunking the queries.
 
     Args:
-        table: the frame's FeatureTable (C channels, G_t groups).
+        table: the frame's FeatureTable (C channels, G_s groups per segment).
         uv: (B, V, Q, P, 2) normalised image coordinates (see project_points).
-        weights: (B, V, Q, L, P, G), already zero for invalid points; G a multiple of the table's groups (G = G_t
-            gathers each row index once per group; G_t = 1 once per group into a G-times longer index).
-        max_elements: largest number of gathered (row, weight) entries built at once.
+        weights: (B, V, Q, L, P, G), already zero for invalid points; G a multiple of every segment's groups
+            (G = G_s gathers each row index once per group; G_s = 1 once per group into a G-times longer index).
+        max_elements: largest number of gathered (row, weight) entries of one segment built at once.
         recompute: while gradients are recorded, keep only uv and weights for the backward pass and rebuild the
             gather index there (activation checkpointing per chunk), as the CUDA op of the reference saves only
             its sampling locations and weights.
@@ -270,17 +300,22 @@ def sample_multiview(
         (B, Q, C): sum over cameras, levels and points of weight x bilinear sample, per channel group.
     """
     b, v, q, p = uv.shape[:4]
-    if weights.shape[-1] % table.groups:
+    g = weights.shape[-1]
+    if any(g % groups for groups in table.groups):
         raise ValueError(
-            f"sample_multiview: weights have {weights.shape[-1]} groups, not a multiple of the table's "
-            f"{table.groups} (FeatureTable.from_levels(levels, groups=...))"
+            f"sample_multiview: weights have {g} groups, not a multiple of the table's {table.groups} per segment "
+            f"(FeatureTable.from_levels(levels, groups=...))"
         )
-    per_query = b * v * table.num_levels * p * 4 * weights.shape[-1]
+    grad = torch.is_grad_enabled() and (weights.requires_grad or any(t.requires_grad for t in table.segments))
+    per_query = max(  # the largest index's entries per query (k = G / G_s times longer while gradients flow)
+        b * v * (end - first) * p * 4 * (g // groups if grad else 1)
+        for groups, (first, end) in zip(table.groups, table.spans)
+    )
     chunk = max(1, max_elements // max(1, per_query))
 
     def run(uv_part: torch.Tensor, weights_part: torch.Tensor) -> torch.Tensor:
         if recompute and torch.is_grad_enabled():
-            return checkpoint(_sample_rows, table.rows, uv_part, weights_part, table, use_reentrant=False)
+            return checkpoint(_sample_rows, table, uv_part, weights_part, *table.segments, use_reentrant=False)
         return _sample_chunk(table, uv_part, weights_part)
 
     if q <= chunk:
@@ -288,9 +323,9 @@ def sample_multiview(
     return torch.cat([run(uv[:, :, i : i + chunk], weights[:, :, i : i + chunk]) for i in range(0, q, chunk)], 1)
 
 
-def _sample_rows(rows: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, table: FeatureTable) -> torch.Tensor:
-    """_sample_chunk with the table's rows as an explicit tensor argument (what checkpoint tracks)."""
-    return _sample_chunk(dataclasses.replace(table, rows=rows), uv, weights)
+def _sample_rows(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor, *segments: torch.Tensor) -> torch.Tensor:
+    """_sample_chunk with the table's segments as explicit tensor arguments (what checkpoint tracks)."""
+    return _sample_chunk(dataclasses.replace(table, segments=segments), uv, weights)
 
 
 def _bilinear_taps(
@@ -314,35 +349,57 @@ def _bilinear_taps(
 
 
 def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """The gather for one chunk of queries: per table group one embedding_bag over the shared row index. Every large
-    tensor is built directly in the (B, Q, [k,] V, L, P, 4) layout embedding_bag reads, so none is permuted (copied)
-    afterwards; k = G / G_t weight groups per table group (1 for a table grouped like the weights)."""
+    """The gather for one chunk of queries, segment by segment (so only one segment's index exists at a time): per
+    table group, embedding_bag over the segment's shared row index. Every large tensor is built directly in the
+    (B, Q, [k,] V, L_s, P, 4) layout embedding_bag reads, so none is permuted (copied) afterwards.
+
+    k = G / G_s weight groups share a table group (1 for a table grouped like the weights, G for a level used in
+    place); they read it as rows of its (N_s * k, C / G) view. While gradients flow, the k of them are gathered in one
+    call over a k-times longer index, so that the table's gradient is made once; otherwise (inference) one call per
+    weight group, each with an index the size of one, so the transient memory does not grow with k."""
     b, v, q = uv.shape[:3]
-    gt, g = table.groups, weights.shape[-1]
-    k, width = g // gt, table.channels // g
-    n = table.rows.shape[1] * k  # rows of one table group seen as (N * k, C/G)
-    dtype = torch.int32 if n <= INT32_MAX else torch.int64
+    g = weights.shape[-1]
+    width = table.channels // g
     uv = uv.permute(0, 2, 1, 3, 4)  # (B, Q, V, P, 2)
-    cameras = torch.arange(b * v, device=uv.device, dtype=dtype).view(b, 1, v, 1, 1)  # flat (batch, camera) index
-    taps = [_bilinear_taps(uv, shape, first, cameras) for shape, first in zip(table.shapes, table.offsets)]
-    rows = torch.stack([r for r, _ in taps], 3)  # (B, Q, V, L, P, 4)
-    coef = torch.stack([c for _, c in taps], 3)  # (B, Q, V, L, P, 4)
-    del taps
-    if k > 1:  # row r of sub-group j in the (N*k, C/G) view of a table group: r * k + j
-        rows = rows[:, :, None] * k + torch.arange(k, device=uv.device, dtype=dtype).view(1, 1, k, 1, 1, 1, 1)
-        coef = coef[:, :, None]  # (B, Q, 1, V, L, P, 4)
-    index = rows.reshape(b * q * k, -1)  # (B*Q*k, V*L*P*4), a view
     group_weights = weights.permute(0, 2, 5, 1, 3, 4)  # (B, Q, G, V, L, P), a view
-    outs = []
-    for t, group_rows in enumerate(table.rows.unbind(0)):  # (N, C/G_t) each; unbind's backward stacks once
-        w_t = group_weights[:, :, t * k : (t + 1) * k]  # (B, Q, k, V, L, P)
-        per_tap = coef * (w_t[..., None] if k > 1 else w_t[:, :, 0, ..., None])  # (B, Q, [k,] V, L, P, 4)
-        per_tap = per_tap.to(group_rows.dtype)  # a bf16 table under autocast: embedding_bag wants one dtype
-        out = F.embedding_bag(
-            index, group_rows.reshape(n, width), per_sample_weights=per_tap.reshape(b * q * k, -1), mode="sum"
-        )  # (B*Q*k, C/G)
-        outs.append(out.view(b, q, k * width))  # (B, Q, C/G_t)
-    return outs[0] if gt == 1 else torch.cat(outs, -1)  # (B, Q, C)
+    out = None
+    for segment, (first, end) in zip(table.segments, table.spans):
+        gt = segment.shape[0]
+        k = g // gt
+        n = segment.shape[1] * k  # rows of one table group seen as (N_s * k, C/G)
+        dtype = torch.int32 if n <= INT32_MAX else torch.int64
+        cameras = torch.arange(b * v, device=uv.device, dtype=dtype).view(b, 1, v, 1, 1)  # flat (batch, camera)
+        taps = [_bilinear_taps(uv, table.shapes[lvl], table.offsets[lvl], cameras) for lvl in range(first, end)]
+        rows = torch.stack([r for r, _ in taps], 3)  # (B, Q, V, L_s, P, 4)
+        coef = torch.stack([c for _, c in taps], 3)  # (B, Q, V, L_s, P, 4)
+        del taps
+        segment_weights = group_weights[:, :, :, :, first:end]  # (B, Q, G, V, L_s, P)
+        grad = torch.is_grad_enabled() and (segment.requires_grad or weights.requires_grad)
+        if k > 1 and grad:  # row r of sub-group j in the (N_s*k, C/G) view is r * k + j: every j in one index
+            sub = torch.arange(k, device=uv.device, dtype=dtype).view(1, 1, k, 1, 1, 1, 1)
+            all_rows, all_coef = rows[:, :, None] * k + sub, coef[:, :, None]  # (B, Q, k, V, L_s, P, 4)
+            subgroups: list[int | None] = [None]
+        else:  # inference: one index per sub-group, made when it is gathered
+            subgroups = list(range(k))
+        parts = []
+        for t, group_rows in enumerate(segment.unbind(0)):  # (N_s, C/G_s) each; unbind's backward stacks once
+            w_t = segment_weights[:, :, t * k : (t + 1) * k]  # (B, Q, k, V, L_s, P)
+            for j in subgroups:
+                if j is None:
+                    index, per_tap = all_rows, all_coef * w_t[..., None]  # (B, Q, k, V, L_s, P, 4)
+                else:
+                    index, per_tap = rows * k + j if k > 1 else rows, coef * w_t[:, :, j, ..., None]
+                bags = b * q * (k if j is None else 1)
+                sampled = F.embedding_bag(
+                    index.reshape(bags, -1),
+                    group_rows.reshape(n, width),
+                    per_sample_weights=per_tap.to(group_rows.dtype).reshape(bags, -1),  # bf16 table: one dtype
+                    mode="sum",
+                )  # (bags, C/G)
+                parts.append(sampled.view(b, q, -1))  # (B, Q, C/G or k * C/G)
+        segment_out = parts[0] if len(parts) == 1 else torch.cat(parts, -1)  # (B, Q, C)
+        out = segment_out if out is None else out + segment_out
+    return out
 
 
 def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -315,7 +315,8 @@ def test_grouped_table_matches_grid_sample_forward_and_backward(groups: int) -> 
     levels = [lvl.requires_grad_() for lvl in _levels(b, 3, c)]
     weights = (torch.rand(b, 3, q, 2, p, g) * valid[:, :, :, None, :, None]).requires_grad_()
     table = FeatureTable.from_levels(levels, groups)
-    assert table.groups == groups and table.rows.shape == (groups, table.rows.shape[1], c // groups)
+    assert table.groups == (groups,) and table.spans == ((0, 2),)  # both levels copied into one table
+    assert table.segments[0].shape == (groups, sum(b * 3 * h * w for h, w in table.shapes), c // groups)
     fast = sample_multiview(table, uv, weights)
     naive = sample_per_camera(levels, uv, weights)
     torch.testing.assert_close(fast, naive, atol=1e-5, rtol=1e-5)
@@ -324,6 +325,39 @@ def test_grouped_table_matches_grid_sample_forward_and_backward(groups: int) -> 
     naive_grads = torch.autograd.grad(naive, [*levels, weights], grad)
     for got, want in zip(fast_grads, naive_grads, strict=True):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("recompute", [False, True])
+def test_channels_last_levels_are_used_in_place(recompute: bool) -> None:
+    """Levels stored channels-last (the FPN's output under channels_last) become the table without a copy, and give
+    the copied table's values and gradients, chunked or not, recomputed or not; a mix of layouts works too."""
+    torch.manual_seed(4)
+    b, v, q, p, c, g = 2, 3, 7, 5, 16, 4
+    lidar2img = camera_rig([0.0, math.pi / 2, math.pi]).expand(b, -1, -1, -1)
+    points = torch.randn(b, q, p, 3) * torch.tensor([8.0, 8.0, 0.5])
+    uv, valid = project_points(points, lidar2img, (H, W))
+    levels = _levels(b, v, c)
+    nhwc = [lvl.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3).requires_grad_() for lvl in levels]
+    nchw = [lvl.clone().requires_grad_() for lvl in levels]
+    mixed = [nhwc[0], nchw[1]]
+    weights = torch.rand(b, v, q, 2, p, g) * valid[:, :, :, None, :, None]
+    table = FeatureTable.from_levels(nhwc, g)
+    assert table.groups == (1, 1) and table.spans == ((0, 1), (1, 2))
+    assert [t.data_ptr() for t in table.segments] == [lvl.data_ptr() for lvl in nhwc]  # no copy
+    assert FeatureTable.from_levels(mixed, g).groups == (1, g)
+    want = sample_multiview(FeatureTable.from_levels(nchw, g), uv, weights)
+    grad = torch.randn_like(want)
+    want_grads = torch.autograd.grad(want, nchw, grad)
+    with torch.no_grad():  # inference gathers each weight group with its own index
+        for inputs in (nhwc, mixed):
+            got = sample_multiview(FeatureTable.from_levels(inputs, g), uv, weights, max_elements=500)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    for inputs in (nhwc, mixed):
+        got = sample_multiview(FeatureTable.from_levels(inputs, g), uv, weights, max_elements=500, recompute=recompute)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+        got_grads = torch.autograd.grad(got, inputs, grad)
+        for got_grad, want_grad in zip(got_grads, want_grads, strict=True):
+            torch.testing.assert_close(got_grad, want_grad, atol=1e-5, rtol=1e-5)
 
 
 def test_grouped_table_refuses_weights_of_other_groups() -> None:
