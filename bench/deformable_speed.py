@@ -184,7 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         from gamead.io import write_json
 
-        write_json({"args": {k: v for k, v in vars(args).items() if k != "memory_case"}, "results": results}, args.out)
+        from report_io import checkout_commit
+
+        provenance = {"commit": checkout_commit(), "command": " ".join(["python", *sys.argv]),
+                      "load_average": os.getloadavg(), "threads": torch.get_num_threads()}  # fmt: skip
+        settings = {k: v for k, v in vars(args).items() if k != "memory_case"}
+        write_json({**provenance, "args": settings, "results": results}, args.out)
     return 0
 
 
