@@ -1,9 +1,11 @@
 #!/bin/bash
-# The camera study of issue 14 (gamead camera-study), sized for one session on 2 cores. NOT RUN YET.
+# The camera study of issue 14 (gamead camera-study), sized for 2 cores: seed 0's three models in one session, seed 1
+# in the next (1500 steps each; 2000 did not fit a session beside the recording).
 # Measured 2026-12-23 (bench/camera_profile.py, tiny-camera stage 1, batch 2, one thread, nothing else running):
 # 1.18 s per training step at 176 x 64 from a store (1.69 samples/s; the backbone's forward 22 %, backward + step
 # 66 %, data 0.6 %), 4.31 s at 352 x 128 (0.46 samples/s). So 2000 steps take about 40 min of one core at 176 x 64
-# (2.4 h at 352 x 128): seed 0's three models fit a session beside the recording, seed 1 needs a second part.
+# (2.4 h at 352 x 128). Recording measured 2026-12-23: about 9-11 s per scene with cameras on one loaded core.
+# Code frozen like the object study's: git worktree add /tmp/cam_code <commit>; PYTHONPATH=/tmp/cam_code bash ...
 # 50 scenes per family x 5 families: 40 train (200), 2 validation (10), 8 test (40) per family.
 # Resumable within a session: rerun the same command; runs/ does not survive sessions, so commit results/ as parts end.
 set -e
@@ -12,4 +14,4 @@ export SDL_VIDEODRIVER=offscreen OMP_NUM_THREADS=1
 [ -f runs/camera/world/.recorded ] || { .venv/bin/gamead record --family all --scenes 50 --keyframes 30 --seed 0 \
     --cameras --resolution 176 64 --workers 2 --out runs/camera/world && touch runs/camera/world/.recorded; }
 exec .venv/bin/gamead camera-study --data runs/camera/world --out runs/camera --results results \
-    --train-per-family 40 --val-per-family 2 --steps 2000 --chunk 250 --seeds 0 1 "$@"
+    --train-per-family 40 --val-per-family 2 --steps 1500 --chunk 250 --seeds 0 1 "$@"
