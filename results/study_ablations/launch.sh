@@ -9,6 +9,8 @@
 # `bash results/study_ablations/launch.sh --norescore-episodes 0 --stop-after 78` so that the ablations fit the
 # session (the rescoring-off episodes were left out); stopped again during the ablation trainings and restarted as
 # `bash results/study_ablations/launch.sh --norescore-episodes 0 --variants gamead baseline no_spa no_mrsa
-# --stop-after 41`: RCES's ablation did not fit this session (rerun without the last --variants to add it).
+# --stop-after 41`: RCES's ablation did not fit that session. The sixth session (same day, runs/study kept) ran
+# `bash results/study_ablations/launch.sh --stop-after 100`: it trained and drove no_rces and drove the rescoring-off
+# episodes (20 per family) of GameAD and the baseline; everything else was found done.
 exec bash results/study_launch.sh --variants gamead baseline no_spa no_mrsa no_rces --main-seeds 0 \
     --main-episodes 50 --other-episodes 50 --results results/study_ablations "$@"
