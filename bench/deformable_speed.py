@@ -182,9 +182,9 @@ def main(argv: list[str] | None = None) -> int:
                             "ms_all": ms, "peak_mib": peak})  # fmt: skip
     _print(results, args)
     if args.out:
-        from gamead.io import write_json
-
         from report_io import checkout_commit
+
+        from gamead.io import write_json
 
         provenance = {"commit": checkout_commit(), "command": " ".join(["python", *sys.argv]),
                       "load_average": os.getloadavg(), "threads": torch.get_num_threads()}  # fmt: skip

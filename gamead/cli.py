@@ -510,7 +510,7 @@ def _add_camera_study(sub: argparse._SubParsersAction) -> None:
 
     d = CameraStudyConfig(data="")
     p = sub.add_parser("camera-study", help="camera perception on the world's cameras, RTA off / on / bidirectional "
-                       "(stage 1, resumable)")  # fmt: skip
+                       "(stage 1), then camera planning open and closed loop (stage 2; resumable)")  # fmt: skip
     _add_study_common(
         p,
         d,
@@ -523,6 +523,17 @@ def _add_camera_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=list(d.seeds), help="training seeds")
     p.add_argument("--max-range", type=float, default=d.max_range, help="detection AP counts boxes within this (m)")
     p.add_argument("--eval-batch-size", type=int, default=d.eval_batch_size)
+    p.add_argument(
+        "--plan-steps",
+        type=int,
+        default=d.plan_steps,
+        help="stage-2 steps of camera GameAD and its baseline, and of their object twins (0: no planning)",
+    )
+    p.add_argument("--family", default=d.family, help="closed-loop family of the planners")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="closed-loop episodes per planner and seed")
+    p.add_argument("--episode-seed", type=int, default=d.episode_seed, help="first closed-loop episode seed")
+    p.add_argument("--ego", default=d.ego, help="closed-loop ego model (exact or pid)")
+    p.add_argument("--episode-keyframes", type=int, default=None, help="closed-loop episode length (default 40)")
     p.add_argument("--workers", type=int, default=d.workers)
     p.add_argument("--stop-after", type=float, default=None, help="minutes: start no new task after this")
     p.add_argument("--report-only", action="store_true", help="rewrite the report from what is on disk; run nothing")
@@ -538,7 +549,9 @@ def _run_camera_study(args: argparse.Namespace) -> int:
         data=args.data, out=args.out, results=args.results, preset=args.preset, steps=args.steps, chunk=args.chunk,
         batch_size=args.batch_size, train_per_family=args.train_per_family, val_per_family=args.val_per_family,
         variants=tuple(dict.fromkeys(args.variants)), seeds=tuple(args.seeds), max_range=args.max_range,
-        eval_batch_size=args.eval_batch_size, workers=args.workers,
+        eval_batch_size=args.eval_batch_size, workers=args.workers, plan_steps=args.plan_steps, family=args.family,
+        episodes=args.episodes, episode_seed=args.episode_seed, ego=args.ego,
+        episode_keyframes=args.episode_keyframes,
     )  # fmt: skip
     command = "gamead " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["camera-study"] else ""
     camera.check_camera_store(cfg.data)

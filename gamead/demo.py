@@ -247,28 +247,17 @@ def _closed_loop_run(out: Path, name: str, spec: str, cfg: DemoConfig):
                             seed=cfg.closed_loop_seed, world_overrides=cfg.world_overrides)  # fmt: skip
 
 
-PAIRED_SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
-"""(episode key, label, scale) of the paired GameAD - SparseDrive differences."""
-
-
 def paired_difference(out: Path, checkpoints: Mapping[str, Path], cfg: DemoConfig) -> dict[str, Any]:
     """GameAD minus SparseDrive on the same closed-loop seeds: per score the mean difference with its bootstrap 95 %
     CI over the paired episodes, and the exact McNemar test on collisions (b: only GameAD collides, c: only the
     baseline). A failed episode counts 0 (DS, RC) and as no collision, as in the study."""
-    from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
+    from gamead.metrics.closed_loop import paired_comparison
     from gamead.sim.closed_loop import finished_episodes
 
     mine, base = (finished_episodes(_closed_loop_run(out, n, str(checkpoints[n]), cfg)) for n in VARIANTS)
-    seeds = sorted(set(mine) & set(base))
-
-    result: dict[str, Any] = {"pairs": len(seeds), "scores": {}}
-    for key, label, scale in PAIRED_SCORES:
-        diffs = np.asarray([scale * (paired_score(mine[s], key) - paired_score(base[s], key)) for s in seeds])
-        mean, low, high = paired_bootstrap({0: diffs})
-        result["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
-    b = sum(paired_score(mine[s], "collision") > paired_score(base[s], "collision") for s in seeds)
-    c = sum(paired_score(mine[s], "collision") < paired_score(base[s], "collision") for s in seeds)
-    result["mcnemar"] = {"only_gamead": int(b), "only_baseline": int(c), "p": mcnemar_exact(b, c)}
+    result = paired_comparison({0: (base, mine)})
+    mc = result["mcnemar"]
+    result["mcnemar"] = {"only_gamead": mc["only_b"], "only_baseline": mc["only_a"], "p": mc["p"]}
     return result
 
 

@@ -3,6 +3,7 @@ cameras that a rerun finds finished."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -16,6 +17,7 @@ from gamead.study.camera import (
     camera_variant_config,
     check_camera_store,
 )
+from gamead.study.camera_planning import PLANNERS, planner_config
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -27,6 +29,12 @@ from gamead.study.camera import (
     ({"max_range": float("nan")}, "--max-range"),
     ({"steps": 0}, "camera_study.steps"),
     ({"workers": True}, "camera_study.workers"),
+    ({"plan_steps": 5, "variants": ("rta_off",)}, r"--plan-steps: .*\['rta'\]"),
+    ({"plan_steps": 5, "family": "moon"}, "--family"),
+    ({"plan_steps": 5, "ego": "rocket"}, "--ego"),
+    ({"plan_steps": -1}, "camera_study.plan_steps"),
+    ({"episodes": -2}, "camera_study.episodes"),
+    ({"episode_keyframes": 0}, "--episode-keyframes"),
 ])  # fmt: skip
 def test_config_refuses(changes: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -42,6 +50,37 @@ def test_plan_is_seed_by_seed_reference_first_each_test_after_its_training() -> 
     assert all(t.needs == CameraTask("train", t.variant, t.seed).name for t in tasks if t.kind == "test")
     assert all(t.needs is None for t in tasks if t.kind == "train")
     assert len({t.name for t in tasks}) == len(tasks)
+
+
+@pytest.mark.parametrize("episodes", [0, 10])
+def test_planning_tasks_wait_for_their_stage_one_model(episodes: int) -> None:
+    cfg = CameraStudyConfig(data="x", variants=("rta_off", "rta"), seeds=(2,), plan_steps=5, episodes=episodes)
+    tasks = {t.name: t for t in camera_plan(cfg)}
+    kinds = ("plan_train", "plan_test", "drive") if episodes else ("plan_train", "plan_test")
+    assert {t.kind for t in tasks.values()} == {"train", "test", *kinds}
+    assert len(tasks) == 4 + len(kinds) * len(PLANNERS)
+    assert tasks["plan_train cam_gamead-seed2"].needs == "train rta-seed2"
+    assert tasks["plan_train cam_baseline-seed2"].needs == "train rta_off-seed2"
+    assert tasks["plan_train obj_gamead-seed2"].needs is None and tasks["plan_train obj_baseline-seed2"].needs is None
+    for t in tasks.values():
+        if t.kind in ("plan_test", "drive"):
+            assert t.needs == f"plan_train {t.variant}-seed2"
+        assert t.needs is None or t.needs in tasks  # nothing waits for a task the plan lacks
+    assert "plan_train cam_gamead-seed2" not in {t.name for t in camera_plan(dataclasses.replace(cfg, plan_steps=0))}
+
+
+def test_planner_configs_pair_camera_with_object_on_the_same_planner() -> None:
+    cfg = CameraStudyConfig(data="x", plan_steps=9, batch_size=3)
+    cam, cam_base, obj, obj_base = (planner_config(cfg, p, 4) for p in PLANNERS)
+    assert cam.mode == cam_base.mode == "camera" and obj.mode == obj_base.mode == "object"
+    assert cam.camera.stage == cam_base.camera.stage == 2 and cam.camera.backbone.lr_scale == 0.1
+    assert cam.modules.rta is not None and cam_base.modules.rta is None  # from the RTA / RTA-off stage-1 model
+    for base in (cam_base, obj_base):
+        assert (base.modules.spa, base.modules.mrsa, base.modules.rces) == (None, None, None)
+    assert cam.modules.spa is not None and cam.modules.mrsa is not None and cam.modules.rces is not None
+    assert cam.planner == obj.planner and cam.modules.mrsa == obj.modules.mrsa  # the same planner in both modes
+    for c in (cam, cam_base, obj, obj_base):
+        assert (c.train.steps, c.train.batch_size, c.train.seed) == (9, 3, 4)
 
 
 def test_variant_configs_are_stage_one_and_differ_only_in_rta() -> None:
@@ -72,7 +111,7 @@ def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> No
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data = tmp_path / "world"
     record_dataset("intersection", 3, data, workers=1, seed=0, cameras=True, resolution=(96, 32),
-                   world_overrides={"episode_keyframes": 4}, progress=False)  # fmt: skip
+                   world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
     argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
             "--steps", "2", "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1",
             "--variants", "rta_off", "rta", "--seeds", "0", "--workers", "2"]  # fmt: skip
@@ -92,3 +131,19 @@ def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> No
     timings = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
     assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings
+    # stage 2 on top of the finished stage 1: the four planners train, are tested and drive 2 short episodes each
+    argv += ["--plan-steps", "2", "--family", "intersection", "--episodes", "2", "--episode-keyframes", "3"]
+    assert main(argv) == 0
+    new = [json.loads(line)["task"] for line in (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()]
+    assert sorted(new[len(timings):]) == sorted(f"{k} {p}-seed0" for p in PLANNERS
+                                                 for k in ("plan_train", "plan_test", "drive"))  # fmt: skip
+    planning = json.loads((tmp_path / "res" / "camera_study.json").read_text())["planning"]
+    for name, row in planning["rows"].items():
+        assert row["episodes"] == 2 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
+    assert planning["rows"]["cam_gamead"]["L2_over_object"] == pytest.approx(
+        planning["rows"]["cam_gamead"]["L2_avg"] / planning["rows"]["obj_gamead"]["L2_avg"])
+    assert {p["pairs"] for p in planning["pairs"].values()} == {2}
+    text = (tmp_path / "res" / "camera_study.md").read_text()
+    assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 2 |" in text
+    done = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
+    assert main(argv) == 0 and (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == done

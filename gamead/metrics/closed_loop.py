@@ -433,6 +433,31 @@ def paired_bootstrap(
     return point, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
+PAIRED_SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
+"""(episode key, label, scale) of a paired comparison's differences."""
+
+
+def paired_comparison(
+    groups: Mapping[int, tuple[Mapping[int, Mapping[str, Any]], Mapping[int, Mapping[str, Any]]]],
+) -> dict[str, Any]:
+    """B minus A on the same episode seeds. `groups`: {training seed: (A's episodes, B's episodes)}, each {episode
+    seed: record}; only the seeds both have are paired. Per score the mean difference with its bootstrap 95 % CI
+    over training seeds and episodes (paired_bootstrap), and the exact McNemar test on collisions (only_b: only B
+    collides, only_a: only A). A failed episode counts as paired_score says."""
+    seeds = {g: sorted(set(a) & set(b)) for g, (a, b) in groups.items()}
+    result: dict[str, Any] = {"pairs": sum(len(v) for v in seeds.values()), "scores": {}}
+    for key, label, scale in PAIRED_SCORES:
+        diffs = {g: np.asarray([scale * (paired_score(b[s], key) - paired_score(a[s], key)) for s in seeds[g]])
+                 for g, (a, b) in groups.items()}  # fmt: skip
+        mean, low, high = paired_bootstrap(diffs)
+        result["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
+    hits = [(paired_score(a[s], "collision") > 0, paired_score(b[s], "collision") > 0)
+            for g, (a, b) in groups.items() for s in seeds[g]]  # fmt: skip
+    only_b, only_a = sum(hb and not ha for ha, hb in hits), sum(ha and not hb for ha, hb in hits)
+    result["mcnemar"] = {"only_b": only_b, "only_a": only_a, "p": mcnemar_exact(only_b, only_a)}
+    return result
+
+
 FAILED_SCORE_ZERO: tuple[str, ...] = ("driving_score", "success")
 """Scores in which a failed episode (simulator or planner error) counts, as 0: Bench2Drive scores a crashed route as a
 failed route. The other scores average the episodes that ran."""

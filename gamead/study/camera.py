@@ -11,9 +11,13 @@ paper's unidirectional map -> detection gate) and bidirectional, paired by train
    RUN/val_curve.json.
 3. **Test.** Each final model's detection and map AP on the test scenes (RUN/test_metrics.json, reused while the
    step and the scene list are the same).
-4. **Report.** RESULTS/camera_study.md, camera_study.json and camera_study_curves.png: per variant the test metrics
+4. **Planning** (with `plan_steps`; gamead/study/camera_planning.py). Stage 2 of camera GameAD (from the RTA model)
+   and of its camera baseline (from RTA off), their object-mode twins on the same scenes, open loop on the test
+   scenes and paired closed loop on one family, with the wall time per keyframe.
+5. **Report.** RESULTS/camera_study.md, camera_study.json and camera_study_curves.png: per variant the test metrics
    per seed and their mean, the difference to RTA off at the same training seed, the train and validation curves,
-   the training throughput and the wall time of every task, and every start's command and commit.
+   the planning tables, the training throughput and the wall time of every task, and every start's command and
+   commit.
 
 Every task is resumable (a finished chunk, evaluation or test is never redone) and runs in `workers` processes
 (`gamead.study.runner.run_tasks`, one thread each).
@@ -33,6 +37,15 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
+from gamead.study.camera_planning import (
+    PLANNERS,
+    cell,
+    finite_mean,
+    gather_planning,
+    planning_markdown,
+    run_planning_task,
+    stage1_of,
+)
 from gamead.study.plan import require_integers, split_scenes, training_view
 from gamead.study.report import chunk_means, code_commit
 from gamead.study.runner import append_start, run_tasks
@@ -68,6 +81,12 @@ class CameraStudyConfig:
         max_range: metres around the ego within which detection AP counts boxes.
         eval_batch_size: batch size of the validation and test passes.
         workers: processes running tasks at once.
+        plan_steps: stage-2 steps of the camera planners and training steps of their object twins
+            (gamead/study/camera_planning.py); 0 runs no planning at all.
+        family, episodes, episode_seed, ego: the closed loop of every planner: the family, episodes per planner and
+            training seed, the first episode seed (test seeds, as `gamead study`'s), the ego model; 0 episodes
+            drives none.
+        episode_keyframes: closed-loop episode length (None: the world's, 40 keyframes = 20 s).
     """
 
     data: str
@@ -84,6 +103,12 @@ class CameraStudyConfig:
     max_range: float = 30.0
     eval_batch_size: int = 4
     workers: int = 2
+    plan_steps: int = 0
+    family: str = "intersection"
+    episodes: int = 100
+    episode_seed: int = 40_000
+    ego: str = "pid"
+    episode_keyframes: int | None = None
 
     def __post_init__(self) -> None:
         require_integers(self, "camera_study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
@@ -97,6 +122,21 @@ class CameraStudyConfig:
             raise ValueError(f"--seeds: expected distinct training seeds, got {list(self.seeds)}")
         if not (math.isfinite(self.max_range) and self.max_range > 0):
             raise ValueError(f"--max-range: expected metres > 0, got {self.max_range}")
+        require_integers(self, "camera_study", ("plan_steps", "episodes", "episode_seed"), minimum=0)
+        if self.plan_steps:
+            missing = sorted({stage1_of(p) for p in PLANNERS} - {None, *self.variants})
+            if missing:
+                raise ValueError(f"--plan-steps: the camera planners start from the stage-1 variants {missing}; "
+                                 "add them to --variants")  # fmt: skip
+            from gamead.sim.controller import EGO_MODELS
+            from gamead.world.families import FAMILIES
+
+            if self.family not in FAMILIES:
+                raise ValueError(f"--family: expected one of {list(FAMILIES)}, got {self.family!r}")
+            if self.ego not in EGO_MODELS:
+                raise ValueError(f"--ego: expected one of {list(EGO_MODELS)}, got {self.ego!r}")
+        if self.episode_keyframes is not None and self.episode_keyframes < 1:
+            raise ValueError(f"--episode-keyframes: expected >= 1, got {self.episode_keyframes}")
 
     @property
     def root(self) -> Path:
@@ -105,7 +145,9 @@ class CameraStudyConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CameraTask:
-    """`train` (stage 1 in chunks, a validation pass after each) or `test` (the final model on the test scenes)."""
+    """`train` (stage 1 in chunks, a validation pass after each) or `test` (the final model on the test scenes) of a
+    stage-1 variant; `plan_train`, `plan_test` or `drive` (stage 2 or object training, open loop, closed loop) of a
+    planner (camera_planning.PLANNERS)."""
 
     kind: str
     variant: str
@@ -117,13 +159,27 @@ class CameraTask:
 
     @property
     def needs(self) -> str | None:
-        return None if self.kind == "train" else CameraTask("train", self.variant, self.seed).name
+        if self.kind == "train":
+            return None
+        if self.kind == "test":
+            return CameraTask("train", self.variant, self.seed).name
+        if self.kind == "plan_train":
+            stage1 = stage1_of(self.variant)
+            return None if stage1 is None else CameraTask("train", stage1, self.seed).name
+        return CameraTask("plan_train", self.variant, self.seed).name
 
 
 def camera_plan(cfg: CameraStudyConfig) -> list[CameraTask]:
-    """Seed by seed (a cut-short study has whole pairs), RTA off first; each model's test right after it."""
+    """Seed by seed (a cut-short study has whole pairs), RTA off first; each model's test right after it; then, with
+    plan_steps, each planner's training, open loop and closed loop."""
     order = [REFERENCE, *[v for v in cfg.variants if v != REFERENCE]]
-    return [CameraTask(kind, v, s) for s in cfg.seeds for v in order for kind in ("train", "test")]
+    planning = ("plan_train", "plan_test", "drive") if cfg.episodes else ("plan_train", "plan_test")
+    tasks = []
+    for s in cfg.seeds:
+        tasks += [CameraTask(kind, v, s) for v in order for kind in ("train", "test")]
+        if cfg.plan_steps:
+            tasks += [CameraTask(kind, p, s) for p in PLANNERS for kind in planning]
+    return tasks
 
 
 def camera_variant_config(cfg: CameraStudyConfig, variant: str, seed: int):
@@ -160,6 +216,9 @@ def run_camera_task(cfg: CameraStudyConfig, task: CameraTask) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     start = time.perf_counter()
+    if task.kind not in ("train", "test"):
+        worked = run_planning_task(cfg, task)
+        return {"task": task.name, "seconds": time.perf_counter() - start, "worked": worked}
     if task.kind == "train":
         worked, steps, train_seconds = _train(cfg, task)
         return {"task": task.name, "seconds": time.perf_counter() - start, "worked": worked, "steps": steps,
@@ -295,8 +354,8 @@ def gather_camera(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
         for key in keys:
             values = [per_seed[s][key] for s in sorted(per_seed)]
             diffs = [per_seed[s][key] - ref[s][key] for s in sorted(per_seed) if ref.get(s)]
-            row[key] = {"mean": _mean(values), "per_seed": values,
-                        "diff_mean": _mean(diffs), "diff_per_seed": diffs}  # fmt: skip
+            row[key] = {"mean": finite_mean(values), "per_seed": values,
+                        "diff_mean": finite_mean(diffs), "diff_per_seed": diffs}  # fmt: skip
         table[variant] = row
     timings = [json.loads(line) for line in (cfg.root / "timings.jsonl").read_text().splitlines()] \
         if (cfg.root / "timings.jsonl").is_file() else []  # fmt: skip
@@ -310,12 +369,8 @@ def gather_camera(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
         "runs": runs, "table": table, "timings": timings,
         "samples_per_s": {"median": float(np.median(samples_per_s)) if samples_per_s else None,
                           "chunks": len(samples_per_s)},
+        "planning": gather_planning(cfg),
     }  # fmt: skip
-
-
-def _mean(values: Sequence[float]) -> float | None:
-    finite = [v for v in values if v is not None and math.isfinite(v)]
-    return float(np.mean(finite)) if finite else None
 
 
 def write_camera_report(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
@@ -328,12 +383,6 @@ def write_camera_report(cfg: CameraStudyConfig, command: str = "") -> dict[str, 
     with atomic_open(results / "camera_study.md", "w") as handle:
         handle.write(camera_markdown(data, curves))
     return data
-
-
-def _cell(value: float | None, digits: int = 3, signed: bool = False) -> str:
-    if value is None or not math.isfinite(value):
-        return "—"
-    return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
 
 
 def camera_markdown(data: Mapping[str, Any], curves: Path | None) -> str:
@@ -351,22 +400,24 @@ def camera_markdown(data: Mapping[str, Any], curves: Path | None) -> str:
         "| variant | seeds | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names),
     ]  # fmt: skip
     for variant, row in data["table"].items():
-        cells = [f"{_cell(row[k]['mean'])} [{', '.join(_cell(v) for v in row[k]['per_seed'])}]" for k in keys]
+        cells = [f"{cell(row[k]['mean'])} [{', '.join(cell(v) for v in row[k]['per_seed'])}]" for k in keys]
         lines.append(f"| {variant} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
     lines += ["", f"## Difference to {REFERENCE} at the same training seed (mean; per seed in brackets)", "",
               "| variant | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]  # fmt: skip
     for variant, row in data["table"].items():
         if variant == REFERENCE:
             continue
-        cells = [f"{_cell(row[k]['diff_mean'], signed=True)} "
-                 f"[{', '.join(_cell(v, signed=True) for v in row[k]['diff_per_seed'])}]" for k in keys]  # fmt: skip
+        cells = [f"{cell(row[k]['diff_mean'], signed=True)} "
+                 f"[{', '.join(cell(v, signed=True) for v in row[k]['diff_per_seed'])}]" for k in keys]  # fmt: skip
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     lines += ["", "With two or three training seeds the per-seed differences are the evidence; no interval is "
               "claimed from so few.", ""]  # fmt: skip
     if curves is not None:
         lines += [f"![train and validation curves]({curves.name})", ""]
+    if data.get("planning"):
+        lines += planning_markdown(data["planning"])
     rate = data["samples_per_s"]["median"]
-    lines += ["## Timings", "", f"Training throughput: {_cell(rate, 2)} samples/s per worker (median over "
+    lines += ["## Timings", "", f"Training throughput: {cell(rate, 2)} samples/s per worker (median over "
               f"{data['samples_per_s']['chunks']} training runs' parts, one thread each).", "",
               "| task | seconds | finished |", "|---|---|---|"]  # fmt: skip
     lines += [f"| {t['task']} | {t['seconds']:.0f} | {t.get('finished', '')} |" for t in data["timings"]]
