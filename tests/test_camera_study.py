@@ -141,7 +141,8 @@ def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> No
     for name, row in planning["rows"].items():
         assert row["episodes"] == 2 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
     assert planning["rows"]["cam_gamead"]["L2_over_object"] == pytest.approx(
-        planning["rows"]["cam_gamead"]["L2_avg"] / planning["rows"]["obj_gamead"]["L2_avg"])
+        planning["rows"]["cam_gamead"]["L2_avg"] / planning["rows"]["obj_gamead"]["L2_avg"]
+    )
     assert {p["pairs"] for p in planning["pairs"].values()} == {2}
     text = (tmp_path / "res" / "camera_study.md").read_text()
     assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 2 |" in text
