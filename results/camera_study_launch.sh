@@ -1,6 +1,8 @@
 #!/bin/bash
-# The camera study of issue 14 (gamead camera-study), sized for 2 cores: seed 0's three models in one session, seed 1
-# in the next (1500 steps each; 2000 did not fit a session beside the recording).
+# The camera study of issue 14 (gamead camera-study), sized for 2 cores, in parts of a session each (NOT RUN YET):
+# seed 0's three stage-1 models (1500 steps each; 2000 did not fit a session beside the recording), then seed 0's
+# planning (stage 2 of camera GameAD and its baseline, 1500 steps, their object twins, open loop, 100 closed-loop
+# intersection episodes each from seed 40000), then seed 1. Each part: rerun this script (with --stop-after M).
 # Measured 2026-12-23 (bench/camera_profile.py, tiny-camera stage 1, batch 2, one thread, nothing else running):
 # 1.18 s per training step at 176 x 64 from a store (1.69 samples/s; the backbone's forward 22 %, backward + step
 # 66 %, data 0.6 %), 4.31 s at 352 x 128 (0.46 samples/s). So 2000 steps take about 40 min of one core at 176 x 64
@@ -14,4 +16,5 @@ export SDL_VIDEODRIVER=offscreen OMP_NUM_THREADS=1
 [ -f runs/camera/world/.recorded ] || { .venv/bin/gamead record --family all --scenes 50 --keyframes 30 --seed 0 \
     --cameras --resolution 176 64 --workers 2 --out runs/camera/world && touch runs/camera/world/.recorded; }
 exec .venv/bin/gamead camera-study --data runs/camera/world --out runs/camera --results results \
-    --train-per-family 40 --val-per-family 2 --steps 1500 --chunk 250 --seeds 0 1 "$@"
+    --train-per-family 40 --val-per-family 2 --steps 1500 --chunk 250 --seeds 0 1 \
+    --plan-steps 1500 --family intersection --episodes 100 --episode-seed 40000 "$@"
