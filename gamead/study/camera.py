@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
+from gamead.study.camera_base import CAMERA_VARIANTS, REFERENCE, camera_run_dir
 from gamead.study.camera_planning import (
     PLANNERS,
     cell,
@@ -50,14 +51,6 @@ from gamead.study.plan import require_integers, split_scenes, training_view
 from gamead.study.report import chunk_means, code_commit
 from gamead.study.runner import append_start, run_tasks
 
-CAMERA_VARIANTS: dict[str, tuple[tuple[str, Any], ...]] = {
-    "rta_off": (("modules__rta", None),),
-    "rta": (),
-    "rta_bidir": (("modules__rta__bidirectional", True),),
-}
-"""The perception variants: RTA off (the SparseDrive baseline's perception), the preset's RTA (unidirectional, the
-paper's), and the bidirectional ablation."""
-REFERENCE = "rta_off"
 VAL_CURVE = "val_curve.json"
 TEST_METRICS = "test_metrics.json"
 HEADLINE = (("vehicle_AP", "vehicle AP"), ("AP_car", "car AP"), ("AP_pedestrian", "pedestrian AP"),
@@ -192,10 +185,6 @@ def camera_variant_config(cfg: CameraStudyConfig, variant: str, seed: int):
         raise ValueError(f"--preset {cfg.preset}: the camera study trains camera presets, got mode {base.mode!r}")
     base = with_stage(base, 1).replace(train__steps=cfg.steps, train__batch_size=cfg.batch_size, train__seed=seed)
     return base.replace(**dict(CAMERA_VARIANTS[variant]))
-
-
-def camera_run_dir(cfg: CameraStudyConfig, variant: str, seed: int) -> Path:
-    return cfg.root / "models" / f"{variant}-seed{seed}"
 
 
 def check_camera_store(data: str) -> None:

@@ -20,6 +20,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir
+
 PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
 PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
     "cam_gamead": ("rta", ()),
@@ -45,7 +47,6 @@ def planner_config(cfg: Any, planner: str, seed: int):
     """The ExperimentConfig of a planner (CameraStudyConfig `cfg`) at a training seed."""
     from gamead.config import get_config
     from gamead.perception.sparse_perception import with_stage
-    from gamead.study.camera import CAMERA_VARIANTS
 
     stage1, changes = PLANNERS[planner]
     base = get_config(cfg.preset)
@@ -61,7 +62,6 @@ def closed_loop_run(cfg: Any, planner: str, seed: int):
     """The ClosedLoopConfig of a planner's episodes (under OUT/closed_loop/)."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.sim.closed_loop import ClosedLoopConfig
-    from gamead.study.camera import camera_run_dir
 
     overrides = {} if cfg.episode_keyframes is None else {"episode_keyframes": cfg.episode_keyframes}
     return ClosedLoopConfig(planner=str(camera_run_dir(cfg, planner, seed) / CHECKPOINT), family=cfg.family,
@@ -85,7 +85,6 @@ def _step(ckpt: Path) -> int:
 
 def _train(cfg: Any, task: Any) -> bool:
     from gamead.checkpoint import CHECKPOINT
-    from gamead.study.camera import camera_run_dir
     from gamead.study.plan import split_scenes, training_view
     from gamead.train import train
 
@@ -107,7 +106,6 @@ def _test(cfg: Any, task: Any) -> bool:
     from gamead.checkpoint import CHECKPOINT
     from gamead.evaluate import evaluate
     from gamead.io import write_json
-    from gamead.study.camera import camera_run_dir
     from gamead.study.plan import split_scenes
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["test"]
@@ -138,7 +136,6 @@ def gather_planning(cfg: Any) -> dict[str, Any] | None:
     """The planning part of the report, from what is on disk (None when the study has no stage 2)."""
     from gamead.metrics.closed_loop import paired_comparison, paired_score
     from gamead.sim.closed_loop import finished_episodes
-    from gamead.study.camera import camera_run_dir
 
     if not cfg.plan_steps:
         return None
