@@ -8,6 +8,9 @@
 # 66 %, data 0.6 %), 4.31 s at 352 x 128 (0.46 samples/s). So 2000 steps take about 40 min of one core at 176 x 64
 # (2.4 h at 352 x 128). Recording measured 2026-12-23: about 9-11 s per scene with cameras on one loaded core.
 # Code frozen like the object study's: git worktree add /tmp/cam_code <commit>; PYTHONPATH=/tmp/cam_code bash ...
+# Closed loop from images, measured 2026-12-23: a tiny-camera planner at 176 x 64 (1 training step; speed does not
+# depend on training) drove 2 intersection episodes at 1.03 and 1.16 s per keyframe on one core beside two training
+# processes (world step, six cameras rendered, the model), so 100 episodes take about 50 min per camera planner.
 # 50 scenes per family x 5 families: 40 train (200), 2 validation (10), 8 test (40) per family.
 # Resumable within a session: rerun the same command; runs/ does not survive sessions, so commit results/ as parts end.
 set -e
