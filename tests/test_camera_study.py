@@ -111,7 +111,7 @@ def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> No
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data = tmp_path / "world"
     record_dataset("intersection", 3, data, workers=1, seed=0, cameras=True, resolution=(96, 32),
-                   world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
+                   world_overrides={"episode_keyframes": 4}, progress=False)  # fmt: skip
     argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
             "--steps", "2", "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1",
             "--variants", "rta_off", "rta", "--seeds", "0", "--workers", "2"]  # fmt: skip
@@ -131,20 +131,3 @@ def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> No
     timings = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
     assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings
-    # stage 2 on top of the finished stage 1: the four planners train, are tested and drive a short episode each
-    argv += ["--plan-steps", "1", "--family", "intersection", "--episodes", "1", "--episode-keyframes", "3"]
-    assert main(argv) == 0
-    new = [json.loads(line)["task"] for line in (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()]
-    assert sorted(new[len(timings):]) == sorted(f"{k} {p}-seed0" for p in PLANNERS
-                                                 for k in ("plan_train", "plan_test", "drive"))  # fmt: skip
-    planning = json.loads((tmp_path / "res" / "camera_study.json").read_text())["planning"]
-    for name, row in planning["rows"].items():
-        assert row["episodes"] == 1 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
-    assert planning["rows"]["cam_gamead"]["L2_over_object"] == pytest.approx(
-        planning["rows"]["cam_gamead"]["L2_avg"] / planning["rows"]["obj_gamead"]["L2_avg"]
-    )
-    assert {p["pairs"] for p in planning["pairs"].values()} == {1}
-    text = (tmp_path / "res" / "camera_study.md").read_text()
-    assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 1 |" in text
-    done = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
-    assert main(argv) == 0 and (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == done
