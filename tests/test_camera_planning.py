@@ -9,21 +9,15 @@ import pytest
 
 from gamead.cli import main
 from gamead.study.camera_planning import PLANNERS
+from tests.camera_world import tiny_camera_study
 
 
 @pytest.mark.slow
 def test_tiny_planning_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
-    from gamead.data.record import record_dataset
-
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
-    data = tmp_path / "world"
     # 8 keyframes: two frames per scene with the 3 s future the L2 needs
-    record_dataset("intersection", 3, data, workers=1, seed=0, cameras=True, resolution=(96, 32),
-                   world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
-    argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
-            "--steps", "1", "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1",
-            "--variants", "rta_off", "rta", "--seeds", "0", "--workers", "2", "--plan-steps", "1",
-            "--family", "intersection", "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
+    argv = [*tiny_camera_study(tmp_path, keyframes=8), "--steps", "1", "--plan-steps", "1", "--family",
+            "intersection", "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
     assert main(argv) == 0
     tasks = [json.loads(line)["task"] for line in (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()]
     assert {f"{k} {p}-seed0" for p in PLANNERS for k in ("plan_train", "plan_test", "drive")} <= set(tasks)

@@ -18,6 +18,7 @@ from gamead.study.camera import (
     check_camera_store,
 )
 from gamead.study.camera_planning import PLANNERS, planner_config
+from tests.camera_world import tiny_camera_study
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -106,15 +107,8 @@ def test_a_store_without_cameras_is_refused(tmp_path, capsys) -> None:
 
 @pytest.mark.slow
 def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
-    from gamead.data.record import record_dataset
-
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
-    data = tmp_path / "world"
-    record_dataset("intersection", 3, data, workers=1, seed=0, cameras=True, resolution=(96, 32),
-                   world_overrides={"episode_keyframes": 4}, progress=False)  # fmt: skip
-    argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
-            "--steps", "2", "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1",
-            "--variants", "rta_off", "rta", "--seeds", "0", "--workers", "2"]  # fmt: skip
+    argv = [*tiny_camera_study(tmp_path, keyframes=4), "--steps", "2"]
     assert main(argv) == 0
     report = json.loads((tmp_path / "res" / "camera_study.json").read_text())
     assert report["split"] == {"train": 1, "val": 1, "test": 1}
