@@ -17,7 +17,7 @@ from gamead.study.camera import (
     camera_variant_config,
     check_camera_store,
 )
-from gamead.study.camera_planning import PLANNERS, planner_config
+from gamead.study.camera_planning import INIT_JSON, PLANNERS, planner_config, started_from
 from tests.camera_world import tiny_camera_study
 
 
@@ -82,6 +82,22 @@ def test_planner_configs_pair_camera_with_object_on_the_same_planner() -> None:
     assert cam.planner == obj.planner and cam.modules.mrsa == obj.modules.mrsa  # the same planner in both modes
     for c in (cam, cam_base, obj, obj_base):
         assert (c.train.steps, c.train.batch_size, c.train.seed) == (9, 3, 4)
+
+
+def test_a_stage_two_whose_stage_one_model_changed_starts_again(tmp_path) -> None:
+    """RUN/init.json names the stage-1 checkpoint's content: the same file resumes, a changed one (trained further or
+    retrained under the same name) does not; a run without a record yet and an object twin are never stale."""
+    init, run = tmp_path / "stage1.pt", tmp_path / "run"
+    run.mkdir()
+    init.write_bytes(b"stage-1 weights")
+    record, stale = started_from(run, init)
+    assert record["init"] == str(init) and len(record["sha256"]) == 64 and not stale
+    (run / INIT_JSON).write_text(json.dumps(record))
+    assert started_from(run, init) == (record, False)
+    init.write_bytes(b"stage-1 weights, 500 steps further")
+    new, stale = started_from(run, init)
+    assert stale and new["sha256"] != record["sha256"]
+    assert started_from(run, None) == (None, False)
 
 
 def test_variant_configs_are_stage_one_and_differ_only_in_rta() -> None:

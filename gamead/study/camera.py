@@ -37,11 +37,9 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.study.camera_base import CAMERA_VARIANTS, REFERENCE, camera_run_dir
+from gamead.study.camera_base import CAMERA_VARIANTS, REFERENCE, camera_run_dir, cell, finite_mean, read_json
 from gamead.study.camera_planning import (
     PLANNERS,
-    cell,
-    finite_mean,
     gather_planning,
     planning_markdown,
     run_planning_task,
@@ -302,10 +300,6 @@ def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool =
     return report
 
 
-def _read(path: Path) -> Any:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
 def _num(value: Any) -> float:
     """A metric read back from JSON, where NaN (no GT of a class) was written as null."""
     return float("nan") if value is None else float(value)
@@ -325,10 +319,10 @@ def gather_camera(cfg: CameraStudyConfig, command: str = "") -> dict[str, Any]:
     for variant in cfg.variants:
         for seed in cfg.seeds:
             run = camera_run_dir(cfg, variant, seed)
-            train_curve = chunk_means(_read(run / LOSS_LOG) or [], cfg.chunk)
+            train_curve = chunk_means(read_json(run / LOSS_LOG) or [], cfg.chunk)
             val = [{"step": r["step"], **_headline(r), "loss": r.get("loss", {}).get("total")}
-                   for r in _read(run / VAL_CURVE) or []]  # fmt: skip
-            test = _read(run / TEST_METRICS)
+                   for r in read_json(run / VAL_CURVE) or []]  # fmt: skip
+            test = read_json(run / TEST_METRICS)
             runs[f"{variant}-seed{seed}"] = {
                 "variant": variant, "seed": seed, "train_curve": train_curve, "val_curve": val,
                 "test": None if test is None else {"step": test["step"], **_headline(test),

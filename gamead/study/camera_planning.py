@@ -14,13 +14,11 @@ episode is never redone (episodes are keyed on their run, see gamead.sim.closed_
 
 from __future__ import annotations
 
-import json
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir
+from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir, cell, finite_mean, read_json
 
 PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
 PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
@@ -35,6 +33,8 @@ PAIRS = (("cam_gamead", "cam_baseline"), ("obj_gamead", "obj_baseline"), ("cam_g
 """The paired closed-loop comparisons (first minus second, same training seed and episode seeds)."""
 TWIN = {"cam_gamead": "obj_gamead", "cam_baseline": "obj_baseline"}
 PLAN_METRICS = "plan_metrics.json"
+INIT_JSON = "init.json"
+"""RUN/init.json of a camera planner: the stage-1 checkpoint its stage 2 started from and that file's sha256."""
 KEYFRAME_SECONDS = 0.5
 """Simulated seconds between two keyframes (the world plans at 2 Hz)."""
 
@@ -83,40 +83,59 @@ def _step(ckpt: Path) -> int:
     return int(load_checkpoint(ckpt, ("step",))["step"])
 
 
+def started_from(run: Path, init: Path | None) -> tuple[dict[str, str] | None, bool]:
+    """(what RUN/init.json should say for the stage-1 checkpoint `init`, whether the run in RUN started from another
+    one): a stage 2 whose stage-1 model has since changed (trained further, retrained) must start again, never be
+    resumed or reused under the same name. Object twins (init None) have no stage 1."""
+    from gamead.sim.planners import file_sha256
+
+    if init is None:
+        return None, False
+    want = {"init": str(init), "sha256": file_sha256(init)}
+    had = read_json(run / INIT_JSON)
+    return want, had is not None and had.get("sha256") != want["sha256"]
+
+
 def _train(cfg: Any, task: Any) -> bool:
     from gamead.checkpoint import CHECKPOINT
+    from gamead.io import write_json
     from gamead.study.plan import split_scenes, training_view
     from gamead.train import train
 
     run = camera_run_dir(cfg, task.variant, task.seed)
-    if (run / CHECKPOINT).is_file() and _step(run / CHECKPOINT) >= cfg.plan_steps:
-        return False
     stage1 = stage1_of(task.variant)
     init = None if stage1 is None else camera_run_dir(cfg, stage1, task.seed) / CHECKPOINT
+    record, stale = started_from(run, init)
+    if not stale and (run / CHECKPOINT).is_file() and _step(run / CHECKPOINT) >= cfg.plan_steps:
+        return False
+    if record is not None:
+        write_json(record, run / INIT_JSON)
     view = training_view(cfg.data, split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["train"],
                          cfg.root / "train_store")  # fmt: skip
-    train(planner_config(cfg, task.variant, task.seed), view, run, resume=True, steps=cfg.plan_steps,
-          progress=False, init=init)  # fmt: skip
+    train(planner_config(cfg, task.variant, task.seed), view, run, resume=not stale, overwrite=stale,
+          steps=cfg.plan_steps, progress=False, init=init)  # fmt: skip
     return True
 
 
 def _test(cfg: Any, task: Any) -> bool:
     """Open-loop planning (and, for camera models, perception) metrics on the test scenes, rescoring on; reused while
-    the step and the scene list are the same."""
+    the checkpoint (its sha256) and the scene list are the same."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.evaluate import evaluate
     from gamead.io import write_json
+    from gamead.sim.planners import file_sha256
     from gamead.study.plan import split_scenes
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["test"]
     run = camera_run_dir(cfg, task.variant, task.seed)
     path = run / PLAN_METRICS
-    cached = json.loads(path.read_text()) if path.is_file() else {}
-    if cached.get("step") == _step(run / CHECKPOINT) and cached.get("scenes") == scenes:
+    cached = read_json(path) or {}
+    sha256 = file_sha256(run / CHECKPOINT)
+    if cached.get("sha256") == sha256 and cached.get("scenes") == scenes:
         return False
     metrics = evaluate(run / CHECKPOINT, cfg.data, run / "test_eval", scenes=scenes, batch_size=cfg.eval_batch_size,
                        progress=False)  # fmt: skip
-    write_json({**metrics, "scenes": scenes}, path)
+    write_json({**metrics, "scenes": scenes, "sha256": sha256}, path)
     return True
 
 
@@ -143,7 +162,7 @@ def gather_planning(cfg: Any) -> dict[str, Any] | None:
                 for p in PLANNERS for s in cfg.seeds}  # fmt: skip
     rows: dict[str, Any] = {}
     for planner in PLANNERS:
-        tests = {s: _read(camera_run_dir(cfg, planner, s) / PLAN_METRICS) for s in cfg.seeds}
+        tests = {s: read_json(camera_run_dir(cfg, planner, s) / PLAN_METRICS) for s in cfg.seeds}
         tests = {s: t for s, t in tests.items() if t}
         drives = [r for s in cfg.seeds for r in episodes[(planner, s)].values()]
         ok = [r for r in drives if r.get("status") == "ok"]
@@ -202,18 +221,3 @@ def planning_markdown(data: Mapping[str, Any]) -> list[str]:
         lines.append(f"| {name} | {pair['pairs']} | " + " | ".join(cells) +
                      f" | {mc['only_b']} / {mc['only_a']}, {mc['p']:.3g} |")  # fmt: skip
     return [*lines, ""]
-
-
-def _read(path: Path) -> Any:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def finite_mean(values: list[float]) -> float | None:
-    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
-    return sum(finite) / len(finite) if finite else None
-
-
-def cell(value: float | None, digits: int = 3, signed: bool = False) -> str:
-    if value is None or not math.isfinite(value):
-        return "—"
-    return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
