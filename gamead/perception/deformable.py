@@ -226,17 +226,21 @@ class FeatureTable:
             raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {shapes}")
         if groups < 1 or c % groups:
             raise ValueError(f"FeatureTable.from_levels: groups {groups} must be >= 1 and divide the channels {c}")
-        in_place = [lvl.permute(0, 1, 3, 4, 2).is_contiguous() for lvl in levels]  # (B, V, H, W, C) in memory
-        segments, spans, offsets = [], [], [0] * len(levels)
+        nhwc = [lvl.permute(0, 1, 3, 4, 2) for lvl in levels]  # (B, V, H, W, C) views
+        in_place = [x.is_contiguous() for x in nhwc]  # stored channels-last
+        segments, spans, offsets = [], [], []
         first = 0
         while first < len(levels):
             end = first + 1
             if in_place[first]:
-                segments.append(levels[first].permute(0, 1, 3, 4, 2).view(1, -1, c))  # (1, N, C), a view
+                segments.append(nhwc[first].view(1, -1, c))  # (1, N, C), a view
+                offsets.append(0)
             else:
                 while end < len(levels) and not in_place[end]:
                     end += 1
-                segments.append(_copy_rows(levels[first:end], groups, offsets, first))
+                rows, starts = _copy_rows(levels[first:end], groups)
+                segments.append(rows)
+                offsets += starts
             spans.append((first, end))
             first = end
         shapes = tuple((int(lvl.shape[-2]), int(lvl.shape[-1])) for lvl in levels)
@@ -252,22 +256,20 @@ class FeatureTable:
         return tuple(t.shape[0] for t in self.segments)
 
 
-def _copy_rows(levels: Sequence[torch.Tensor], groups: int, offsets: list[int], first: int) -> torch.Tensor:
-    """Levels (B, V, C, H_l, W_l) -> one group-major table (G, N, C / G); writes each level's first row into
-    offsets[first + i]."""
+def _copy_rows(levels: Sequence[torch.Tensor], groups: int) -> tuple[torch.Tensor, list[int]]:
+    """Levels (B, V, C, H_l, W_l) -> (one group-major table (G, N, C / G), each level's first row in it)."""
     c = levels[0].shape[2]
     sizes = [lvl.shape[0] * lvl.shape[1] * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
-    for i in range(len(levels)):
-        offsets[first + i] = sum(sizes[:i])
+    offsets = [sum(sizes[:i]) for i in range(len(levels))]
     grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
     if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
         # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
         # would clone the whole gradient once per level)
-        return torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1)  # (G, N, C/G)
+        return torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1), offsets  # (G, N, C/G)
     rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # inference: each level straight into its slice
-    for x, start, size in zip(grouped, offsets[first:], sizes):
+    for x, start, size in zip(grouped, offsets, sizes):
         rows[:, start : start + size].view(x.shape).copy_(x)  # (G, B, V, H_l, W_l, C/G)
-    return rows
+    return rows, offsets
 
 
 def sample_multiview(
@@ -306,10 +308,9 @@ def sample_multiview(
             f"sample_multiview: weights have {g} groups, not a multiple of the table's {table.groups} per segment "
             f"(FeatureTable.from_levels(levels, groups=...))"
         )
-    grad = torch.is_grad_enabled() and (weights.requires_grad or any(t.requires_grad for t in table.segments))
     per_query = max(  # the largest index's entries per query (k = G / G_s times longer while gradients flow)
-        b * v * (end - first) * p * 4 * (g // groups if grad else 1)
-        for groups, (first, end) in zip(table.groups, table.spans)
+        b * v * (end - first) * p * 4 * (g // segment.shape[0] if _gathers_subgroups_at_once(segment, weights) else 1)
+        for segment, (first, end) in zip(table.segments, table.spans)
     )
     chunk = max(1, max_elements // max(1, per_query))
 
@@ -348,6 +349,12 @@ def _bilinear_taps(
     return rows, coef * inside.to(coef.dtype)
 
 
+def _gathers_subgroups_at_once(segment: torch.Tensor, weights: torch.Tensor) -> bool:
+    """Whether a segment's k weight groups per table group are gathered in one call (a k-times longer index) rather
+    than one call each: while gradients flow, so that the segment's gradient is made once."""
+    return torch.is_grad_enabled() and (segment.requires_grad or weights.requires_grad)
+
+
 def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """The gather for one chunk of queries, segment by segment (so only one segment's index exists at a time): per
     table group, embedding_bag over the segment's shared row index. Every large tensor is built directly in the
@@ -374,8 +381,8 @@ def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) 
         coef = torch.stack([c for _, c in taps], 3)  # (B, Q, V, L_s, P, 4)
         del taps
         segment_weights = group_weights[:, :, :, :, first:end]  # (B, Q, G, V, L_s, P)
-        grad = torch.is_grad_enabled() and (segment.requires_grad or weights.requires_grad)
-        if k > 1 and grad:  # row r of sub-group j in the (N_s*k, C/G) view is r * k + j: every j in one index
+        if k > 1 and _gathers_subgroups_at_once(segment, weights):
+            # row r of sub-group j in the (N_s*k, C/G) view is r * k + j: every j in one index
             sub = torch.arange(k, device=uv.device, dtype=dtype).view(1, 1, k, 1, 1, 1, 1)
             all_rows, all_coef = rows[:, :, None] * k + sub, coef[:, :, None]  # (B, Q, k, V, L_s, P, 4)
             subgroups: list[int | None] = [None]
