@@ -1,5 +1,6 @@
-"""`gamead camera-study --plan-steps`: a whole tiny study through stage 2, the object twins, open loop and closed loop
-from rendered cameras, and a rerun that finds it finished (gamead/study/camera_planning.py)."""
+"""`gamead camera-study --plan-steps`: a whole tiny study (stage 1 with RTA off and on, its report, stage 2, the
+object twins, open loop and closed loop from rendered cameras) and a rerun that finds it finished
+(gamead/study/camera.py, gamead/study/camera_planning.py). One study checks both stages: each costs ~40 s of a core."""
 
 from __future__ import annotations
 
@@ -8,23 +9,38 @@ import json
 import pytest
 
 from gamead.cli import main
+from gamead.data.record import record_dataset
 from gamead.study.camera_planning import PLANNERS
-from tests.camera_world import tiny_camera_study
 
 
 @pytest.mark.slow
-def test_tiny_planning_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
+def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
-    # 8 keyframes: two frames per scene with the 3 s future the L2 needs
-    argv = [*tiny_camera_study(tmp_path, keyframes=8), "--steps", "1", "--plan-steps", "1", "--family",
-            "intersection", "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
+    # 3 intersection scenes (1 train, 1 validation, 1 test) of 8 keyframes, two frames each with the 3 s future the
+    # L2 needs, 96 x 32 cameras; RTA off and on, one seed, two workers
+    data = tmp_path / "world"
+    record_dataset("intersection", 3, data, workers=1, seed=0, cameras=True, resolution=(96, 32),
+                   world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
+    argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
+            "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1", "--variants", "rta_off", "rta",
+            "--seeds", "0", "--workers", "2", "--steps", "2", "--plan-steps", "1", "--family", "intersection",
+            "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
     assert main(argv) == 0
+    report = json.loads((tmp_path / "res" / "camera_study.json").read_text())
+    assert report["split"] == {"train": 1, "val": 1, "test": 1}
+    run = report["runs"]["rta-seed0"]
+    assert [v["step"] for v in run["val_curve"]] == [1, 2] and run["test"]["step"] == 2
+    assert 0.0 <= run["test"]["map_mAP"] <= 1.0 and run["val_curve"][0]["loss"] > 0
+    assert report["table"]["rta"]["map_mAP"]["diff_per_seed"] == [
+        pytest.approx(run["test"]["map_mAP"] - report["runs"]["rta_off-seed0"]["test"]["map_mAP"])
+    ]
+    assert report["samples_per_s"]["median"] > 0
     tasks = [json.loads(line)["task"] for line in (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()]
     assert {f"{k} {p}-seed0" for p in PLANNERS for k in ("plan_train", "plan_test", "drive")} <= set(tasks)
     # a camera planner trains after its stage-1 model (stage 2 starts from it)
     assert tasks.index("plan_train cam_gamead-seed0") > tasks.index("train rta-seed0")
     assert tasks.index("plan_train cam_baseline-seed0") > tasks.index("train rta_off-seed0")
-    planning = json.loads((tmp_path / "res" / "camera_study.json").read_text())["planning"]
+    planning = report["planning"]
     for name, row in planning["rows"].items():
         assert row["episodes"] == 1 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
     rows = planning["rows"]
@@ -32,6 +48,7 @@ def test_tiny_planning_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> 
                                                                  rows["obj_gamead"]["L2_avg"])  # fmt: skip
     assert {p["pairs"] for p in planning["pairs"].values()} == {1}
     text = (tmp_path / "res" / "camera_study.md").read_text()
+    assert text.startswith("# Camera-mode perception on the world's cameras") and "| rta |" in text
     assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 1 |" in text
     done = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed

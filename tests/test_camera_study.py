@@ -1,5 +1,6 @@
 """`gamead camera-study`: its configuration, plan and variants, the store check, and a whole tiny study on rendered
-cameras that a rerun finds finished."""
+cameras (tests/test_camera_planning.py runs one
+through stage 2 and closed loop, and checks the stage-1 report too)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ from gamead.study.camera import (
     check_camera_store,
 )
 from gamead.study.camera_planning import INIT_JSON, PLANNERS, planner_config, started_from
-from tests.camera_world import tiny_camera_study
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -119,25 +119,3 @@ def test_a_store_without_cameras_is_refused(tmp_path, capsys) -> None:
         check_camera_store(str(tmp_path))
     assert main(["camera-study", "--data", str(tmp_path), "--out", str(tmp_path / "runs")]) == 2
     assert "--cameras --resolution W H" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_tiny_camera_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
-    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
-    argv = [*tiny_camera_study(tmp_path, keyframes=4), "--steps", "2"]
-    assert main(argv) == 0
-    report = json.loads((tmp_path / "res" / "camera_study.json").read_text())
-    assert report["split"] == {"train": 1, "val": 1, "test": 1}
-    run = report["runs"]["rta-seed0"]
-    assert [v["step"] for v in run["val_curve"]] == [1, 2] and run["test"]["step"] == 2
-    assert 0.0 <= run["test"]["map_mAP"] <= 1.0 and run["val_curve"][0]["loss"] > 0
-    row = report["table"]["rta"]
-    assert row["map_mAP"]["diff_per_seed"] == [
-        pytest.approx(run["test"]["map_mAP"] - report["runs"]["rta_off-seed0"]["test"]["map_mAP"])
-    ]
-    assert report["samples_per_s"]["median"] > 0
-    text = (tmp_path / "res" / "camera_study.md").read_text()
-    assert text.startswith("# Camera-mode perception on the world's cameras") and "| rta |" in text
-    timings = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
-    assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
-    assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings

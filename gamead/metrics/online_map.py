@@ -38,17 +38,26 @@ class MapSample:
     gt_class: np.ndarray
 
 
-def chamfer(a: np.ndarray, b: np.ndarray, chunk: int = 8) -> np.ndarray:
+def chamfer(a: np.ndarray, b: np.ndarray, chunk: int = 64) -> np.ndarray:
     """Chamfer distance matrix (Q, G) between polylines a (Q, L, 2) and b (G, L', 2): mean of both directions.
 
-    Computed `chunk` predictions at a time so that memory stays at chunk x G x L x L' distances.
+    Point distances come from |p|^2 + |q|^2 - 2 p.q as one matrix product per `chunk` predictions (memory: chunk x L x
+    G x L' float64), clipped at 0 before the root. In float64 this agrees with the direct difference to within 1e-5 m
+    at map scale (the worst case is two coincident points; tests/metrics/test_metrics_motion_map.py), far below the
+    0.5 m threshold, and is several times faster than it.
     """
     out = np.zeros((len(a), len(b)))
     if len(a) == 0 or len(b) == 0:
         return out
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    (_, points_a, _), (num_b, points_b, _) = a.shape, b.shape
+    flat_b = b.reshape(-1, 2)
+    norm_b = (flat_b**2).sum(1)
     for start in range(0, len(a), chunk):
-        d = np.linalg.norm(a[start : start + chunk, None, :, None] - b[None, :, None], axis=-1)  # (q, G, L, L')
-        out[start : start + chunk] = 0.5 * (d.min(3).mean(2) + d.min(2).mean(2))
+        flat_a = a[start : start + chunk].reshape(-1, 2)
+        squared = (flat_a**2).sum(1)[:, None] + norm_b[None] - 2.0 * flat_a @ flat_b.T
+        d = np.sqrt(np.maximum(squared, 0.0)).reshape(-1, points_a, num_b, points_b)  # (q, L, G, L')
+        out[start : start + chunk] = 0.5 * (d.min(3).mean(1) + d.min(1).mean(2))
     return out
 
 

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gamead.metrics import motion, online_map
 from gamead.metrics.motion import MotionSample
@@ -101,6 +103,21 @@ def polyline(y: float, points: int = 20) -> np.ndarray:
 def test_chamfer_of_parallel_lines():
     d = online_map.chamfer(np.stack([polyline(0.0)]), np.stack([polyline(0.7), polyline(3.0)]))
     assert d[0] == pytest.approx([0.7, 3.0], abs=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 70), st.integers(0, 9), st.integers(2, 20), st.integers(2, 20), st.integers(0, 2**31 - 1))
+def test_chamfer_equals_the_direct_point_differences(q: int, g: int, points_a: int, points_b: int, seed: int):
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-60.0, 60.0, (q, points_a, 2))
+    b = rng.uniform(-60.0, 60.0, (g, points_b, 2))
+    if q and g:
+        a[0, : min(points_a, points_b)] = b[0, : min(points_a, points_b)]  # coincident points: the worst case
+    direct = np.linalg.norm(a[:, None, :, None] - b[None, :, None], axis=-1)  # (Q, G, L, L')
+    expected = 0.5 * (direct.min(3).mean(2) + direct.min(2).mean(2))
+    got = online_map.chamfer(a, b, chunk=7)
+    assert got.shape == (q, g)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
 
 
 def test_perfect_map_predictions_give_ap_one_and_offsets_lower():
