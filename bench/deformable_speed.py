@@ -159,6 +159,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--backward", action="store_true", help="time forward + backward")
     parser.add_argument("--out", default="", help="write the results as JSON here (atomically)")
+    parser.add_argument(
+        "--memory-paths",
+        nargs="*",
+        choices=IMPLS,
+        default=list(IMPLS),
+        help="the paths whose peak memory is measured (one subprocess each; default: all); the others "
+        "report n/a (the CPU dry run of device_check.sh measures one, to exercise the subprocess)",
+    )
     parser.add_argument("--memory-case", nargs=2, metavar=("IMPL", "BATCH"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_case:
@@ -172,11 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     for b in tqdm(args.batch_sizes, desc="deformable bench"):
         times = time_all(b, args)
         for impl in IMPLS:
-            cmd = [sys.executable, __file__, *passthrough, "--memory-case", impl, str(b)]
-            # a fixed mmap threshold makes glibc hand big freed blocks back at once, so RSS follows live memory
-            env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
-            done = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
-            peak = json.loads(done.stdout.strip().splitlines()[-1])["peak_mib"]
+            peak = _measured_peak(passthrough, impl, b) if impl in args.memory_paths else float("nan")
             ms = times[impl]
             results.append({"impl": impl, "batch": b, "ms_min": min(ms), "ms_median": statistics.median(ms),
                             "ms_all": ms, "peak_mib": peak})  # fmt: skip
@@ -189,8 +193,18 @@ def main(argv: list[str] | None = None) -> int:
         provenance = {"commit": checkout_commit(), "command": " ".join(["python", *sys.argv]),
                       "load_average": os.getloadavg(), "threads": torch.get_num_threads()}  # fmt: skip
         settings = {k: v for k, v in vars(args).items() if k != "memory_case"}
+        results = [{**r, "peak_mib": r["peak_mib"] if r["peak_mib"] == r["peak_mib"] else None} for r in results]
         write_json({**provenance, "args": settings, "results": results}, args.out)
     return 0
+
+
+def _measured_peak(passthrough: list[str], impl: str, batch: int) -> float:
+    """Peak MiB one `impl` step at `batch` adds, measured in a fresh subprocess (see the module)."""
+    cmd = [sys.executable, __file__, *passthrough, "--memory-case", impl, str(batch)]
+    # a fixed mmap threshold makes glibc hand big freed blocks back at once, so RSS follows live memory
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+    return float(json.loads(done.stdout.strip().splitlines()[-1])["peak_mib"])
 
 
 def _without_out(argv: list[str]) -> list[str]:
@@ -222,7 +236,7 @@ def _print(results: list[dict], args: argparse.Namespace) -> None:
             str(b),
             *(f"{row[i]['ms_min']:.0f}/{row[i]['ms_median']:.0f}" for i in IMPLS),
             *(f"{naive / row[i]['ms_min']:.2f}" for i in others),
-            *(f"{row[i]['peak_mib']:.0f}" for i in IMPLS),
+            *(f"{row[i]['peak_mib']:.0f}" if row[i]["peak_mib"] == row[i]["peak_mib"] else "n/a" for i in IMPLS),
         ]
         print(" ".join(f"{c:>14}" for c in cells))
     print("ratios use the minimum over repeats (least disturbed by other load); MiB = peak added by one step")

@@ -95,7 +95,8 @@ smoke() {
 smoke model_latency "${PY[@]}" bench/model_latency.py --smoke --repeats 1 --threads 1 \
     --json "$PARTS/model_latency_smoke.json"
 smoke deformable_speed "${PY[@]}" bench/deformable_speed.py --batch-sizes 1 --queries 16 --channels 16 --groups 2 \
-    --height 32 --width 64 --repeats 1 --warmup 0 --backward --out "$PARTS/deformable_smoke.json"
+    --height 32 --width 64 --repeats 1 --warmup 0 --backward --memory-paths inplace \
+    --out "$PARTS/deformable_smoke.json"
 smoke train_loop "${PY[@]}" bench/device_report.py train-loop --preset paper-camera --smoke --steps 3 --warmup 1 \
     --device cpu --json "$PARTS/train_smoke.json"
 "$PYTHON" - "$STATUS" "$PARTS/status.json" <<'EOF'

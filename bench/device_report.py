@@ -176,7 +176,7 @@ def _deformable_section(parts: Path) -> list[str]:
             cells = [kind, str(b)]
             cells += [f"{r['ms_min']:.2f}" if r else "-" for r in row.values()]
             cells += [f"{naive / row[i]['ms_min']:.2f}" if row[i] else "-" for i in others]
-            cells += [f"{r['peak_mib']:.0f}" if r else "-" for r in row.values()]
+            cells += [_num(r["peak_mib"], 0) if r else "-" for r in row.values()]
             out.append("| " + " | ".join(cells) + " |")
     if not found:
         out.append("| (no results: the part failed or was skipped) |" + " |" * (len(head) - 1))
