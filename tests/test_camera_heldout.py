@@ -41,13 +41,13 @@ def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_p
     held = tmp_path / "held"
     record.record_dataset("intersection", 1, held, cameras=True, resolution=RESOLUTION, seed=7,
                           world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
-    cfg = _cfg(60, stage=1).replace(train__lr=3e-3)
+    cfg = _cfg(30, stage=1).replace(train__lr=3e-3)
     scores = {}
-    for steps in (1, 60):
+    for steps in (1, 30):  # measured (loaded machine): map AP 0.007 -> 0.087 after 30 steps, 0.113 after 60
         train(cfg.replace(train__steps=steps), world, tmp_path / f"s{steps}", progress=False)
         model, model_cfg, _ = model_from_checkpoint(tmp_path / f"s{steps}" / CHECKPOINT)
         scores[steps] = evaluate_perception(model, held, batch_size=2, loss_cfg=model_cfg)
-    before, after = scores[1], scores[60]
+    before, after = scores[1], scores[30]
     assert after["map"]["mAP"] > before["map"]["mAP"] + 0.02
     for term in ("det_cls", "map_cls"):
         assert after["loss"][term] < before["loss"][term], term
