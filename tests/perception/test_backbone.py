@@ -191,12 +191,3 @@ def test_bad_config_and_input() -> None:
         BackboneConfig(out_stages=(3, 2))
     with pytest.raises(ValueError, match=r"\(B, V, 3, H, W\)"):
         ImageEncoder(BackboneConfig(depth=18), 8)(torch.rand(1, 3, 32, 32))
-
-
-@pytest.mark.slow
-def test_paper_size_forward() -> None:
-    enc = ImageEncoder(BackboneConfig(depth=50, frozen_bn=True), 256).eval()
-    with torch.no_grad():
-        feats = enc(torch.rand(1, 6, 3, 256, 704))
-    assert [tuple(f.shape[-2:]) for f in feats.levels] == [(64, 176), (32, 88), (16, 44), (8, 22)]
-    assert all(f.shape[2] == 256 for f in feats.levels)

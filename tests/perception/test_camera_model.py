@@ -291,6 +291,11 @@ def test_presets_sizes() -> None:
 
 @pytest.mark.slow
 def test_paper_preset_builds_and_runs_one_forward_on_cpu() -> None:
+    """The paper-camera preset end to end at 6 x 256 x 704: the ResNet-50 FPN's four levels, the detection head (900
+    queries, 6 layers, a 600-instance bank, 300 decoded boxes), the map head (100 x 20-point instances, 300 keypoints
+    per query, a 33-instance bank) and the plan. (One forward checks every head at paper size: ~15 s of a core.)"""
+    from gamead.perception.detection import decode_detections
+
     torch.manual_seed(0)
     cfg = get_config("paper-camera")
     model = build_model(cfg).eval()
@@ -302,9 +307,16 @@ def test_paper_preset_builds_and_runs_one_forward_on_cpu() -> None:
     with torch.no_grad():
         out, memory = model(batch)
     assert out.plan.shape == (1, PLAN_STEPS, 2) and torch.isfinite(out.plan).all()
-    assert out.perception.detection.feature.shape == (1, 900, 256)
-    assert out.perception.map.last.anchor.shape == (1, 100, MAP_POINTS * 2)
+    levels = out.perception.features.levels
+    assert [tuple(f.shape) for f in levels] == [(1, 6, 256, 256 // s, 704 // s) for s in (4, 8, 16, 32)]
+    det, vector_map = out.perception.detection, out.perception.map
+    assert det.feature.shape == (1, 900, 256) and det.last.anchor.shape == (1, 900, 11) and len(det.layers) == 6
     assert memory.perception.detection.feature.shape == (1, 600, 256)
+    boxes = decode_detections(det, 300)
+    assert boxes.boxes.shape == (1, 300, 7) and torch.isfinite(boxes.score).all()
+    assert model.encoder.online_map.decoder.keypoints[0].config.num_keypoints == 300  # 20 points x 3 x 5 heights
+    assert vector_map.last.anchor.shape == (1, 100, MAP_POINTS * 2) and len(vector_map.layers) == 6
+    assert memory.perception.map.feature.shape == (1, 33, 256) and torch.isfinite(vector_map.last.anchor).all()
 
 
 def test_planner_instance_queue_follows_the_bank_track_ids() -> None:

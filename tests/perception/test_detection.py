@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
-from gamead.config import DecoderConfig, DetectionConfig, InstanceBankConfig, get_config
+from gamead.config import DecoderConfig, DetectionConfig, InstanceBankConfig
 from gamead.outputs import DecoderPrediction, HeadOutput, InstanceMemory
 from gamead.perception.deformable import FeatureTable
 from gamead.perception.detection import DetectionHead, QualityIndex, decode_detections
@@ -303,24 +303,6 @@ def test_without_temporal() -> None:
     out, memory = head(make_ctx())
     out2, _ = head(make_ctx(t=0.5, first=False), memory)  # memory is ignored
     assert out2.last.anchor.shape == out.last.anchor.shape
-
-
-@pytest.mark.slow
-def test_paper_size_forward() -> None:
-    paper = get_config("paper-camera").camera
-    head = DetectionHead(paper.detection, paper.decoder, paper.embed_dim, len(paper.backbone.out_stages)).eval()
-    levels = [torch.randn(1, 6, 256, 256 // s, 704 // s) for s in (4, 8, 16, 32)]
-    lidar2img = ring_lidar2img() @ torch.diag(torch.tensor([4.0, 4.0, 1.0, 1.0]))
-    ctx = FrameContext(
-        FeatureTable.from_levels(levels), lidar2img[None], (256, 704), torch.zeros(1, dtype=torch.float64),
-        torch.zeros(1, 3), torch.ones(1, dtype=torch.bool),
-    )  # fmt: skip
-    with torch.no_grad():
-        out, memory = head(ctx)
-        det = decode_detections(out, 300)
-    assert out.last.anchor.shape == (1, 900, 11) and len(out.layers) == 6
-    assert memory.feature.shape == (1, 600, 256) and det.boxes.shape == (1, 300, 7)
-    assert torch.isfinite(det.score).all()
 
 
 def test_targets_from_batch() -> None:

@@ -11,9 +11,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gamead.config import DecoderConfig, InstanceBankConfig, MapConfig, get_config
+from gamead.config import DecoderConfig, InstanceBankConfig, MapConfig
 from gamead.outputs import DecoderPrediction, HeadOutput
-from gamead.perception.deformable import FeatureTable
 from gamead.perception.online_map import (
     MapHead,
     MapTargets,
@@ -24,9 +23,8 @@ from gamead.perception.online_map import (
     polyline_orderings,
     random_polyline_anchors,
 )
-from gamead.perception.sparse_decoder import FrameContext
 from gamead.types import MAP_POINTS
-from tests.perception.test_detection import make_ctx, ring_lidar2img
+from tests.perception.test_detection import make_ctx
 
 TINY = MapConfig(bank=InstanceBankConfig(num_queries=16, num_temporal=4), num_learned_points=1, num_heights=1)
 """A CPU-sized map head: 16 queries (4 remembered), 20-point polylines, one key point each at z = 0."""
@@ -157,20 +155,3 @@ def test_random_anchors_and_config_checks() -> None:
     torch.testing.assert_close((pts[:, -1] - pts[:, 0]).norm(dim=-1), torch.full((8,), 4.0))
     with pytest.raises(ValueError, match="num_heights"):
         dataclasses.replace(TINY, num_heights=0)
-
-
-@pytest.mark.slow
-def test_paper_size_forward() -> None:
-    paper = get_config("paper-camera").camera
-    head = MapHead(paper.map, paper.decoder, paper.embed_dim, len(paper.backbone.out_stages)).eval()
-    assert head.decoder.keypoints[0].config.num_keypoints == 300  # 20 points x 3 offsets x 5 heights
-    levels = [torch.randn(1, 6, 256, 256 // s, 704 // s) for s in (4, 8, 16, 32)]
-    lidar2img = ring_lidar2img() @ torch.diag(torch.tensor([4.0, 4.0, 1.0, 1.0]))
-    ctx = FrameContext(
-        FeatureTable.from_levels(levels), lidar2img[None], (256, 704), torch.zeros(1, dtype=torch.float64),
-        torch.zeros(1, 3), torch.ones(1, dtype=torch.bool),
-    )  # fmt: skip
-    with torch.no_grad():
-        out, memory = head(ctx)
-    assert out.last.anchor.shape == (1, 100, 40) and len(out.layers) == 6 and memory.feature.shape == (1, 33, 256)
-    assert torch.isfinite(out.last.anchor).all()
