@@ -162,8 +162,16 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Paired closed-loop comparisons (B − A on the same family and episode seed)", "",
              f"Commit `{result['commit']}`; command: `{result['command']}`. Bootstrap 95 % CI over the paired "
              "episodes (and the training seeds, where a side names several \";\"-separated groups); McNemar: exact "
-             "two-sided over every pair, b = only B collides, c = only A.", "",
-             "| comparison | pairs | col % A → B | Δcol [95 % CI] | DS A → B | ΔDS [95 % CI] | RC % A → B | "
+             "two-sided over every pair, b = only B collides, c = only A.", "", *pairs_table(rows)]  # fmt: skip
+    lines += _outcome_table(rows)
+    write_results(out, result, lines)
+    return 0
+
+
+def pairs_table(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """Markdown: one row per comparison (compare's result): pairs, each score A -> B with the difference and its CI,
+    and McNemar's b / c and p."""
+    lines = ["| comparison | pairs | col % A → B | Δcol [95 % CI] | DS A → B | ΔDS [95 % CI] | RC % A → B | "
              "ΔRC [95 % CI] | McNemar b / c, p |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, row in rows.items():
         groups = row["pairs_per_group"]
@@ -174,9 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         mc = row["mcnemar"]
         cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
         lines.append("| " + " | ".join(cells) + " |")
-    lines += _outcome_table(rows)
-    write_results(out, result, lines)
-    return 0
+    return lines
 
 
 def _outcome_table(rows: dict[str, dict[str, Any]]) -> list[str]:
