@@ -4,6 +4,7 @@ runner can place it beside the other camera tests instead of after them."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -44,9 +45,12 @@ def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_p
     cfg = _cfg(30, stage=1).replace(train__lr=3e-3)
     scores = {}
     for steps in (1, 30):  # measured (loaded machine): map AP 0.007 -> 0.087 after 30 steps, 0.113 after 60
-        train(cfg.replace(train__steps=steps), world, tmp_path / f"s{steps}", progress=False)
+        result = train(cfg.replace(train__steps=steps), world, tmp_path / f"s{steps}", progress=False)
         model, model_cfg, _ = model_from_checkpoint(tmp_path / f"s{steps}" / CHECKPOINT)
         scores[steps] = evaluate_perception(model, held, batch_size=2, loss_cfg=model_cfg)
+    for term in ("det_cls", "map_cls"):  # the training losses fall too (measured: 0.33 x and 0.28 x, last 6 / first 6)
+        series = [r[term] for r in result.losses]
+        assert np.mean(series[-6:]) < 0.7 * np.mean(series[:6]), term
     before, after = scores[1], scores[30]
     assert after["map"]["mAP"] > before["map"]["mAP"] + 0.02
     for term in ("det_cls", "map_cls"):

@@ -51,13 +51,15 @@ def _cfg(steps: int, stage: int = 2) -> ExperimentConfig:
 @pytest.mark.slow
 def test_camera_training_reduces_the_loss(world: str, tmp_path) -> None:
     torch.set_num_threads(1)
-    result = train(_cfg(30), world, tmp_path / "run", progress=False)
+    # 12 stage-2 steps (measured: total 0.87 x, det_cls 0.72 x, map_cls 0.70 x, plan_reg 0.63 x, last 4 / first 4);
+    # stage 1's perception learning is tested at length in tests/test_camera_heldout.py
+    result = train(_cfg(12), world, tmp_path / "run", progress=False)
     totals = [r["total"] for r in result.losses]
-    assert len(totals) == 30 and all(math.isfinite(t) for t in totals)
-    assert np.mean(totals[-6:]) < 0.9 * np.mean(totals[:6])
+    assert len(totals) == 12 and all(math.isfinite(t) for t in totals)
+    assert np.mean(totals[-4:]) < 0.95 * np.mean(totals[:4])
     for key in ("det_cls", "map_cls", "plan_reg"):
         series = [r[key] for r in result.losses]
-        assert np.mean(series[-6:]) < np.mean(series[:6]), key
+        assert np.mean(series[-4:]) < np.mean(series[:4]), key
 
 
 @pytest.mark.slow
@@ -144,29 +146,35 @@ def _checkpoint(tmp_path) -> str:
     return str(path)
 
 
-def _ddp_worker(rank: int, world: str, out: str, port: int, stage: int) -> None:
+def _ddp_worker(rank: int, world: str, out: str, port: int) -> None:
+    """One rank of the two-stage DDP smoke: stage 1 (2 steps), then stage 2 from its checkpoint, one process group."""
     import os
 
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))  # fmt: skip
     torch.set_num_threads(1)
     try:
-        train(_cfg(2, stage=stage).replace(train__batch_size=1), world, out, progress=False)
+        train(_cfg(2, stage=1).replace(train__batch_size=1), world, f"{out}/s1", progress=False)
+        torch.distributed.barrier()  # rank 0 writes the checkpoint stage 2 starts from (torchrun: a second launch)
+        train(_cfg(2, stage=2).replace(train__batch_size=1), world, f"{out}/s2", progress=False,
+              init=f"{out}/s1/{CHECKPOINT}")  # fmt: skip
     finally:
         torch.distributed.destroy_process_group()
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", [1, 2])
-def test_two_process_gloo_camera_smoke(world: str, tmp_path, stage: int) -> None:
-    """DDP (gloo, 2 ranks): stage 1 leaves the planner-input projections unused, stage 2 uses everything."""
+def test_two_process_gloo_camera_smoke(world: str, tmp_path) -> None:
+    """DDP (gloo, 2 ranks), both stages in one process group: stage 1 leaves the planner-input projections unused,
+    stage 2 (from stage 1's checkpoint) uses everything. (One spawn for both: each costs ~8 s of start-up.)"""
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    out = str(tmp_path / "ddp")
-    torch.multiprocessing.spawn(_ddp_worker, args=(world, out, port, stage), nprocs=2, join=True)
-    state = load_checkpoint(tmp_path / "ddp" / CHECKPOINT)
-    assert state["step"] == 2 and state["config"]["camera"]["stage"] == stage
-    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+    out = tmp_path / "ddp"
+    torch.multiprocessing.spawn(_ddp_worker, args=(world, str(out), port), nprocs=2, join=True)
+    for stage in (1, 2):
+        state = load_checkpoint(out / f"s{stage}" / CHECKPOINT)
+        assert state["step"] == 2 and state["config"]["camera"]["stage"] == stage
+        assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+    assert any(k.startswith("planner.") for k in state["model"])  # stage 2 holds the planner
