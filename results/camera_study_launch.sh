@@ -7,7 +7,9 @@
 # 1.18 s per training step at 176 x 64 from a store (1.69 samples/s; the backbone's forward 22 %, backward + step
 # 66 %, data 0.6 %), 4.31 s at 352 x 128 (0.46 samples/s). So 2000 steps take about 40 min of one core at 176 x 64
 # (2.4 h at 352 x 128). Recording measured 2026-12-23: about 9-11 s per scene with cameras on one loaded core.
-# Code frozen like the object study's: git worktree add /tmp/cam_code <commit>; PYTHONPATH=/tmp/cam_code bash ...
+# Code frozen like the object study's. Seventh session (2026-12-23): git worktree add /tmp/cam_code2 36a0c51, the
+# recording finished from the 22 scenes the sixth session left (same world code), then seed 0 with three workers:
+#   PYTHONPATH=/tmp/cam_code2 bash results/camera_study_launch.sh --seeds 0 --workers 3 --stop-after M
 # Closed loop from images, measured 2026-12-23: a tiny-camera planner at 176 x 64 (1 training step; speed does not
 # depend on training) drove 2 intersection episodes at 1.03 and 1.16 s per keyframe on one core beside two training
 # processes (world step, six cameras rendered, the model), so 100 episodes take about 50 min per camera planner.
