@@ -67,8 +67,10 @@ class MRSAConfig:
             validation seeds in the crowded world (results/study_crowd/mrsa_decision.md): with M = 8 of ~40
             agents per keyframe, MRSA cost collisions (21.6 % vs 16.0 % without MRSA), with M = 32 it did not
             (15.2 %). There M = 32 prunes only where a frame holds more than 32 agents (city, highway).
-        beta: weight of the normalised risk prior in the attention logits (paper: risk_beta = 2.0). Kept at 2: beta 0
-            drove like beta 2 on validation (20.8 vs 21.6 % collisions at M = 8).
+        beta: weight of the normalised risk prior in the attention logits (paper: risk_beta = 2.0). Kept at 2: on
+            the study's validation seeds (results/study_choice/, M = 32, 125 pairs) beta 0, 0.5, 1 and 2 collided
+            19.2, 30.4, 31.2 and 23.2 %, and no beta beat 2 with a CI below zero (beta 0: -4.0 [-12.8, +4.8]
+            points), the rule for moving a default; beta 0 then collided 4.8 points more than 2 on the test seeds.
         norm_eps: below this, max - min of the kept risks counts as "all equal" (normalised risk 0).
         normalise: how the kept risks become R_bar before beta multiplies them (the paper: "the resulting risk matrix
             is then normalized", axis not given). "per_mode" (default): min-max per sample and plan mode over its
@@ -76,8 +78,8 @@ class MRSAConfig:
             "per_sample": min-max over the whole kept modes x agents matrix of a sample, so a mode far from every
             threat gets little bias when another mode meets one. "absolute": the risk as it is (the kernel is in
             [0, 1]), no min-max: a threat-free scene gets almost no bias. "per_mode" stays the default because
-            "absolute" drove no better on validation (24.0 vs 21.6 % at M = 8) and the bias itself showed no effect
-            (beta above); "per_sample" was not driven.
+            neither other reading beat it on validation seeds: "absolute" 24.0 vs 21.6 % (M = 8, crowded world),
+            "per_sample" 20.8 vs 23.2 %, -2.4 [-10.4, +5.6] points (M = 32, results/study_choice/).
         risk: the risk kernel; the planner evaluates the 64 most confident agents by default.
         cv_motion: layer 0's risk sees each agent's constant-velocity roll-out (its estimated velocity) instead of
             its class's k-means motion anchors. Off by default: on validation it raised collisions (29.6 vs 21.6 %
