@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     for b in tqdm(args.batch_sizes, desc="deformable bench"):
         times = time_all(b, args)
         for impl in IMPLS:
-            peak = _measured_peak(passthrough, impl, b) if impl in args.memory_paths else float("nan")
+            peak = _measured_peak(passthrough, impl, b) if impl in args.memory_paths else None  # None: not measured
             ms = times[impl]
             results.append({"impl": impl, "batch": b, "ms_min": min(ms), "ms_median": statistics.median(ms),
                             "ms_all": ms, "peak_mib": peak})  # fmt: skip
@@ -193,7 +193,6 @@ def main(argv: list[str] | None = None) -> int:
         provenance = {"commit": checkout_commit(), "command": " ".join(["python", *sys.argv]),
                       "load_average": os.getloadavg(), "threads": torch.get_num_threads()}  # fmt: skip
         settings = {k: v for k, v in vars(args).items() if k != "memory_case"}
-        results = [{**r, "peak_mib": r["peak_mib"] if r["peak_mib"] == r["peak_mib"] else None} for r in results]
         write_json({**provenance, "args": settings, "results": results}, args.out)
     return 0
 
@@ -236,7 +235,7 @@ def _print(results: list[dict], args: argparse.Namespace) -> None:
             str(b),
             *(f"{row[i]['ms_min']:.0f}/{row[i]['ms_median']:.0f}" for i in IMPLS),
             *(f"{naive / row[i]['ms_min']:.2f}" for i in others),
-            *(f"{row[i]['peak_mib']:.0f}" if row[i]["peak_mib"] == row[i]["peak_mib"] else "n/a" for i in IMPLS),
+            *(f"{row[i]['peak_mib']:.0f}" if row[i]["peak_mib"] is not None else "n/a" for i in IMPLS),
         ]
         print(" ".join(f"{c:>14}" for c in cells))
     print("ratios use the minimum over repeats (least disturbed by other load); MiB = peak added by one step")

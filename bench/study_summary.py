@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from paired_episodes import pairs_table
-from report_io import write_results
+from report_io import checkout_commit, write_results
 
 OPEN_LOOP = (("cumulative:L2_avg", "L2 m (cum.)", 3), ("cumulative:col_avg", "col % (cum.)", 3),
              ("at-step:L2_avg", "L2 m (at-step)", 3), ("at-step:col_avg", "col % (at-step)", 3))  # fmt: skip
@@ -92,8 +92,6 @@ def summary_lines(pairs: list[tuple[str, str, dict]], studies: list[tuple[str, d
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gamead.study.report import code_commit
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", nargs=2, action="append", default=[], metavar=("TITLE", "JSON"),
                         help="a bench/paired_episodes.py result (its rows become one table)")  # fmt: skip
@@ -117,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     lines = summary_lines(pairs, studies)
     result = {"sources": {"pairs": [[t, p] for t, p, _ in pairs], "studies": [p for p, _ in studies]},
-              "command": "python " + " ".join(sys.argv), "commit": code_commit(),
+              "command": "python " + " ".join(sys.argv), "commit": checkout_commit(),
               "seconds": time.perf_counter() - start}  # fmt: skip
     lines += ["", f"Page written at commit `{result['commit']}` by `{result['command']}`."]
     write_results(args.out, result, lines)
