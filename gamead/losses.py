@@ -239,7 +239,9 @@ def perception_losses(
     through the last detection layer's matching (agent_future, agent_future_mask, agent_mask per agent token; the
     batch itself when no tokens were built)."""
     cam = cfg.camera
-    det, matching = detection_loss(perception.detection, DetectionTargets.from_batch(batch), cam.detection.loss)
+    det_cfg = cam.detection.loss
+    targets = DetectionTargets.from_batch(batch, det_cfg.min_points, det_cfg.target_range)
+    det, matching = detection_loss(perception.detection, targets, det_cfg)
     mp, _ = map_loss(perception.map, MapTargets.from_batch(batch), cam.map)
     terms = {
         "det_cls": det.cls, "det_box": det.box, "det_centerness": det.centerness, "det_yawness": det.yawness,

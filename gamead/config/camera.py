@@ -133,6 +133,11 @@ class DetectionLossConfig:
         match_cls: classification cost weight in the Hungarian matching.
         match_box: L1 box cost weight in the matching.
         weight: factor on every detection term (the head's share of the total loss).
+        min_points: GT boxes with fewer LiDAR points (Frame.agent_num_points; the world's visibility proxy) are
+            not targets: nuScenes practice trains on boxes with at least one point.
+        target_range: GT boxes whose centre lies outside the square |x|, |y| <= this (metres, ego frame) are not
+            targets: SparseDrive's range filter on its +-50 m point-cloud range. (Without either, 70 % of the
+            world's boxes, up to 400 m down a highway, were targets, and stage 1 learned no detection: AP 0.000.)
     """
 
     cls_weight: float = 2.0
@@ -145,10 +150,16 @@ class DetectionLossConfig:
     match_cls: float = 2.0
     match_box: float = 0.25
     weight: float = 1.0
+    min_points: int = 1
+    target_range: float = 50.0
 
     def __post_init__(self) -> None:
         if len(self.code_weights) != 11:
             raise ValueError(f"DetectionLossConfig.code_weights: expected 11 values, got {len(self.code_weights)}")
+        if self.min_points < 0:
+            raise ValueError(f"DetectionLossConfig.min_points: expected >= 0, got {self.min_points}")
+        if not self.target_range > 0:
+            raise ValueError(f"DetectionLossConfig.target_range: expected > 0 metres, got {self.target_range}")
 
 
 @dataclasses.dataclass(frozen=True)

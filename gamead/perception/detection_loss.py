@@ -35,14 +35,18 @@ class DetectionTargets:
     mask: torch.Tensor
 
     @classmethod
-    def from_batch(cls, batch: Batch, min_points: int = 0) -> DetectionTargets:
+    def from_batch(cls, batch: Batch, min_points: int = 0, max_range: float | None = None) -> DetectionTargets:
         """From a Batch's agent_boxes (B, N, 7), agent_velocity (B, N, 2), agent_class and agent_mask (B, N).
 
-        Boxes with fewer than `min_points` LiDAR points (agent_num_points) are left out; nuScenes practice trains on
-        boxes with at least one point (min_points=1).
+        Boxes with fewer than `min_points` LiDAR points (agent_num_points) are left out, and with `max_range` those
+        whose centre lies outside the square |x|, |y| <= max_range m. Training uses both (DetectionLossConfig): a
+        box nobody can see, or one 250 m down a highway, is a target no query can reach, and its metres of L1 swamp
+        the loss of the boxes in range.
         """
         anchor = boxes_to_anchor(batch.agent_boxes.float(), batch.agent_velocity.float())
         mask = batch.agent_mask.bool() & (batch.agent_num_points >= min_points)
+        if max_range is not None:
+            mask = mask & (batch.agent_boxes[..., :2].abs() <= max_range).all(-1)
         return cls(anchor, batch.agent_class.long(), mask)
 
 

@@ -338,3 +338,50 @@ def test_planner_instance_queue_follows_the_bank_track_ids() -> None:
     assert propagated.sum(1).tolist() == [8, 8] and torch.equal(after.planner.track_id, ids)
     queued = after.planner.queue_valid  # (B, N, L): this frame's entry, and frame 0's for the propagated only
     assert queued[..., 0].all() and torch.equal(queued[..., 1], propagated) and not queued[..., 2:].any()
+
+
+def _with_extra_agents(frame, xy_points: list[tuple[float, float, int]]):
+    """`frame` with one more agent per (x, y, num_points), copies of its agent 0 moved there (futures moved too)."""
+    rows = np.zeros(len(xy_points), dtype=np.int64)
+    shift = np.array([(x, y) for x, y, _ in xy_points]).reshape(-1, 2) - frame.agent_boxes[0, :2]  # (K, 2)
+    extra_boxes = frame.agent_boxes[rows].copy()
+    extra_boxes[:, :2] += shift
+    frame.agent_boxes = np.concatenate([frame.agent_boxes, extra_boxes])
+    frame.agent_num_points = np.concatenate([frame.agent_num_points, [p for _, _, p in xy_points]]).astype(np.int64)
+    frame.agent_future = np.concatenate([frame.agent_future, frame.agent_future[rows] + shift[:, None]])
+    for name in ("agent_velocity", "agent_class", "agent_future_mask"):
+        setattr(frame, name, np.concatenate([getattr(frame, name), getattr(frame, name)[rows]]))
+    frame.agent_track_id = np.concatenate([frame.agent_track_id, 1000 + np.arange(len(xy_points))])
+    return frame
+
+
+def test_detection_targets_leave_out_unseen_and_out_of_range_boxes() -> None:
+    """The world labels every agent of a 400 m highway; a box with no points, or outside the +-50 m square, must not
+    be a detection target (it once was, and stage 1 learned no detection). The losses ignore such boxes entirely;
+    one in range with points is a target and changes them."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(camera__stage=1)
+    model = build_model(cfg).eval()
+
+    def losses(extra: list[tuple[float, float, int]]) -> dict[str, float]:
+        rng = np.random.default_rng(3)
+        frames = [random_frame(rng, f"s{i}", 0, 4, 3, cameras=True, image_size=IMAGE) for i in range(2)]
+        for frame in frames:
+            frame.agent_num_points[:] = 50
+            frame.agent_boxes[:, :2] = np.clip(frame.agent_boxes[:, :2], -40, 40)
+            _with_extra_agents(frame, extra)
+        batch = collate(frames)
+        with torch.no_grad():
+            out, _ = model(batch)
+        return compute_losses(out, batch, cfg).scalars()
+
+    base = losses([])
+    unreachable = losses([(250.0, 3.0, 0), (-60.0, 0.0, 40), (10.0, 45.0, 0), (3.0, 51.0, 9)])
+    assert base.keys() == unreachable.keys()
+    for key in ("det_cls", "det_box", "det_centerness", "det_yawness"):
+        assert unreachable[key] == pytest.approx(base[key], rel=1e-5), key
+    assert losses([(12.0, -6.0, 30)])["det_box"] != pytest.approx(base["det_box"], rel=1e-3)
+    with pytest.raises(ValueError, match="target_range"):
+        tiny_cfg(camera__detection__loss__target_range=0.0)
+    with pytest.raises(ValueError, match="min_points"):
+        tiny_cfg(camera__detection__loss__min_points=-1)
