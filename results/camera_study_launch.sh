@@ -1,5 +1,5 @@
 #!/bin/bash
-# The camera study of issue 14 (gamead camera-study), sized for 2 cores, in parts of a session each (NOT RUN YET):
+# The camera study of issue 14 (gamead camera-study), sized for 2 cores, in parts of a session each:
 # seed 0's three stage-1 models (1500 steps each; 2000 did not fit a session beside the recording), then seed 0's
 # planning (stage 2 of camera GameAD and its baseline, 1500 steps, their object twins, open loop, 100 closed-loop
 # intersection episodes each from seed 40000), then seed 1. Each part: rerun this script (with --stop-after M).
@@ -14,12 +14,17 @@
 # depend on training) drove 2 intersection episodes at 1.03 and 1.16 s per keyframe on one core beside two training
 # processes (world step, six cameras rendered, the model), so 100 episodes take about 50 min per camera planner.
 # 50 scenes per family x 5 families: 40 train (200), 2 validation (10), 8 test (40) per family.
+# Eighth session (2026-12-23): the first attempt (results/camera_study_v1/README.md) trained detection on boxes up to
+# 435 m away and learned none; a14dfd0 fixed the targets. Rerun from that commit into runs/camera2 (the same store):
+#   git worktree add /tmp/cam_code3 a14dfd0
+#   PYTHONPATH=/tmp/cam_code3 bash results/camera_study_launch.sh --seeds 0 1 --plan-steps 0 --workers 2 --stop-after M
+# (stage 1 of both seeds first, for the RTA table; planning afterwards without --plan-steps 0 finds stage 1 done).
 # Resumable within a session: rerun the same command; runs/ does not survive sessions, so commit results/ as parts end.
 set -e
 cd /work/main
 export SDL_VIDEODRIVER=offscreen OMP_NUM_THREADS=1
 [ -f runs/camera/world/.recorded ] || { .venv/bin/gamead record --family all --scenes 50 --keyframes 30 --seed 0 \
     --cameras --resolution 176 64 --workers 2 --out runs/camera/world && touch runs/camera/world/.recorded; }
-exec .venv/bin/gamead camera-study --data runs/camera/world --out runs/camera --results results \
+exec .venv/bin/gamead camera-study --data runs/camera/world --out runs/camera2 --results results \
     --train-per-family 40 --val-per-family 2 --steps 1500 --chunk 250 --seeds 0 1 \
     --plan-steps 1500 --family intersection --episodes 100 --episode-seed 40000 "$@"
