@@ -19,6 +19,7 @@ frames, so the two agree wherever scores are not tied.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -119,3 +120,52 @@ def evaluate_detection_ap(
     out["num_pred"] = {name: int(num_pred[c]) for c, name in enumerate(AGENT_CLASSES) if num_pred[c]}
     out.update(present_classes=present, max_range=max_range, frames=count)
     return out
+
+
+RANGE_BANDS: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)
+"""Edges (metres from the ego, xy) of the bands `errors_by_range` reports."""
+
+
+def errors_by_range(
+    frames: Iterable[tuple[FrameDetections, FrameDetections, np.ndarray]],
+    bands: Sequence[float] = RANGE_BANDS,
+    top_k: int = 50,
+    radius: float = 4.0,
+    min_points: int = 1,
+) -> list[dict[str, Any]]:
+    """Where the centre error of a detector comes from, band by band of GT range: for each GT box (with at least
+    `min_points` points) whose range lies in [bands[i], bands[i + 1]), the nearest prediction of its class among the
+    frame's `top_k` highest scores. It counts as found within `radius` m (the loosest AP threshold); a found box's
+    error splits into the radial part (|r_pred - r_gt|, the depth a camera has to guess) and the tangential part
+    (the rest of the error, perpendicular to the ray from the ego). Returns one row per band: "band" (lo, hi),
+    "gt", "found" (fraction), "radial_m" and "tangential_m" (medians over the found boxes, NaN without any) and
+    "score" (median score of the found predictions)."""
+    edges = list(bands)
+    rows = [{"band": (lo, hi), "gt": 0, "found": [], "radial": [], "tangential": [], "score": []}
+            for lo, hi in itertools.pairwise(edges)]  # fmt: skip
+    for pred, gt, points in frames:
+        top = np.argsort(-pred.scores, kind="stable")[:top_k] if len(pred.scores) else np.zeros(0, int)
+        p_xy, p_label, p_score = pred.boxes[top, :2], pred.labels[top], pred.scores[top]
+        for g in np.flatnonzero(points >= min_points) if len(gt.boxes) else []:
+            xy = gt.boxes[g, :2]
+            r = float(np.linalg.norm(xy))
+            band = next((i for i, row in enumerate(rows) if row["band"][0] <= r < row["band"][1]), None)
+            if band is None:
+                continue
+            row = rows[band]
+            row["gt"] += 1
+            same = np.flatnonzero(p_label == gt.labels[g])
+            dist = np.linalg.norm(p_xy[same] - xy, axis=-1) if len(same) else np.zeros(0)
+            if not len(dist) or dist.min() >= radius:
+                row["found"].append(False)
+                continue
+            q = same[int(np.argmin(dist))]
+            radial = abs(float(np.linalg.norm(p_xy[q])) - r)
+            row["found"].append(True)
+            row["radial"].append(radial)
+            row["tangential"].append(float(np.sqrt(max(dist.min() ** 2 - radial**2, 0.0))))
+            row["score"].append(float(p_score[q]))
+    median = lambda values: float(np.median(values)) if values else float("nan")  # noqa: E731
+    return [{"band": row["band"], "gt": row["gt"], "found": float(np.mean(row["found"])) if row["found"] else
+             float("nan"), "radial_m": median(row["radial"]), "tangential_m": median(row["tangential"]),
+             "score": median(row["score"])} for row in rows]  # fmt: skip

@@ -8,7 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from gamead.metrics.center_ap import THRESHOLDS, average_precision, evaluate_detection_ap, match_frame
+from gamead.metrics.center_ap import (
+    THRESHOLDS,
+    average_precision,
+    errors_by_range,
+    evaluate_detection_ap,
+    match_frame,
+)
 from gamead.metrics.detection import FrameDetections
 from gamead.types import AGENT_CLASSES
 
@@ -108,3 +114,25 @@ def test_agrees_with_the_devkit_on_random_frames(seed: int) -> None:
             theirs = _devkit_ap(frames, AGENT_CLASSES[c], t)
             mine = ours[f"AP_{AGENT_CLASSES[c]}_{t}"]
             assert (mine if not math.isnan(mine) else 0.0) == pytest.approx(theirs, abs=1e-9), (c, t)
+
+
+def test_errors_by_range_splits_depth_from_bearing_and_counts_misses() -> None:
+    # GT car at 15 m straight ahead, predicted 2 m too far (pure depth error); GT car at 25 m to the left, predicted
+    # 1 m sideways (pure bearing error) and another 3 m too near but with a lower score than the wrong-class one.
+    frame = _frame(
+        pred_xy=[[17, 0], [0, 25.0], [1, 25], [5, 0]], pred_labels=[CAR, PED, CAR, CAR],
+        gt_xy=[[15, 0], [0, 25], [5, 0.5], [50, 0]], gt_labels=[CAR, CAR, PED, CAR], scores=[0.9, 0.8, 0.7, 0.6],
+    )  # fmt: skip
+    rows = errors_by_range([frame])
+    assert [r["band"] for r in rows] == [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0)]
+    near, mid, far = rows
+    assert near["gt"] == 1 and near["found"] == 0.0 and math.isnan(near["radial_m"])  # the pedestrian: no ped near
+    assert mid["gt"] == 1 and mid["found"] == 1.0
+    assert mid["radial_m"] == pytest.approx(2.0) and mid["tangential_m"] == pytest.approx(0.0, abs=1e-9)
+    assert far["found"] == 1.0 and far["score"] == pytest.approx(0.7)  # the car, not the nearer pedestrian box
+    assert far["radial_m"] == pytest.approx(np.hypot(1, 25) - 25) and far["tangential_m"] == pytest.approx(1.0, 1e-3)
+    # top_k keeps only the highest scores; a GT without points and one past the last band are not counted
+    assert errors_by_range([frame], top_k=1)[2]["found"] == 0.0
+    hidden = _frame([[17, 0]], [CAR], [[15, 0]], [CAR], points=[0])
+    assert errors_by_range([hidden])[1]["gt"] == 0
+    assert all(r["gt"] == 0 and math.isnan(r["found"]) for r in errors_by_range([]))
