@@ -11,7 +11,8 @@ For each checkpoint (a camera model, stage 1 or 2) the script walks the held-out
   input a detector has to place it from.
 
 The held-out scenes are the camera study's test split (gamead.study.plan.split_scenes with the same per-family
-counts), optionally the first --scenes-per-family of each family to keep the run short.
+counts), optionally the first --scenes-per-family of each family to keep the run short; --scenes names others (the
+training scenes of an overfitting probe, say).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/camera_detection_errors.py --data runs/camera/world \
         --checkpoints runs/camera2/models/rta-seed0/checkpoint.pt ... [--scenes-per-family 2] \
@@ -65,7 +66,7 @@ def probe(checkpoint: str, data: str, scenes: list[str], batch_size: int) -> dic
 
     model, _, state = model_from_checkpoint(checkpoint)
     if not model.needs_images:
-        raise SystemExit(f"bench/camera_detection_errors.py: {checkpoint}: not a camera model (no perception)")
+        raise SystemExit(_bad(f"--checkpoints {checkpoint}: not a camera model (no perception)"))
     model.eval()
     samples = CameraSamples()
     start = time.perf_counter()
@@ -105,6 +106,12 @@ def lines(result: dict[str, Any]) -> list[str]:
     return out
 
 
+def _bad(message: str) -> int:
+    """One line naming the flag, exit code 2 (as the gamead CLI answers bad input)."""
+    print(f"camera_detection_errors.py: error: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="a record store with cameras")
@@ -112,21 +119,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-per-family", type=int, default=40)
     p.add_argument("--val-per-family", type=int, default=2)
     p.add_argument("--scenes-per-family", type=int, default=None, help="first N test scenes of each family")
+    p.add_argument("--scenes", nargs="+", default=None, help="these scene ids instead of the test split")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--out", default="results/camera_detection_errors")
     args = p.parse_args(argv)
     for path in args.checkpoints:
         if not Path(path).is_file():
-            print(f"bench/camera_detection_errors.py: --checkpoints {path}: no such file", file=sys.stderr)
-            return 2
+            return _bad(f"--checkpoints {path}: no such file")
+    if not Path(args.data).is_dir():
+        return _bad(f"--data {args.data}: no such record store")
     import torch
 
     torch.set_num_threads(1)
     start = time.perf_counter()
-    scenes = heldout(args.data, args.train_per_family, args.val_per_family, args.scenes_per_family)
+    scenes = args.scenes or heldout(args.data, args.train_per_family, args.val_per_family, args.scenes_per_family)
     if not scenes:
-        print(f"bench/camera_detection_errors.py: --data {args.data}: no held-out scenes", file=sys.stderr)
-        return 2
+        return _bad(f"--data {args.data}: no held-out scenes")
     mids = tuple((lo + hi) / 2 for lo, hi in zip((0.0, *RANGES[:-1]), RANGES))
     result: dict[str, Any] = {
         "commit": checkout_commit(), "command": shlex.join(["bench/camera_detection_errors.py", *sys.argv[1:]]),

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parents[2] / "bench"
-PROBE = ["--checkpoints", "{tmp}/none.pt", "--family", "merge"]
+PROBE = ["--checkpoints", "{tmp}/none.pt", "--family", "merge", "--results", "{tmp}/res"]
 
 
 def _run(monkeypatch, script: str, *args: str) -> int:
@@ -29,12 +29,14 @@ def _run(monkeypatch, script: str, *args: str) -> int:
     [
         ("inference_probe.py", PROBE, "--checkpoints"),
         ("inference_probe.py", [*PROBE, "--override", "x:nope=1"], "--override"),
-        ("risk_choice.py", ["--models", "{tmp}", "--study", "{tmp}"], "--models"),
+        ("risk_choice.py", ["--models", "{tmp}", "--study", "{tmp}", "--results", "{tmp}/res"], "--models"),
+        ("camera_detection_errors.py", ["--data", "{tmp}", "--checkpoints", "{tmp}/none.pt"], "--checkpoints"),
+        ("camera_detection_errors.py", ["--data", "{tmp}/nowhere", "--checkpoints", "{tmp}"], "--checkpoints"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, script, args, names):
     args = [a.format(tmp=tmp_path) for a in args]
-    code = _run(monkeypatch, script, *args, "--out", str(tmp_path / "out"), "--results", str(tmp_path / "res"))
+    code = _run(monkeypatch, script, *args, "--out", str(tmp_path / "out"))
     err = capsys.readouterr().err
     assert code == 2, err
     lines = err.strip().splitlines()
