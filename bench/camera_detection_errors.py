@@ -86,7 +86,8 @@ def probe(checkpoint: str, data: str, scenes: list[str], batch_size: int) -> dic
 def lines(result: dict[str, Any]) -> list[str]:
     out = [
         "# What limits camera detection, by range (bench/camera_detection_errors.py)", "",
-        f"Commit `{result['commit']}`, command `{result['command']}`, {len(result['scenes'])} held-out scenes, "
+        f"Commit `{result['commit']}`, command `{result['command']}`, {len(result['scenes'])} scenes "
+        f"({result['scene_source']}), "
         f"wall time {result['seconds']:.0f} s. Found = one of the frame's 50 best-scoring predictions of the class "
         "within 4 m; radial = depth error, tangential = bearing error (medians over the found boxes).", "",
         "| model | step | vehicle AP ≤10 / ≤20 / ≤30 m | car AP ≤10 / ≤20 / ≤30 m |", "|---|---|---|---|",
@@ -138,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     mids = tuple((lo + hi) / 2 for lo, hi in zip((0.0, *RANGES[:-1]), RANGES))
     result: dict[str, Any] = {
         "commit": checkout_commit(), "command": shlex.join(["bench/camera_detection_errors.py", *sys.argv[1:]]),
-        "scenes": scenes, "car_pixels": car_pixels(args.data, scenes[0], mids),
+        "scenes": scenes, "scene_source": "given by --scenes" if args.scenes else "the test split",
+        "car_pixels": car_pixels(args.data, scenes[0], mids),
         "models": [probe(c, args.data, scenes, args.batch_size) for c in args.checkpoints],
     }  # fmt: skip
     result["seconds"] = time.perf_counter() - start
