@@ -221,7 +221,7 @@ def evaluate_perception(
     if not samples.map:
         raise ValueError(f"{data}: the model has no perception outputs (an object-mode checkpoint?)")
     metrics = samples.metrics()
-    result = {"detection_ap": metrics["detection_ap"], "map": metrics["map"]}
+    result = {key: metrics[key] for key in ("detection_ap", "detection_errors", "map")}
     if loss_cfg is not None:
         result["loss"] = {key: total / count[0] for key, total in sums.items()} if count[0] else {}
     return result
@@ -295,14 +295,19 @@ class CameraSamples:
 
     def metrics(self) -> dict[str, Any]:
         """{"motion": evaluate_motion(...) (with a planner), "map": evaluate_map(...), "detection_ap":
-        evaluate_detection_ap(...) within `max_range`} (the devkit's detection is `evaluate_camera_detection`)."""
-        from gamead.metrics.center_ap import evaluate_detection_ap
+        evaluate_detection_ap(...) within `max_range`, "detection_errors": errors_by_range(...) in 10 m bands up to
+        `max_range` (the share of GT boxes found within 4 m, depth and bearing errors)} (the devkit's detection is
+        `evaluate_camera_detection`)."""
+        from gamead.metrics.center_ap import RANGE_BANDS, errors_by_range, evaluate_detection_ap
         from gamead.metrics.motion import evaluate_motion
         from gamead.metrics.online_map import evaluate_map
 
         out = {"motion": evaluate_motion(self.motion)} if self.motion else {}
         out["map"] = evaluate_map(self.map)
-        out["detection_ap"] = evaluate_detection_ap(zip(self.detections, self.gt, self.gt_points), self.max_range)
+        frames = list(zip(self.detections, self.gt, self.gt_points))
+        out["detection_ap"] = evaluate_detection_ap(frames, self.max_range)
+        bands = (*(edge for edge in RANGE_BANDS if edge < self.max_range), self.max_range)
+        out["detection_errors"] = [{**row, "band": list(row["band"])} for row in errors_by_range(frames, bands)]
         return out
 
 

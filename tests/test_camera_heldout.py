@@ -1,6 +1,6 @@
-"""A tiny stage-1 camera model learns something it can show on a scene it never saw: held-out map AP rises and the
-held-out detection and map losses fall against the untrained model (issue 14). Its own file, so that the test
-runner can place it beside the other camera tests instead of after them."""
+"""A tiny stage-1 camera model learns something it can show on a scene it never saw: held-out map AP and the share of
+vehicles it finds rise, and the held-out detection and map losses fall, against the untrained model (issue 14). Its
+own file, so that the test runner can place it beside the other camera tests instead of after them."""
 
 from __future__ import annotations
 
@@ -31,9 +31,10 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 @pytest.mark.slow
 def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_path, monkeypatch) -> None:
-    """Stage 1 on the two fixture scenes, evaluated on a scene recorded with another seed: the map AP rises and the
-    detection losses fall on it. (Detection AP itself stays at 0 within a test's budget: after 300 steps on three
-    176 x 64 scenes no car scored above 0.01, docs/camera.md.)"""
+    """Stage 1 on the two fixture scenes, evaluated on a scene recorded with another seed: the map AP rises, the
+    share of GT boxes within 30 m that a prediction of their class finds within 4 m rises, and the detection losses
+    fall on it. (Measured, 2026-12-23: found 0 of 6 -> 5 of 6 after 30 steps; the held-out car AP stays near 0 at
+    this budget, 0.000 -> 0.003, so the test does not ask for it.)"""
     from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import evaluate_perception
 
@@ -53,6 +54,13 @@ def test_held_out_perception_improves_over_the_untrained_model(world: str, tmp_p
         assert np.mean(series[-6:]) < 0.7 * np.mean(series[:6]), term
     before, after = scores[1], scores[30]
     assert after["map"]["mAP"] > before["map"]["mAP"] + 0.02
+    assert _found(after) >= _found(before) + 0.3 and sum(r["gt"] for r in after["detection_errors"]) >= 4
     for term in ("det_cls", "map_cls"):
         assert after["loss"][term] < before["loss"][term], term
     assert before["detection_ap"]["frames"] == after["detection_ap"]["frames"] == len(FrameDataset(held))
+
+
+def _found(metrics: dict) -> float:
+    """The share of GT boxes found (detection_errors), over every band."""
+    rows = [r for r in metrics["detection_errors"] if r["gt"]]
+    return sum(r["found"] * r["gt"] for r in rows) / max(1, sum(r["gt"] for r in rows))
