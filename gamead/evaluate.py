@@ -236,14 +236,17 @@ class CameraSamples:
     (frames without perception outputs are skipped).
 
     Attributes:
-        motion: metrics.motion samples (the planner's agent tokens and their final-layer motion modes vs the GT);
-            empty for a model without a planner.
+        motion: metrics.motion samples (the planner's agent tokens and their final-layer motion modes vs the GT
+            agents with at least `min_points` points); empty for a model without a planner.
         map: metrics.online_map samples (decoded top-k polylines vs the GT polylines).
         detections: metrics.detection FrameDetections (decoded top-k boxes): for the devkit on converted nuScenes,
             and for the centre-distance AP against `gt`.
         gt: the frames' GT boxes as FrameDetections, with `gt_points` (N,) their point counts.
         detection_top_k: boxes kept per frame.
         max_range: metres around the ego within which the centre-distance AP counts boxes.
+        min_points: GT agents with fewer points are not counted by the motion or detection metrics (the devkit
+            drops GT boxes without a LiDAR point; the world's agents have none outside its perception square, where
+            a highway scene labels traffic 400 m away that no camera model could forecast).
     """
 
     motion: list = dataclasses.field(default_factory=list)
@@ -253,6 +256,7 @@ class CameraSamples:
     gt_points: list = dataclasses.field(default_factory=list)
     detection_top_k: int = 300
     max_range: float = 30.0
+    min_points: int = 1
 
     def add(self, batch: Batch, out: Outputs, keep: list[int]) -> None:
         """Record the kept slots of one batch (nothing when `out` holds no perception outputs)."""
@@ -270,12 +274,13 @@ class CameraSamples:
         cpu = lambda x: x.detach().float().cpu().numpy()  # noqa: E731
         for i in keep:
             agents, lines = batch.agent_mask[i], batch.map_mask[i]
+            seen = agents & (batch.agent_num_points[i] >= self.min_points)
             if out.planner is not None:
                 self.motion.append(MotionSample(
                     cpu(tokens.agent_pos[i]), tokens.agent_class[i].cpu().numpy(), cpu(tokens.agent_confidence[i]),
-                    cpu(out.planner.final.motion[i]), cpu(batch.agent_boxes[i, agents, :2]),
-                    batch.agent_class[i, agents].numpy(), cpu(batch.agent_future[i, agents]),
-                    batch.agent_future_mask[i, agents].numpy(),
+                    cpu(out.planner.final.motion[i]), cpu(batch.agent_boxes[i, seen, :2]),
+                    batch.agent_class[i, seen].numpy(), cpu(batch.agent_future[i, seen]),
+                    batch.agent_future_mask[i, seen].numpy(),
                 ))  # fmt: skip
             self.map.append(MapSample(
                 cpu(mp.polylines[i]), mp.label[i].cpu().numpy(), cpu(mp.score[i]), cpu(batch.map_polylines[i, lines]),
@@ -305,9 +310,10 @@ class CameraSamples:
         out = {"motion": evaluate_motion(self.motion)} if self.motion else {}
         out["map"] = evaluate_map(self.map)
         frames = list(zip(self.detections, self.gt, self.gt_points))
-        out["detection_ap"] = evaluate_detection_ap(frames, self.max_range)
+        out["detection_ap"] = evaluate_detection_ap(frames, self.max_range, min_points=self.min_points)
         bands = (*(edge for edge in RANGE_BANDS if edge < self.max_range), self.max_range)
-        out["detection_errors"] = [{**row, "band": list(row["band"])} for row in errors_by_range(frames, bands)]
+        rows = errors_by_range(frames, bands, min_points=self.min_points)
+        out["detection_errors"] = [{**row, "band": list(row["band"])} for row in rows]
         return out
 
 

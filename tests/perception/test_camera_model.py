@@ -385,3 +385,27 @@ def test_detection_targets_leave_out_unseen_and_out_of_range_boxes() -> None:
         tiny_cfg(camera__detection__loss__target_range=0.0)
     with pytest.raises(ValueError, match="min_points"):
         tiny_cfg(camera__detection__loss__min_points=-1)
+
+
+def test_camera_samples_leave_unseen_agents_out_of_the_motion_gt() -> None:
+    """An agent without points (the world's traffic beyond its perception square) is no motion GT: a forecast nobody
+    could make would count against EPA. The detection GT keeps every agent, with its points for the AP's filter."""
+    from gamead.evaluate import CameraSamples
+
+    torch.manual_seed(0)
+    cfg = tiny_cfg()
+    model = build_model(cfg).eval()
+    rng = np.random.default_rng(5)
+    frames = [random_frame(rng, f"s{i}", 0, 5, 3, cameras=True, image_size=IMAGE) for i in range(2)]
+    frames[0].agent_num_points[:] = [0, 3, 0, 8, 1]
+    frames[1].agent_num_points[:] = 0
+    batch = collate(frames)
+    with torch.no_grad():
+        out, _ = model(batch)
+    samples = CameraSamples()
+    samples.add(batch, out, [0, 1])
+    np.testing.assert_allclose(samples.motion[0].gt_pos, frames[0].agent_boxes[[1, 3, 4], :2], rtol=1e-6)
+    assert len(samples.motion[1].gt_pos) == 0 and len(samples.gt[1].boxes) == 5
+    assert samples.gt_points[0].tolist() == [0, 3, 0, 8, 1]
+    metrics = samples.metrics()
+    assert metrics["motion"]["num_gt_car"] + metrics["motion"].get("num_gt_pedestrian", 0) <= 3
