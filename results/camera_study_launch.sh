@@ -20,7 +20,7 @@
 #   PYTHONPATH=/tmp/cam_code3 bash results/camera_study_launch.sh --seeds 0 1 --plan-steps 0 --workers 2 --stop-after M
 # (stage 1 of both seeds first, for the RTA table; planning afterwards without --plan-steps 0 finds stage 1 done).
 # Measured that way (two workers, nice 5): each training 2218 s alone in pairs (2616-2621 s for the first pair, beside
-# a 12-minute probe), each test evaluation 201-218 s; stage 1 of both seeds about 2 h 20 min in all.
+# a 12-minute probe), each test evaluation 200-218 s; stage 1 of both seeds took 2 h 12 min (22:58-01:10).
 # Next part (planning of both seeds, seed 0 first; estimated from the closed-loop keyframe time above at about 4 h
 # of 2 cores, so two sessions):
 #   PYTHONPATH=/tmp/cam_code3 bash results/camera_study_launch.sh --seeds 0 1 --workers 2 --stop-after M
