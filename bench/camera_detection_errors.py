@@ -22,6 +22,7 @@ training scenes of an overfitting probe, say).
 from __future__ import annotations
 
 import argparse
+import itertools
 import shlex
 import sys
 import time
@@ -31,7 +32,10 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from report_io import checkout_commit, write_results
 
-RANGES = (10.0, 20.0, 30.0)
+from gamead.metrics.center_ap import RANGE_BANDS
+
+RANGES = RANGE_BANDS[1:]
+"""The AP is counted within each band's outer edge."""
 CAR_HEIGHT = 1.5
 
 
@@ -62,7 +66,7 @@ def probe(checkpoint: str, data: str, scenes: list[str], batch_size: int) -> dic
 
     from gamead.checkpoint import model_from_checkpoint
     from gamead.evaluate import CameraSamples, run_model
-    from gamead.metrics.center_ap import RANGE_BANDS, errors_by_range, evaluate_detection_ap
+    from gamead.metrics.center_ap import errors_by_range, evaluate_detection_ap
 
     model, _, state = model_from_checkpoint(checkpoint)
     if not model.needs_images:
@@ -78,7 +82,7 @@ def probe(checkpoint: str, data: str, scenes: list[str], batch_size: int) -> dic
         "checkpoint": checkpoint, "step": int(state["step"]), "frames": len(frames),
         "ap": {str(r): {"vehicle_AP": a["vehicle_AP"], "AP_car": a["AP_car"], "num_gt": a["num_gt"]}
                for r, a in ap.items()},
-        "bands": [{**row, "band": list(row["band"])} for row in errors_by_range(frames, RANGE_BANDS)],
+        "bands": errors_by_range(frames, RANGE_BANDS),
         "seconds": time.perf_counter() - start,
     }  # fmt: skip
 
@@ -136,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     scenes = args.scenes or heldout(args.data, args.train_per_family, args.val_per_family, args.scenes_per_family)
     if not scenes:
         return _bad(f"--data {args.data}: no held-out scenes")
-    mids = tuple((lo + hi) / 2 for lo, hi in zip((0.0, *RANGES[:-1]), RANGES))
+    mids = tuple((lo + hi) / 2 for lo, hi in itertools.pairwise(RANGE_BANDS))
     result: dict[str, Any] = {
         "commit": checkout_commit(), "command": shlex.join(["bench/camera_detection_errors.py", *sys.argv[1:]]),
         "scenes": scenes, "scene_source": "given by --scenes" if args.scenes else "the test split",

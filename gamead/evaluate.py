@@ -312,8 +312,7 @@ class CameraSamples:
         frames = list(zip(self.detections, self.gt, self.gt_points))
         out["detection_ap"] = evaluate_detection_ap(frames, self.max_range, min_points=self.min_points)
         bands = (*(edge for edge in RANGE_BANDS if edge < self.max_range), self.max_range)
-        rows = errors_by_range(frames, bands, min_points=self.min_points)
-        out["detection_errors"] = [{**row, "band": list(row["band"])} for row in rows]
+        out["detection_errors"] = errors_by_range(frames, bands, min_points=self.min_points)
         return out
 
 

@@ -139,10 +139,10 @@ def errors_by_range(
     error splits into the radial part (|r_pred - r_gt|, the depth a camera has to guess) and the tangential part
     (the rest of the error, perpendicular to the ray from the ego). Returns one row per band: "band" (lo, hi),
     "gt", "found" (fraction), "radial_m" and "tangential_m" (medians over the found boxes, NaN without any) and
-    "score" (median score of the found predictions)."""
-    edges = list(bands)
-    rows = [{"band": (lo, hi), "gt": 0, "found": [], "radial": [], "tangential": [], "score": []}
-            for lo, hi in itertools.pairwise(edges)]  # fmt: skip
+    "score" (median score of the found predictions); "band" is a [lo, hi] list, so the rows go into JSON as they
+    are."""
+    rows = [{"band": [lo, hi], "gt": 0, "found": [], "radial": [], "tangential": [], "score": []}
+            for lo, hi in itertools.pairwise(bands)]  # fmt: skip
     for pred, gt, points in frames:
         top = np.argsort(-pred.scores, kind="stable")[:top_k] if len(pred.scores) else np.zeros(0, int)
         p_xy, p_label, p_score = pred.boxes[top, :2], pred.labels[top], pred.scores[top]

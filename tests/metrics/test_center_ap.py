@@ -124,7 +124,7 @@ def test_errors_by_range_splits_depth_from_bearing_and_counts_misses() -> None:
         gt_xy=[[15, 0], [0, 25], [5, 0.5], [50, 0]], gt_labels=[CAR, CAR, PED, CAR], scores=[0.9, 0.8, 0.7, 0.6],
     )  # fmt: skip
     rows = errors_by_range([frame])
-    assert [r["band"] for r in rows] == [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0)]
+    assert [r["band"] for r in rows] == [[0.0, 10.0], [10.0, 20.0], [20.0, 30.0]]
     near, mid, far = rows
     assert near["gt"] == 1 and near["found"] == 0.0 and math.isnan(near["radial_m"])  # the pedestrian: no ped near
     assert mid["gt"] == 1 and mid["found"] == 1.0
