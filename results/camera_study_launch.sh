@@ -24,6 +24,10 @@
 # Next part (planning of both seeds, seed 0 first; estimated from the closed-loop keyframe time above at about 4 h
 # of 2 cores, so two sessions):
 #   PYTHONPATH=/tmp/cam_code3 bash results/camera_study_launch.sh --seeds 0 1 --workers 2 --stop-after M
+# Ninth session (2026-12-24), that command with --stop-after 140 (01:44-): seed 0's camera stage 2 resumed from step
+# 300 (1377-1385 s for the last 1200 steps, paired), each open-loop test 206-208 s, the camera drives 818 and 938 s
+# for 100 episodes (about 505 ms per keyframe, two at once), the object twins 87-101 s of training, 9-13 s of test
+# and under 8 min of driving; seed 1's camera stage 2 took 2350-2414 s for 1500 steps (beside a 1-thread probe).
 # Resumable within a session: rerun the same command; runs/ does not survive sessions, so commit results/ as parts end.
 set -e
 cd /work/main
