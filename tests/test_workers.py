@@ -129,3 +129,23 @@ def test_a_study_stopped_by_sigterm_keeps_what_it_did_and_leaves_no_worker(tmp_p
     assert "gamead study: terminated (SIGTERM); finished models, evaluations and episodes" in err
     assert "Traceback" not in err
     assert _wait_gone(workers, 5.0) == []
+
+
+def _signal_actions(_: int) -> tuple[object, object]:
+    return signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+
+
+def test_fork_pool_workers_do_not_inherit_the_commands_sigterm_handler():
+    """Inside a gamead command SIGTERM raises Terminated; a converter's forked worker must not inherit that handler
+    (a plain forked Pool's workers do), so that the pool's terminate() ends them whatever lock they wait on."""
+    import multiprocessing
+
+    from gamead.workers import fork_pool, sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        with multiprocessing.get_context("fork").Pool(1) as plain:
+            inherited = plain.map(_signal_actions, [0])[0]
+        with fork_pool(2) as pool:
+            actions = pool.map(_signal_actions, [0, 1])
+    assert inherited[0] not in (signal.SIG_DFL, signal.SIG_IGN)  # the premise: the handler is inherited
+    assert actions == [(signal.SIG_DFL, signal.SIG_IGN)] * 2

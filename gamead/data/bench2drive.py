@@ -23,7 +23,6 @@ import dataclasses
 import gzip
 import json
 import math
-import multiprocessing
 import os
 import re
 import warnings
@@ -55,6 +54,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
+from gamead.workers import fork_pool
 
 SOURCE = "bench2drive"
 FRAME_RATE = 10.0
@@ -686,7 +686,7 @@ def convert_bench2drive(
                 _record(result, outcome)
                 bar.update()
         else:
-            with multiprocessing.get_context("fork").Pool(min(config.workers, len(todo))) as pool:
+            with fork_pool(min(config.workers, len(todo))) as pool:
                 for outcome in pool.imap_unordered(_convert_clip, todo):
                     _record(result, outcome)
                     bar.update()

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing
 import os
 import warnings
 from collections.abc import Iterator, Sequence
@@ -57,6 +56,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
+from gamead.workers import fork_pool
 
 SOURCE = "nuscenes"
 LIDAR = "LIDAR_TOP"
@@ -554,7 +554,7 @@ def convert_nuscenes(
                 done.append(name)
                 bar.update()
         else:
-            with multiprocessing.get_context("fork").Pool(config.workers) as pool:
+            with fork_pool(config.workers) as pool:
                 for name, _ in pool.imap_unordered(_convert_one, todo):
                     done.append(name)
                     bar.update()
