@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
-import multiprocessing.pool
 import os
 import signal
 import threading
@@ -50,16 +49,6 @@ def worker_pool(workers: int, context: str | None = "spawn") -> Iterator[cf.Proc
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
-
-
-@contextmanager
-def fork_pool(workers: int) -> Iterator[multiprocessing.pool.Pool]:
-    """A forked `multiprocessing.Pool` of `workers` processes whose workers start as `worker_pool`'s do: SIGINT
-    ignored, SIGTERM's default action (not the handler of `sigterm_as_interrupt` they would inherit from a gamead
-    command), a watch on the parent. The pool's own terminate() at the block's end then always ends them. For the
-    converters, whose workers read a module-level job their parent set before forking."""
-    with multiprocessing.get_context("fork").Pool(workers, initializer=_start_worker, initargs=(os.getpid(),)) as pool:
-        yield pool
 
 
 @contextmanager

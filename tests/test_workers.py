@@ -3,6 +3,7 @@ themselves, and a `gamead study` stopped by SIGTERM says what it kept and leaves
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -16,7 +17,7 @@ import pytest
 
 from gamead.data import store
 from gamead.testing.fakes import random_scene
-from gamead.workers import WATCH_EVERY
+from gamead.workers import WATCH_EVERY, sigterm_as_interrupt, worker_pool
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads process children from /proc")
 
@@ -135,17 +136,13 @@ def _signal_actions(_: int) -> tuple[object, object]:
     return signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
 
 
-def test_fork_pool_workers_do_not_inherit_the_commands_sigterm_handler():
+def test_forked_workers_do_not_inherit_the_commands_sigterm_handler():
     """Inside a gamead command SIGTERM raises Terminated; a converter's forked worker must not inherit that handler
-    (a plain forked Pool's workers do), so that the pool's terminate() ends them whatever lock they wait on."""
-    import multiprocessing
-
-    from gamead.workers import fork_pool, sigterm_as_interrupt
-
+    (a plain forked Pool's workers do), so that ending the pool ends them whatever lock they wait on."""
     with sigterm_as_interrupt():
         with multiprocessing.get_context("fork").Pool(1) as plain:
             inherited = plain.map(_signal_actions, [0])[0]
-        with fork_pool(2) as pool:
-            actions = pool.map(_signal_actions, [0, 1])
+        with worker_pool(2, context="fork") as pool:
+            actions = list(pool.map(_signal_actions, [0, 1]))
     assert inherited[0] not in (signal.SIG_DFL, signal.SIG_IGN)  # the premise: the handler is inherited
     assert actions == [(signal.SIG_DFL, signal.SIG_IGN)] * 2

@@ -54,7 +54,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
-from gamead.workers import fork_pool
+from gamead.workers import worker_pool
 
 SOURCE = "bench2drive"
 FRAME_RATE = 10.0
@@ -686,8 +686,8 @@ def convert_bench2drive(
                 _record(result, outcome)
                 bar.update()
         else:
-            with fork_pool(min(config.workers, len(todo))) as pool:
-                for outcome in pool.imap_unordered(_convert_clip, todo):
+            with worker_pool(min(config.workers, len(todo)), context="fork") as pool:  # the workers read _JOB
+                for outcome in pool.map(_convert_clip, todo):
                     _record(result, outcome)
                     bar.update()
     finally:

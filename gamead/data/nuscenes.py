@@ -56,7 +56,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
-from gamead.workers import fork_pool
+from gamead.workers import worker_pool
 
 SOURCE = "nuscenes"
 LIDAR = "LIDAR_TOP"
@@ -554,8 +554,8 @@ def convert_nuscenes(
                 done.append(name)
                 bar.update()
         else:
-            with fork_pool(config.workers) as pool:
-                for name, _ in pool.imap_unordered(_convert_one, todo):
+            with worker_pool(config.workers, context="fork") as pool:  # the workers read _JOB
+                for name, _ in pool.map(_convert_one, todo):
                     done.append(name)
                     bar.update()
     finally:
