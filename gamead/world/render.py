@@ -14,6 +14,8 @@ Conventions
   per-pixel depth test (the depth of each face is exact at the pixel centre: 1/z is affine on a plane). Polygons are
   clipped against the near plane, so geometry straddling or behind a camera is correct.
 - Depth: metric z along the camera axis, 0 for sky (the `CameraSet.depth` convention).
+- Visibility: an id buffer beside the z-buffer records which scene box owns each pixel after the depth test
+  (`CameraView.owner`); `render_visibility` returns, with the CameraSet, how many pixels each box owns per camera.
 
 Everything is vectorised with numpy and cv2.fillPoly; the Python loops run over polygons and visible boxes, never
 over pixels. render_reference.py is a deliberately naive version (every face of every box rasterised over the whole
@@ -27,7 +29,7 @@ import dataclasses
 import enum
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -390,10 +392,9 @@ def _face_polygons(
     return pixels, faces, glass
 
 
-def _draw_box(
-    image: np.ndarray, zbuf: np.ndarray, boxes: _CameraBoxes, m: int, prep: Prepared, cam: CameraSpec
-) -> None:
-    """Rasterise box m's visible faces into a label mask over their bounding rectangle, then depth-test per pixel.
+def _draw_box(view: CameraView, boxes: _CameraBoxes, m: int, prep: Prepared, cam: CameraSpec) -> None:
+    """Rasterise box m's visible faces into a label mask over their bounding rectangle, then depth-test per pixel;
+    the pixels it wins take its colour, depth and scene row (view.owner).
 
     Label k + 1 marks polygon k; a face's depth at a pixel centre is d / (n . r) for the ray r = ((u - cx) / f,
     (v - cy) / f, 1), clamped to the face's depth range against rasterisation overshoot at silhouettes.
@@ -423,14 +424,15 @@ def _draw_box(
     denom = t[..., _Plane.NX] * ray_x + t[..., _Plane.NY] * ray_y + t[..., _Plane.NZ]
     z = t[..., _Plane.D] / np.minimum(denom, -1e-9)
     np.clip(z, t[..., _Plane.ZLO], t[..., _Plane.ZHI], out=z)
-    zrect = zbuf[y0:y1, x0:x1]
+    zrect = view.depth[y0:y1, x0:x1]
     closer = z < zrect
     np.copyto(zrect, z, where=closer)
     b = boxes.index[m]
+    np.copyto(view.owner[y0:y1, x0:x1], b, where=closer)
     glass = np.asarray(glass)[:, None]
     colors = np.where(glass, prep.glass_colors[b, np.minimum(faces, 3)], prep.face_colors[b, faces])  # (K, 3)
     colors = np.concatenate([np.zeros((1, 3)), colors]).round().astype(np.uint8)
-    np.copyto(image[y0:y1, x0:x1], colors[labels], where=closer[..., None])
+    np.copyto(view.image[y0:y1, x0:x1], colors[labels], where=closer[..., None])
 
 
 class _Plane(enum.IntEnum):
@@ -459,21 +461,50 @@ def _fog_image(height: int, width: int) -> np.ndarray:
     return out
 
 
-def _render_camera(prep: Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
-    """One camera: (H, W, 3) uint8 image and (H, W) float32 depth (0 for sky)."""
-    background, ground_depth = sky_and_ground(cam.width, cam.height, cam.focal, cam.z)
-    image = background.copy()
-    zbuf = ground_depth.copy()
-    _draw_polygons(image, prep.sidewalks, SIDEWALK_COLOR, cam)
-    _draw_polygons(image, prep.road, ROAD_COLOR, cam)
-    _draw_polygons(image, prep.paint, MARKING_COLOR, cam)
-    _draw_polygons(image, prep.markings, MARKING_COLOR, cam)
-    _draw_quads(image, prep.shadow_quads, SHADOW_COLOR, cam)
+NO_BOX = -1
+"""CameraView.owner of a pixel that no box covers (sky, ground)."""
+
+
+@dataclasses.dataclass
+class CameraView:
+    """One camera's render (a drawing target while it is made).
+
+    Attributes:
+        image: (H, W, 3) uint8 RGB.
+        depth: (H, W) float32 metric z along the camera axis, 0 for sky (while drawing: the z-buffer, inf for sky).
+        owner: (H, W) int32 id buffer: the row of RenderScene.boxes drawn at each pixel after the depth test,
+            NO_BOX where no box is.
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    owner: np.ndarray
+
+    @staticmethod
+    def background(cam: CameraSpec) -> CameraView:
+        """Sky and ground (sky_and_ground), no box: the view every renderer starts from."""
+        image, ground_depth = sky_and_ground(cam.width, cam.height, cam.focal, cam.z)
+        return CameraView(image.copy(), ground_depth.copy(), np.full((cam.height, cam.width), NO_BOX, np.int32))
+
+    def finish(self) -> CameraView:
+        """Sky depth inf -> 0 and fog applied to the image (apply_fog); returns self."""
+        self.depth[np.isinf(self.depth)] = 0.0  # sky
+        self.image = apply_fog(self.image, self.depth)
+        return self
+
+
+def _render_camera(prep: Prepared, cam: CameraSpec) -> CameraView:
+    """One camera: image, depth (0 for sky) and id buffer."""
+    view = CameraView.background(cam)
+    _draw_polygons(view.image, prep.sidewalks, SIDEWALK_COLOR, cam)
+    _draw_polygons(view.image, prep.road, ROAD_COLOR, cam)
+    _draw_polygons(view.image, prep.paint, MARKING_COLOR, cam)
+    _draw_polygons(view.image, prep.markings, MARKING_COLOR, cam)
+    _draw_quads(view.image, prep.shadow_quads, SHADOW_COLOR, cam)
     boxes = _camera_boxes(prep, cam)
     for m in range(len(boxes.index)):
-        _draw_box(image, zbuf, boxes, m, prep, cam)
-    zbuf[np.isinf(zbuf)] = 0.0  # sky
-    return apply_fog(image, zbuf), zbuf
+        _draw_box(view, boxes, m, prep, cam)
+    return view.finish()
 
 
 def check_rig(rig: Sequence[CameraSpec]) -> None:
@@ -484,24 +515,52 @@ def check_rig(rig: Sequence[CameraSpec]) -> None:
         raise ValueError(f"render: every camera of the rig must have the same resolution, got {sorted(sizes)}")
 
 
-def camera_set(rig: Sequence[CameraSpec], images: list[np.ndarray], depths: list[np.ndarray], depth: bool):
+def camera_set(rig: Sequence[CameraSpec], views: Sequence[CameraView], depth: bool) -> CameraSet:
     return CameraSet(
-        images=np.stack(images),  # (V, H, W, 3)
+        images=np.stack([v.image for v in views]),  # (V, H, W, 3)
         intrinsics=np.stack([c.intrinsics() for c in rig]),  # (V, 3, 3)
         sensor2ego=np.stack([c.sensor2ego() for c in rig]),  # (V, 4, 4)
         names=tuple(c.name for c in rig),
-        depth=np.stack(depths) if depth else None,  # (V, H, W)
+        depth=np.stack([v.depth for v in views]) if depth else None,  # (V, H, W)
     )
+
+
+def visible_pixels(views: Sequence[CameraView], num_boxes: int) -> np.ndarray:
+    """(V, N) int64: how many pixels of camera v box n owns after the depth test (CameraView.owner)."""
+    return np.stack([np.bincount(v.owner[v.owner != NO_BOX], minlength=num_boxes) for v in views]).astype(np.int64)
+
+
+DrawCamera = Callable[[Prepared, CameraSpec], CameraView]
+"""A renderer of one camera (this module's _render_camera, render_reference's naive one)."""
+
+
+def render_rig(
+    scene: RenderScene, rig: Sequence[CameraSpec], depth: bool, draw: DrawCamera
+) -> tuple[CameraSet, np.ndarray]:
+    """Validate, prepare and draw every camera of `rig` with `draw`: (CameraSet, visible pixels (V, N))."""
+    scene.validate()
+    check_rig(rig)
+    prep = prepare(scene)
+    views = [draw(prep, cam) for cam in rig]
+    return camera_set(rig, views, depth), visible_pixels(views, len(prep.corners))
+
+
+def render_visibility(
+    scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False
+) -> tuple[CameraSet, np.ndarray]:
+    """`render`, and how much of each box can be seen: (CameraSet, counts).
+
+    counts: (V, N) int64, the pixels of camera v (rig order) on which box n (RenderScene.boxes row) is the nearest
+    surface after the depth test; 0 for a box hidden behind nearer ones, outside the view or behind the camera.
+    The images and depth are those of `render` (one code path).
+    """
+    return render_rig(scene, rig, depth, _render_camera)
 
 
 def render(scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False) -> CameraSet:
     """Render every camera of `rig`; intrinsics and sensor2ego of the rig go into the CameraSet.
 
     All cameras must share one resolution. With depth=True, CameraSet.depth holds metric z along each camera axis
-    (0 for sky).
+    (0 for sky). render_visibility also counts each box's visible pixels.
     """
-    scene.validate()
-    check_rig(rig)
-    prep = prepare(scene)
-    results = [_render_camera(prep, cam) for cam in rig]
-    return camera_set(rig, [r[0] for r in results], [r[1] for r in results], depth)
+    return render_visibility(scene, rig, depth)[0]

@@ -3,6 +3,7 @@ image, no frustum or back-face culling. Slow on purpose: the benchmark's baselin
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import cv2
@@ -14,23 +15,19 @@ from gamead.world.render import (
     MARKING_COLOR,
     ROAD_COLOR,
     SHADOW_COLOR,
+    CameraView,
     Prepared,
     RenderScene,
-    apply_fog,
-    camera_set,
-    check_rig,
-    prepare,
-    sky_and_ground,
+    render_rig,
 )
 from gamead.world.render_geometry import FACE_VERTICES, SIDE_FACES, BoxFace
 
 # --- naive reference (benchmark baseline and cross-check) ---------------------------------------------------------
 
 
-def _reference_camera(prep: Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
+def _reference_camera(prep: Prepared, cam: CameraSpec) -> CameraView:
     """One camera, the simple way: no culling, one fillPoly per polygon, every face depth-tested over the image."""
-    background, ground_depth = sky_and_ground(cam.width, cam.height, cam.focal, cam.z)
-    image, zbuf = background.copy(), ground_depth.copy()
+    view = CameraView.background(cam)
     road = prep.road.parts(to_camera(prep.road.vertices, cam))
     marks = prep.markings.parts(to_camera(prep.markings.vertices, cam))
     shadows = list(to_camera(prep.shadow_quads, cam))
@@ -38,7 +35,7 @@ def _reference_camera(prep: Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.n
     for poly, color in layers + [(q, SHADOW_COLOR) for q in shadows]:
         clipped = clip_near(poly)
         if len(clipped) >= 3:
-            cv2.fillPoly(image, [fixed_point(project(clipped, cam))], color, cv2.LINE_AA, FIXED_SHIFT)
+            cv2.fillPoly(view.image, [fixed_point(project(clipped, cam))], color, cv2.LINE_AA, FIXED_SHIFT)
     f = cam.focal
     ray_x = (np.arange(cam.width) + 0.5 - cam.width / 2)[None, :] / f  # (1, W)
     ray_y = (np.arange(cam.height) + 0.5 - cam.height / 2)[:, None] / f  # (H, 1)
@@ -54,37 +51,44 @@ def _reference_camera(prep: Prepared, cam: CameraSpec) -> tuple[np.ndarray, np.n
             denom = normal[0] * ray_x + normal[1] * ray_y + normal[2]  # (H, W)
             safe = np.where(np.abs(denom) > 1e-9, denom, 1e-9)
             z = np.clip(offset / safe, body[:, 2].min(), body[:, 2].max()).astype(np.float32)
-            _reference_fill(image, zbuf, z, body, prep.face_colors[b, face], cam, strict=True)
+            _reference_fill(view, _Fill(b, z, body, prep.face_colors[b, face], strict=True), cam)
             if face < len(SIDE_FACES) and prep.has_glass[b]:
                 glass = clip_near(to_camera(prep.glass_quads[b, face], cam))
                 if len(glass) >= 3:
-                    _reference_fill(image, zbuf, z, glass, prep.glass_colors[b, face], cam, strict=False)
-    zbuf[np.isinf(zbuf)] = 0.0  # sky
-    return apply_fog(image, zbuf), zbuf
+                    _reference_fill(view, _Fill(b, z, glass, prep.glass_colors[b, face], strict=False), cam)
+    return view.finish()
 
 
-def _reference_fill(
-    image: np.ndarray,
-    zbuf: np.ndarray,
-    z: np.ndarray,
-    poly: np.ndarray,
-    color: np.ndarray,
-    cam: CameraSpec,
-    strict: bool,
-) -> None:
-    """Full-image mask of one polygon, depth-tested (glass bands pass at equal depth: they share the body plane)."""
-    mask = np.zeros(zbuf.shape, dtype=np.uint8)
-    cv2.fillPoly(mask, [fixed_point(project(poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)
-    hit = (mask > 0) & ((z < zbuf) if strict else (z <= zbuf))
-    zbuf[hit] = z[hit]
-    image[hit] = np.round(color).astype(np.uint8)
+@dataclasses.dataclass
+class _Fill:
+    """One polygon of box `box` to depth-test: z (H, W) its plane's depth at every pixel centre, poly (L, 3) in camera
+    coordinates, color (3,) RGB; strict False lets it pass at equal depth (glass bands share the body's plane)."""
+
+    box: int
+    z: np.ndarray
+    poly: np.ndarray
+    color: np.ndarray
+    strict: bool
+
+
+def _reference_fill(view: CameraView, fill: _Fill, cam: CameraSpec) -> None:
+    """Full-image mask of one polygon, depth-tested; the pixels it wins take its colour, depth and box."""
+    mask = np.zeros(view.depth.shape, dtype=np.uint8)
+    cv2.fillPoly(mask, [fixed_point(project(fill.poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)
+    hit = (mask > 0) & ((fill.z < view.depth) if fill.strict else (fill.z <= view.depth))
+    view.depth[hit] = fill.z[hit]
+    view.image[hit] = np.round(fill.color).astype(np.uint8)
+    view.owner[hit] = fill.box
+
+
+def render_reference_visibility(
+    scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False
+) -> tuple[CameraSet, np.ndarray]:
+    """Same output contract as `render.render_visibility` (CameraSet, visible pixels (V, N)), drawn naively."""
+    return render_rig(scene, rig, depth, _reference_camera)
 
 
 def render_reference(scene: RenderScene, rig: Sequence[CameraSpec], depth: bool = False) -> CameraSet:
     """Same output contract as `render`, drawn naively (no frustum or back-face culling, one full-image depth test
     per face). Slow on purpose: the benchmark's baseline and the tests' cross-check."""
-    scene.validate()
-    check_rig(rig)
-    prep = prepare(scene)
-    results = [_reference_camera(prep, cam) for cam in rig]
-    return camera_set(rig, [r[0] for r in results], [r[1] for r in results], depth)
+    return render_reference_visibility(scene, rig, depth)[0]

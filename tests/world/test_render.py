@@ -2,6 +2,7 @@
 
 The strongest check is an independent ray caster written here: for every pixel centre it intersects the camera ray
 with the ground plane and with a box (slab test, in the box's own frame) and compares the depth with the renderer's.
+Visible-pixel counts (the id buffer) are checked on hand-made occlusions and against the naive reference renderer.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from gamead.world import cameras
 from gamead.world import render as R
 from gamead.world.bev import BEV_EGO_COLOR, render_bev
 from gamead.world.render_geometry import MARKING_WIDTH, marking_polygons
-from gamead.world.render_reference import render_reference
+from gamead.world.render_reference import render_reference, render_reference_visibility
 
 W, H = 352, 128
 
@@ -297,6 +298,77 @@ def test_matches_naive_reference_on_example_scene():
     slow = render_reference(scene, rig, depth=True)
     assert (fast.images == slow.images).all(-1).mean() > 0.99
     assert np.isclose(fast.depth, slow.depth, rtol=1e-4).mean() > 0.99
+
+
+# --- visibility: the id buffer and per-box pixel counts ---------------------------------------------------------
+
+
+def test_lone_box_owns_exactly_the_pixels_it_draws():
+    """A box 12 m ahead: CAM_FRONT counts the pixels whose depth it changed (and the id buffer says are its own);
+    the other cameras count none."""
+    rig = cameras.nuscenes_rig(96, 32)
+    scene = _scene([_box(12.0, 0.0, length=2.0, width=2.0, height=1.5)])
+    cams, counts = R.render_visibility(scene, rig, depth=True)
+    assert counts.shape == (6, 1) and counts.dtype == np.int64
+    changed = (cams.depth != R.render(_scene(), rig, depth=True).depth).sum((1, 2))  # (V,)
+    front = CAMERA_NAMES.index("CAM_FRONT")
+    assert counts[front, 0] > 20
+    np.testing.assert_array_equal(counts[:, 0], changed)
+    owner = R._render_camera(R.prepare(scene), rig[front]).owner  # (H, W)
+    assert counts[front, 0] == (owner == 0).sum() and set(np.unique(owner)) == {R.NO_BOX, 0}
+
+
+def test_box_hidden_behind_a_nearer_box_has_no_visible_pixel():
+    """Behind a 2 m cube 9 m ahead of CAM_FRONT, a 1 m cube at 20 m is wholly hidden; alone it is seen."""
+    cam = _camera("CAM_FRONT", 96, 32)
+    near, far = _box(10.8, 0.0, length=2.0, width=2.0, height=2.0), _box(20.8, 0.0)
+    _, alone = R.render_visibility(_scene([far]), [cam])
+    _, near_alone = R.render_visibility(_scene([near]), [cam])
+    _, both = R.render_visibility(_scene([near, far]), [cam])
+    _, swapped = R.render_visibility(_scene([far, near]), [cam])
+    assert alone[0, 0] > 0
+    np.testing.assert_array_equal(both[0], [near_alone[0, 0], 0])
+    np.testing.assert_array_equal(swapped[0], both[0, ::-1])  # counts follow the scene's rows
+
+
+def test_box_behind_the_camera_has_no_visible_pixel():
+    rig = cameras.nuscenes_rig(96, 32)
+    _, counts = R.render_visibility(_scene([_box(-10.0, 0.0, height=3.0)]), rig)
+    seen = {name: int(n) for name, n in zip(CAMERA_NAMES, counts[:, 0], strict=True)}
+    assert seen["CAM_FRONT"] == seen["CAM_FRONT_LEFT"] == seen["CAM_FRONT_RIGHT"] == 0
+    assert seen["CAM_BACK"] > 0  # the rear camera does see it
+
+
+def test_visibility_of_no_box():
+    cams, counts = R.render_visibility(_scene(), cameras.nuscenes_rig(32, 16), depth=True)
+    assert counts.shape == (6, 0) and cams.depth is not None
+
+
+def _random_scene(seed: int, n: int = 12) -> R.RenderScene:
+    """n boxes of random size and yaw within 30 m, apart from each other and from the ego's cameras."""
+    rng = np.random.default_rng(seed)
+    boxes: list[list[float]] = []
+    while len(boxes) < n:
+        size = rng.uniform([0.5, 0.5, 0.8], [10.0, 3.0, 3.5])
+        xy = rng.uniform(-30.0, 30.0, 2)
+        radius = math.hypot(size[0], size[1]) / 2
+        apart = all(math.dist(xy, b[:2]) > radius + math.hypot(b[3], b[4]) / 2 for b in boxes)
+        if apart and math.hypot(*xy) > radius + 3.0:
+            boxes.append(_box(*xy, length=size[0], width=size[1], height=size[2], yaw=rng.uniform(-math.pi, math.pi)))
+    return _scene(boxes)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_visible_pixels_match_naive_reference_on_random_scenes(seed):
+    """Both renderers count each box's pixels alike; only silhouette pixels may differ (the reference also draws
+    back faces, which can add an edge pixel)."""
+    scene, rig = _random_scene(seed), cameras.nuscenes_rig(96, 32)
+    _, fast = R.render_visibility(scene, rig)
+    _, slow = render_reference_visibility(scene, rig)
+    assert fast.shape == slow.shape == (6, 12) and slow.sum() > 500
+    assert (np.abs(fast - slow) <= 8 + 0.05 * slow).all(), (fast, slow)
+    assert np.abs(fast - slow).sum() <= 0.005 * slow.sum()
+    assert ((fast > 0) == (slow > 0))[slow >= 10].all()
 
 
 # --- empty and degenerate scenes ----------------------------------------------------------------------------------
