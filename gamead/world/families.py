@@ -47,8 +47,8 @@ class WorldConfig:
         spawn_probability: per keyframe and entry, the chance that a new vehicle enters (0 for none).
         truck_fraction: share of spawned vehicles that are trucks (longer, wider, taller boxes).
         ego_speed_limit: the ego's maximum speed in m/s (the expert's top target speed).
-        perception_range: agents with |x| and |y| (ego frame) within this many metres get num_points >= 1 and count
-            for the GT future boxes.
+        perception_range: agents with |x| and |y| (ego frame) within this many metres get num_points >= 1 (in camera
+            recordings only those seen: min_visible_pixels) and count for the GT future boxes.
         map_x: (min, max) longitudinal crop of map elements in the ego frame, metres.
         map_y: (min, max) lateral crop of map elements in the ego frame, metres.
         map_piece_length: longest stored map polyline in metres; longer runs are cut into pieces.
@@ -58,6 +58,10 @@ class WorldConfig:
         density: how crowded the streets are (crowd.py): the family's CrowdMix counts are multiplied by it; 0 adds
             no crowd at all (the world of the four highway-env families before issue 15, exactly); 1 is the city
             family's nuScenes-like density.
+        min_visible_pixels: in frames recorded with cameras (World.frames), an agent with fewer pixels than this
+            over all cameras (the renderer's depth-tested id buffer: hidden behind nearer boxes, out of view or not
+            drawn) gets agent_num_points 0, so the camera detector neither learns nor is scored on it; the others
+            keep the LiDAR-points proxy. 4 pixels is a few pixels at the 176 x 64 and 352 x 128 rigs.
     """
 
     family: str
@@ -76,6 +80,7 @@ class WorldConfig:
     lanes: int = 3
     wreck_keyframes: int = 4
     density: float = 0.0
+    min_visible_pixels: int = 4
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -86,6 +91,8 @@ class WorldConfig:
             )
         if not self.density >= 0.0:
             raise ValueError(f"WorldConfig.density: expected >= 0, got {self.density}")
+        if self.min_visible_pixels < 0:
+            raise ValueError(f"WorldConfig.min_visible_pixels: expected >= 0, got {self.min_visible_pixels}")
         if self.episode_keyframes < 1:
             raise ValueError(f"WorldConfig.episode_keyframes: expected >= 1, got {self.episode_keyframes}")
 

@@ -84,7 +84,7 @@ def render_scene(frame: Frame, geom: RoadGeometry, cfg: WorldConfig) -> render.R
                 markings.append(local[a:b])
                 dashed.append(bool(is_dashed))
                 offsets.append(float(arc[a]))  # dashes stay put in the world from keyframe to keyframe
-    keep = (frame.agent_boxes[:, :2] ** 2).sum(-1) <= r2
+    keep = drawn_agents(frame, cfg)
     near = functools.partial(_near_polygons, pose=pose, r2=r2)
     return render.RenderScene(
         road_polygons=polygons + near(geom.parking),
@@ -99,6 +99,11 @@ def render_scene(frame: Frame, geom: RoadGeometry, cfg: WorldConfig) -> render.R
     )
 
 
+def drawn_agents(frame: Frame, cfg: WorldConfig) -> np.ndarray:
+    """(N_agents,) bool: the frame's agents within render_radius of the ego, the boxes of render_scene (in order)."""
+    return (frame.agent_boxes[:, :2] ** 2).sum(-1) <= cfg.render_radius**2
+
+
 def _near_polygons(polygons: Sequence[np.ndarray], pose: np.ndarray, r2: float) -> list[np.ndarray]:
     """The global polygons with a vertex within sqrt(r2) m of the ego, in its frame."""
     local = [geometry.to_frame(p, pose) for p in polygons]
@@ -108,3 +113,14 @@ def _near_polygons(polygons: Sequence[np.ndarray], pose: np.ndarray, r2: float) 
 def render_cameras(frame: Frame, geom: RoadGeometry, cfg: WorldConfig, rig: Sequence[CameraSpec]) -> CameraSet:
     """Render the cameras of `rig` (e.g. cameras.nuscenes_rig) for a frame (render.render)."""
     return render.render(render_scene(frame, geom, cfg), rig)
+
+
+def render_visible(
+    frame: Frame, geom: RoadGeometry, cfg: WorldConfig, rig: Sequence[CameraSpec], depth: bool = False
+) -> tuple[CameraSet, np.ndarray]:
+    """render_cameras (with depth if asked), and (N_agents,) int64 pixels of each frame agent that can be seen, summed
+    over the cameras (render.render_visibility); 0 for agents beyond render_radius (not drawn)."""
+    cams, counts = render.render_visibility(render_scene(frame, geom, cfg), rig, depth)  # counts (V, N_drawn)
+    visible = np.zeros(len(frame.agent_boxes), dtype=np.int64)
+    visible[drawn_agents(frame, cfg)] = counts.sum(0)
+    return cams, visible

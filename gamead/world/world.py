@@ -34,13 +34,18 @@ from gamead.world.labels import Snapshot, build_frame
 from gamead.world.maps import RoadGeometry, road_geometry
 from gamead.world.regulation import install_junction_rules
 from gamead.world.routes import Route, build_route
-from gamead.world.scene import render_cameras
+from gamead.world.scene import render_visible
 from gamead.world.speedups import install_fast_road, install_lane_grid, physics_step
 
 CAR, TRUCK, BARRIER = AGENT_CLASSES.index("car"), AGENT_CLASSES.index("truck"), AGENT_CLASSES.index("barrier")
 CLASS_HEIGHT = {CAR: 1.5, TRUCK: 3.0, BARRIER: 1.0}
 """Box height in metres of the traffic classes (highway-env is 2-D; heights are ours); crowd bodies carry their own
 (crowd.CLASS_SIZE)."""
+
+
+def visible_num_points(num_points: np.ndarray, pixels: np.ndarray, min_pixels: int) -> np.ndarray:
+    """(N,) agent_num_points with 0 where an agent owns fewer than min_pixels rendered pixels (N,), else unchanged."""
+    return np.where(pixels >= min_pixels, num_points, 0).astype(num_points.dtype)
 
 
 class World:
@@ -156,17 +161,25 @@ class World:
         target = he_to_global(self.route.interpolate(np.array([ahead]))[0])
         return command_from_future(geometry.to_frame(target[None], self.ego_pose()))
 
-    def frames(self, scene_id: str, cameras: bool = False, resolution: tuple[int, int] = (352, 128)) -> list[Frame]:
-        """Every recorded keyframe as a labelled Frame (futures from the log, masked past the episode end)."""
+    def frames(
+        self, scene_id: str, cameras: bool = False, resolution: tuple[int, int] = (352, 128), depth: bool = True
+    ) -> list[Frame]:
+        """Every recorded keyframe as a labelled Frame (futures from the log, masked past the episode end).
+
+        With cameras, each frame carries the nuScenes rig rendered at resolution (width, height), with depth unless
+        depth=False, and the agents seen on fewer than config.min_visible_pixels pixels get agent_num_points 0
+        (visible_num_points); without, the frames are labelled only.
+        """
         last = len(self.log) - 1
         out = []
-        rig = None
-        if cameras:
-            rig = nuscenes_rig(*resolution)
+        rig = nuscenes_rig(*resolution) if cameras else None
         for k in range(len(self.log)):
             frame = build_frame(self.log, k, self.geometry, self.config, scene_id, last)
             if rig is not None:
-                frame.cameras = render_cameras(frame, self.geometry, self.config, rig)
+                frame.cameras, pixels = render_visible(frame, self.geometry, self.config, rig, depth)
+                frame.agent_num_points = visible_num_points(
+                    frame.agent_num_points, pixels, self.config.min_visible_pixels
+                )
             out.append(frame.validate())
         return out
 

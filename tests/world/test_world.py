@@ -11,9 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gamead import geometry
-from gamead.types import MAP_POINTS, MOTION_STEPS, PLAN_STEPS, Command, EgoStatusIndex
+from gamead.types import AGENT_CLASSES, MAP_POINTS, MOTION_STEPS, PLAN_STEPS, Command, EgoStatusIndex
 from gamead.world import families, highway, labels, maps
 from gamead.world import world as W
+from gamead.world.cameras import nuscenes_rig
+from gamead.world.scene import render_visible
 
 
 def _snap(t: float, ego_xy, ego_yaw=0.0, ego_v=(0.0, 0.0), agents=()) -> labels.Snapshot:
@@ -330,3 +332,72 @@ def test_wrecks_are_cleared_after_a_while():
         assert wreck in world.road.vehicles
     world._traffic_update()
     assert wreck not in world.road.vehicles and world.ego in world.road.vehicles
+
+
+# --- camera frames: depth, and visibility drives num_points --------------------------------------------------------
+
+BARRIER_CLASS = AGENT_CLASSES.index("barrier")
+# (x, y, length, width, height) in the ego frame (the ego is at the origin, yaw 0): a car beyond render_radius, a
+# 3 m wall 10 m ahead, a car wholly behind it, a car ahead-left that the front cameras see past the wall's end
+SEEN_BY_CAMERAS = {"far": False, "wall": True, "hidden": False, "seen": True}
+PLACED = {"far": (40.0, -3.0, 4.0, 2.0, 1.5), "wall": (10.0, 0.0, 1.0, 8.0, 3.0)}
+PLACED |= {"hidden": (20.0, 0.0, 4.0, 2.0, 1.5), "seen": (15.0, 9.0, 4.0, 2.0, 1.5)}
+
+
+def _placed_world(**overrides) -> W.World:
+    """A World whose log is one hand-made keyframe of PLACED, no road; render_radius 30 m, perception 60 m."""
+    cfg = families.family_config("highway", render_radius=30.0, perception_range=60.0, **overrides)
+    world = W.World(cfg)
+    rows = np.array(list(PLACED.values()))  # (N, 5)
+    n = len(rows)
+    world.log = [
+        labels.Snapshot(
+            time=0.0,
+            ego=np.zeros(5),
+            crashed=False,
+            track_id=np.arange(n, dtype=np.int64),
+            agent_class=np.where(np.array(list(PLACED)) == "wall", BARRIER_CLASS, 0).astype(np.int64),
+            agent_pose=np.concatenate([rows[:, :2], np.zeros((n, 1))], 1),
+            agent_velocity=np.zeros((n, 2)),
+            agent_size=rows[:, 2:],
+        )
+    ]
+    world.geometry = EMPTY_GEOM
+    return world
+
+
+def test_camera_frames_give_unseen_agents_no_points_and_keep_the_rest():
+    world = _placed_world()
+    [plain] = world.frames("placed")
+    [cams] = world.frames("placed", cameras=True, resolution=(96, 32))
+    assert plain.cameras is None and (plain.agent_num_points > 0).all()  # the LiDAR proxy counts every one
+    want = np.where(list(SEEN_BY_CAMERAS.values()), plain.agent_num_points, 0)
+    np.testing.assert_array_equal(cams.agent_num_points, want)
+    assert cams.agent_num_points.dtype == np.int64
+    for name, value in plain.array_fields().items():  # nothing else changes
+        if name != "agent_num_points":
+            np.testing.assert_array_equal(getattr(cams, name), value, err_msg=name)
+    _, pixels = render_visible(cams, world.geometry, world.config, nuscenes_rig(96, 32))
+    assert pixels[list(PLACED).index("seen")] >= world.config.min_visible_pixels
+    assert pixels[list(PLACED).index("hidden")] == pixels[list(PLACED).index("far")] == 0
+
+
+def test_min_visible_pixels_sets_the_threshold():
+    [everyone] = _placed_world(min_visible_pixels=0).frames("placed", cameras=True, resolution=(96, 32))
+    assert (everyone.agent_num_points > 0).all()  # 0 pixels suffice: the proxy is kept
+    [nobody] = _placed_world(min_visible_pixels=10**6).frames("placed", cameras=True, resolution=(96, 32))
+    assert (nobody.agent_num_points == 0).all()
+    with pytest.raises(ValueError, match=r"WorldConfig\.min_visible_pixels"):
+        families.family_config("highway", min_visible_pixels=-1)
+    np.testing.assert_array_equal(W.visible_num_points(np.array([5, 7, 9]), np.array([3, 4, 0]), 4), [0, 7, 0])
+
+
+def test_camera_frames_carry_depth_unless_asked_not_to():
+    world = _placed_world()
+    [with_depth] = world.frames("placed", cameras=True, resolution=(48, 16))
+    depth = with_depth.cameras.depth
+    assert depth.shape == (6, 16, 48) and depth.dtype == np.float32
+    assert (depth[:, :8] == 0).any() and depth.max() > 9.0  # sky above the horizon; the wall and the ground below
+    [without] = world.frames("placed", cameras=True, resolution=(48, 16), depth=False)
+    assert without.cameras.depth is None
+    np.testing.assert_array_equal(without.cameras.images, with_depth.cameras.images)
