@@ -25,8 +25,9 @@ import dataclasses
 
 import torch
 
-from gamead.config import ExperimentConfig, LossConfig
+from gamead.config import CameraConfig, ExperimentConfig, LossConfig
 from gamead.outputs import LayerPrediction, Outputs, PerceptionOutput, PlannerOutput
+from gamead.perception.dense_heads import aux2d_loss, centre_targets, depth_loss
 from gamead.perception.detection_loss import DetectionTargets, detection_loss, sigmoid_focal_loss
 from gamead.perception.online_map import MapTargets, map_loss
 from gamead.planning.motion_planner import NUM_COMMANDS
@@ -34,8 +35,11 @@ from gamead.types import Batch
 
 PLANNER_TERMS = ("motion_cls", "motion_reg", "plan_cls", "plan_reg", "ego_status", "spa_anchor")
 """The planner's loss terms (LossTerms fields)."""
-PERCEPTION_TERMS = ("det_cls", "det_box", "det_centerness", "det_yawness", "map_cls", "map_reg")
-"""Camera perception's loss terms (LossTerms fields)."""
+PERCEPTION_TERMS = (
+    "det_cls", "det_box", "det_centerness", "det_yawness", "map_cls", "map_reg", "depth", "aux_heatmap",
+    "aux_offset", "aux_depth",
+)  # fmt: skip
+"""Camera perception's loss terms (LossTerms fields); the last four only with the dense heads on."""
 
 
 @dataclasses.dataclass
@@ -46,6 +50,8 @@ class LossTerms:
         det_cls, det_box, det_centerness, det_yawness: detection head, summed over decoder layers and weighted by
             camera.detection.loss (its term weights and its `weight`; None without perception outputs).
         map_cls, map_reg: online map head, weighted by camera.map.loss (None without perception outputs).
+        depth: the dense depth branch's L1 (camera.dense_depth; None when it is off or the batch has no depth map).
+        aux_heatmap, aux_offset, aux_depth: the 2D auxiliary head's terms (camera.aux2d; None when it is off).
         motion_cls, motion_reg, plan_cls, plan_reg, ego_status: the planner's final-layer weighted terms (None
             without a planner: camera training stage 1).
         spa_anchor: SPA's refined-anchor regression (None when SPA is off).
@@ -59,6 +65,10 @@ class LossTerms:
     det_yawness: torch.Tensor | None = None
     map_cls: torch.Tensor | None = None
     map_reg: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
+    aux_heatmap: torch.Tensor | None = None
+    aux_offset: torch.Tensor | None = None
+    aux_depth: torch.Tensor | None = None
     motion_cls: torch.Tensor | None = None
     motion_reg: torch.Tensor | None = None
     plan_cls: torch.Tensor | None = None
@@ -247,12 +257,35 @@ def perception_losses(
         "det_cls": det.cls, "det_box": det.box, "det_centerness": det.centerness, "det_yawness": det.yawness,
         "map_cls": mp.cls, "map_reg": mp.reg,
     }  # fmt: skip
+    terms.update(dense_losses(perception, batch, targets, cam))
     if perception.agent_query is None:
         return terms, batch
     num_queries = perception.detection.feature.shape[1]
     future, future_mask, agent_mask = matched_motion_targets(matching, batch, num_queries, perception.agent_query)
     matched = dataclasses.replace(batch, agent_future=future, agent_future_mask=future_mask, agent_mask=agent_mask)
     return terms, matched
+
+
+def dense_losses(
+    perception: PerceptionOutput, batch: Batch, targets: DetectionTargets, cam: CameraConfig
+) -> dict[str, torch.Tensor]:
+    """The dense heads' terms (perception/dense_heads.py) for the maps the outputs hold: the depth branch's where the
+    batch has a depth map, the 2D head's against the detection targets projected into each camera."""
+    terms: dict[str, torch.Tensor] = {}
+    strides = perception.features.strides
+    if perception.depth is not None and cam.dense_depth is not None and batch.depth is not None:
+        terms["depth"] = depth_loss(perception.depth, batch.depth, strides, cam.dense_depth)
+    aux = perception.aux2d
+    if aux is not None and cam.aux2d is not None:
+        if batch.lidar2img is None or batch.intrinsics is None or batch.images is None:
+            raise ValueError("dense_losses: the 2D head's targets need batch.images, lidar2img and intrinsics")
+        centres = centre_targets(
+            targets.anchor, targets.label, targets.mask, batch.lidar2img.float(), batch.intrinsics.float(),
+            tuple(batch.images.shape[-2:]), tuple(aux.heatmap.shape[-2:]), aux.stride, aux.heatmap.shape[2],
+            cam.aux2d,
+        )  # fmt: skip
+        terms.update(aux2d_loss(aux, centres, cam.aux2d))
+    return terms
 
 
 def compute_losses(out: Outputs, batch: Batch, cfg: ExperimentConfig) -> LossTerms:

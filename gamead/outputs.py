@@ -367,6 +367,23 @@ class InstanceMemory:
 
 
 @dataclasses.dataclass
+class Aux2DOutput:
+    """The 2D head's maps on one FPN level.
+
+    Attributes:
+        heatmap: (B, V, K, h, w) class logits of "a target's centre projects into this cell".
+        offset: (B, V, 2, h, w) sub-cell position of that centre (x, y, cells, from the cell centre).
+        log_depth: (B, V, h, w) log of its depth along the camera axis (metres), focal-scaled.
+        stride: pixels per cell.
+    """
+
+    heatmap: torch.Tensor
+    offset: torch.Tensor
+    log_depth: torch.Tensor
+    stride: int
+
+
+@dataclasses.dataclass
 class PerceptionOutput:
     """What camera perception returns for one frame besides the planner's tokens.
 
@@ -376,12 +393,17 @@ class PerceptionOutput:
         features: the FPN features (levels (B, V, C, H_l, W_l)).
         agent_query: (B, N) int64 index of the detection query behind each agent token; None when no tokens are
             built (a perception-only model).
+        depth: the dense depth branch's maps, (B, V, H_l, W_l) metres per FPN level, finest first (training with
+            camera.dense_depth on; else None).
+        aux2d: the 2D auxiliary head's maps (training with camera.aux2d on, or whenever it seeds queries; else None).
     """
 
     detection: HeadOutput
     map: HeadOutput
     features: ImageFeatures
     agent_query: torch.Tensor | None = None
+    depth: list[torch.Tensor] | None = None
+    aux2d: Aux2DOutput | None = None
 
 
 @dataclasses.dataclass

@@ -365,6 +365,8 @@ class Batch:
         map_polylines (B, K, 20, 2); map_class (B, K); map_mask (B, K) real elements.
         images: optional (B, V, 3, H, W) float32 in [0, 1]; intrinsics (B, V, 3, 3); sensor2ego (B, V, 4, 4);
             lidar2img (B, V, 4, 4).
+        depth: optional (B, V, H, W) float32 metric depth along each camera's z axis, 0 where unknown (sky, or a
+            store without depth); present when every frame's cameras carry depth (the dense depth branch's target).
     """
 
     scene_id: list[str]
@@ -396,6 +398,7 @@ class Batch:
     intrinsics: torch.Tensor | None = None
     sensor2ego: torch.Tensor | None = None
     lidar2img: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -499,6 +502,8 @@ def collate(frames: Sequence[Frame], is_first: Sequence[bool] | None = None) -> 
         batch.intrinsics = f32(np.stack([c.intrinsics for c in cams]))  # (B, V, 3, 3)
         batch.sensor2ego = f32(np.stack([c.sensor2ego for c in cams]))  # (B, V, 4, 4)
         batch.lidar2img = f32(np.stack([c.lidar2img() for c in cams]))  # (B, V, 4, 4)
+        if all(c.depth is not None for c in cams):
+            batch.depth = f32(np.stack([c.depth for c in cams]))  # (B, V, H, W)
     elif any(c is not None for c in cams):
         raise ValidationError("collate: some frames have cameras and some do not; a batch must be all or none")
     return batch

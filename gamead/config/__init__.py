@@ -27,9 +27,12 @@ JSON (`to_dict` / `from_dict`); migration.py reads the flat layout saved before 
 """
 
 from gamead.config.camera import (
+    REFERENCE_MATCH_WEIGHTS,
+    Aux2DConfig,
     BackboneConfig,
     CameraConfig,
     DecoderConfig,
+    DepthConfig,
     DetectionConfig,
     DetectionLossConfig,
     InstanceBankConfig,
@@ -43,9 +46,12 @@ from gamead.config.presets import PRESETS, get_config, paper_camera, paper_objec
 
 __all__ = [
     "PRESETS",
+    "REFERENCE_MATCH_WEIGHTS",
+    "Aux2DConfig",
     "BackboneConfig",
     "CameraConfig",
     "DecoderConfig",
+    "DepthConfig",
     "DetectionConfig",
     "DetectionLossConfig",
     "ExperimentConfig",

@@ -102,6 +102,10 @@ class InstanceBankConfig:
         max_gap: seconds; a longer (or non-positive) gap since the memory resets that batch slot.
         default_dt: seconds used as the frame interval when a slot has no memory (velocity refinement).
         track_threshold: confidence at which an instance without a track id gets a new one.
+        memory_threshold: a remembered instance takes part in the next frame (temporal attention, the merge after
+            the first layer) only when its remembered confidence reaches this; below it, the current frame's own
+            instance keeps the slot. 0 carries the top Q_t whatever their confidence (Sparse4D). A bank of
+            from-scratch detections all scoring ~0.05 otherwise hands 50 ghosts to every frame.
     """
 
     num_queries: int = 900
@@ -110,12 +114,19 @@ class InstanceBankConfig:
     max_gap: float = 2.0
     default_dt: float = 0.5
     track_threshold: float = 0.25
+    memory_threshold: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.num_temporal <= self.num_queries:
             raise ValueError(
                 f"InstanceBankConfig: num_temporal {self.num_temporal} must be in [0, num_queries={self.num_queries}]"
             )
+        if not 0.0 <= self.memory_threshold <= 1.0:
+            raise ValueError(f"InstanceBankConfig.memory_threshold: expected 0..1, got {self.memory_threshold}")
+
+
+REFERENCE_MATCH_WEIGHTS = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+"""Sparse4D's Hungarian box-cost weights per anchor column (x, y, z, log w, l, h, sin, cos, vx, vy, vz)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +143,9 @@ class DetectionLossConfig:
         focal_gamma: focal loss gamma.
         match_cls: classification cost weight in the Hungarian matching.
         match_box: L1 box cost weight in the matching.
+        match_code_weights: per-column weights of the matching's L1 box cost; None = `code_weights` (the loss's).
+            Sparse4D / SparseDrive match on position and size only: (2, 2, 2, 0.5, 0.5, 0.5, 0, 0, 0, 0, 0)
+            (REFERENCE_MATCH_WEIGHTS).
         weight: factor on every detection term (the head's share of the total loss).
         min_points: GT boxes with fewer LiDAR points (Frame.agent_num_points; the world's visibility proxy) are
             not targets: nuScenes practice trains on boxes with at least one point.
@@ -149,6 +163,7 @@ class DetectionLossConfig:
     focal_gamma: float = 2.0
     match_cls: float = 2.0
     match_box: float = 0.25
+    match_code_weights: tuple[float, ...] | None = None
     weight: float = 1.0
     min_points: int = 1
     target_range: float = 50.0
@@ -156,6 +171,11 @@ class DetectionLossConfig:
     def __post_init__(self) -> None:
         if len(self.code_weights) != 11:
             raise ValueError(f"DetectionLossConfig.code_weights: expected 11 values, got {len(self.code_weights)}")
+        if self.match_code_weights is not None and len(self.match_code_weights) != 11:
+            raise ValueError(
+                "DetectionLossConfig.match_code_weights: expected 11 values or null, got "
+                f"{len(self.match_code_weights)}"
+            )
         if self.min_points < 0:
             raise ValueError(f"DetectionLossConfig.min_points: expected >= 0, got {self.min_points}")
         if not self.target_range > 0:
@@ -239,6 +259,67 @@ class MapConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DepthConfig:
+    """SparseDrive's dense depth branch (perception/dense_heads.py DenseDepthHead; training only): a 1 x 1 conv per
+    FPN level predicts log depth, scaled by focal / equal_focal so one network serves every lens, with an L1 loss
+    against the batch's depth map (the world's rendered depth; LiDAR points projected into the image elsewhere)
+    sampled at each level's cell centres.
+
+    Attributes:
+        num_levels: the finest FPN levels that predict depth (SparseDrive: 3).
+        weight: the loss's weight (SparseDrive: 0.2).
+        equal_focal: focal length (px) at which the predicted depth is taken as it is.
+        max_depth: metres; deeper (and unknown, 0) target pixels are left out.
+    """
+
+    num_levels: int = 3
+    weight: float = 0.2
+    equal_focal: float = 100.0
+    max_depth: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.num_levels < 1:
+            raise ValueError(f"DepthConfig.num_levels: expected >= 1, got {self.num_levels}")
+        if not self.max_depth > 0 or not self.equal_focal > 0:
+            raise ValueError("DepthConfig: max_depth and equal_focal must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class Aux2DConfig:
+    """A 2D auxiliary head per camera (perception/dense_heads.py Aux2DHead), as StreamPETR / Far3D use to speed up
+    convergence of a sparse detector: on one FPN level, a per-class heatmap of the detection targets' projected
+    centres (CenterNet's Gaussian focal loss), the sub-cell offset of each centre and its log depth along the
+    camera axis (exact from the GT box, so the flat world's ground geometry needs no shortcut). Training only, unless
+    `num_seeds` > 0: then the heatmap's peaks, lifted to 3D with the predicted depth, replace that many learned
+    detection anchors in every frame (training and inference).
+
+    Attributes:
+        level: index into the FPN levels (1 = stride 8 with out_stages 1..4).
+        heatmap_weight: weight of the heatmap focal loss (per GT centre).
+        offset_weight: weight of the L1 offset loss (cells).
+        depth_weight: weight of the L1 log-depth loss.
+        sigma_scale: a centre's Gaussian sigma, in cells, is this times the smaller side of the box's projected
+            extent (floored at min_sigma).
+        min_sigma: cells.
+        num_seeds: detection queries seeded from heatmap peaks per frame (0 = none); must be < the queries.
+    """
+
+    level: int = 1
+    heatmap_weight: float = 1.0
+    offset_weight: float = 1.0
+    depth_weight: float = 1.0
+    sigma_scale: float = 1.0 / 6.0
+    min_sigma: float = 0.5
+    num_seeds: int = 0
+
+    def __post_init__(self) -> None:
+        if self.level < 0:
+            raise ValueError(f"Aux2DConfig.level: expected >= 0, got {self.level}")
+        if self.num_seeds < 0 or not self.min_sigma > 0:
+            raise ValueError("Aux2DConfig: num_seeds must be >= 0 and min_sigma > 0")
+
+
+@dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """Camera mode: images -> perception -> the planner's tokens (perception/sparse_perception.py). Ignored in object
     mode.
@@ -255,6 +336,8 @@ class CameraConfig:
         decoder: the layer stack of both heads.
         detection: the detection head.
         map: the online map head.
+        dense_depth: the dense depth branch (training only), None for off.
+        aux2d: the 2D auxiliary head (and query seeding), None for off.
     """
 
     embed_dim: int = 64
@@ -267,8 +350,17 @@ class CameraConfig:
     decoder: DecoderConfig = DecoderConfig()
     detection: DetectionConfig = DetectionConfig()
     map: MapConfig = MapConfig()
+    dense_depth: DepthConfig | None = None
+    aux2d: Aux2DConfig | None = None
 
     def __post_init__(self) -> None:
+        levels = len(self.backbone.out_stages)
+        if self.dense_depth is not None and self.dense_depth.num_levels > levels:
+            raise ValueError(f"config.camera.dense_depth.num_levels: expected <= the {levels} FPN levels")
+        if self.aux2d is not None and self.aux2d.level >= levels:
+            raise ValueError(f"config.camera.aux2d.level: expected < the {levels} FPN levels, got {self.aux2d.level}")
+        if self.aux2d is not None and self.aux2d.num_seeds >= self.detection.bank.num_queries:
+            raise ValueError("config.camera.aux2d.num_seeds: expected fewer than detection.bank.num_queries")
         if self.stage not in (1, 2):
             raise ValueError(f"config.camera.stage: expected 1 (perception) or 2 (end to end), got {self.stage}")
         if self.decoder.num_layers < 2:

@@ -286,7 +286,7 @@ def _field_value(hint: Any, value: Any, where: str, default: Any) -> Any:
             raise ValueError(f"{where}: expected {expected}, got {type(value).__name__}")
         kind = configs[0]
         return _from_dict(kind, value, where, default if isinstance(default, kind) else None)
-    if typing.get_origin(hint) is tuple and isinstance(value, list):
+    if any(typing.get_origin(arm) is tuple for arm in arms) and isinstance(value, list):
         return tuple(value)
     return value
 

@@ -2,8 +2,8 @@
 
 Presets: `tiny-object` (CPU, trains in minutes), `small-object` (3 planner layers, C = 128: the issue-12 study),
 `paper-object` (SparseDrive-S scale head, object input),
-`tiny-camera` (CPU camera mode) and `paper-camera` (SparseDrive-S sizes). Others add presets with
-`PRESETS[name] = factory`.
+`tiny-camera` (CPU camera mode, the suite's), `small-camera` (the CPU camera recipe at 352 x 128 that is meant to
+see: issue 30) and `paper-camera` (SparseDrive-S sizes). Others add presets with `PRESETS[name] = factory`.
 """
 
 from __future__ import annotations
@@ -15,10 +15,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gamead.config.camera import (
+    REFERENCE_MATCH_WEIGHTS,
+    Aux2DConfig,
     BackboneConfig,
     CameraConfig,
     DecoderConfig,
+    DepthConfig,
     DetectionConfig,
+    DetectionLossConfig,
     InstanceBankConfig,
     MapConfig,
 )
@@ -65,6 +69,35 @@ def tiny_camera() -> ExperimentConfig:
     )
 
 
+WORLD_TARGET_RANGE = 30.0
+"""Metres: detection targets of the world-sized camera presets (a car at 50 m is 3.8 px tall at 176 x 64; the
+evaluation counts boxes within 30 m). paper-camera keeps SparseDrive's 50 m for nuScenes."""
+
+
+def small_camera() -> ExperimentConfig:
+    """The CPU camera recipe that is meant to see (issue 30): 352 x 128 input, ResNet-18, FPN 64, 3 decoder layers,
+    200 detection / 30 map queries; detection targets within 30 m, SparseDrive's dense depth branch, the 2D centre
+    head seeding 50 queries, a temporal memory that carries only instances scoring >= 0.2, Sparse4D's matching
+    weights, a cosine floor at 1e-3 of the peak."""
+    return ExperimentConfig(
+        name="small-camera",
+        mode="camera",
+        camera=CameraConfig(
+            image_height=128, image_width=352,
+            decoder=DecoderConfig(num_layers=3),
+            detection=DetectionConfig(
+                bank=InstanceBankConfig(num_queries=200, num_temporal=100, memory_threshold=0.2),
+                loss=DetectionLossConfig(target_range=WORLD_TARGET_RANGE, match_code_weights=REFERENCE_MATCH_WEIGHTS),
+            ),
+            map=MapConfig(bank=InstanceBankConfig(num_queries=30, num_temporal=10)),
+            dense_depth=DepthConfig(),
+            aux2d=Aux2DConfig(num_seeds=50),
+        ),
+        train=TrainConfig(steps=20000, batch_size=2, lr=3e-4, warmup_steps=200, min_lr_ratio=1e-3,
+                          checkpoint_every=250, log_every=25),
+    )  # fmt: skip
+
+
 def paper_camera() -> ExperimentConfig:
     """SparseDrive-S sizes: ResNet-50, 256x704, FPN 256, 900 / 100 queries, 6 layers; 3-layer C = 256 planner."""
     width = 256
@@ -91,6 +124,7 @@ PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "small-object": small_object,
     "paper-object": paper_object,
     "tiny-camera": tiny_camera,
+    "small-camera": small_camera,
     "paper-camera": paper_camera,
 }
 """Named presets."""

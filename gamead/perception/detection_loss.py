@@ -85,8 +85,9 @@ def hungarian(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def match_boxes(
     pred: DecoderPrediction, targets: DetectionTargets, cfg: DetectionLossConfig
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Hungarian matching per batch element: focal class cost + weighted L1 box cost. Returns [(q_idx, gt_idx)]."""
-    weights = pred.anchor.new_tensor(cfg.code_weights)
+    """Hungarian matching per batch element: focal class cost + weighted L1 box cost (cfg.match_code_weights, else
+    the loss's code_weights). Returns [(q_idx, gt_idx)]."""
+    weights = pred.anchor.new_tensor(cfg.code_weights if cfg.match_code_weights is None else cfg.match_code_weights)
     out = []
     for b in range(pred.anchor.shape[0]):
         gt = targets.mask[b].nonzero().squeeze(1)

@@ -130,6 +130,8 @@ class BankQueries:
         has_memory: (B,) bool, the slot's memory is usable (not first, gap within max_gap).
         dt: (B,) seconds since the memory (default_dt where there is none).
         next_track_id: (B,) int64.
+        temporal_valid: (B, Q_t) bool, the remembered instance is carried: its slot has memory and its confidence
+            reaches the bank's memory_threshold (None: every instance of a slot with memory).
     """
 
     feature: torch.Tensor
@@ -141,10 +143,13 @@ class BankQueries:
     has_memory: torch.Tensor
     dt: torch.Tensor
     next_track_id: torch.Tensor
+    temporal_valid: torch.Tensor | None = None
 
     @property
     def temporal_mask(self) -> torch.Tensor:
         """(B, Q_t) bool: which remembered instances may be attended to / merged."""
+        if self.temporal_valid is not None:
+            return self.temporal_valid
         return self.has_memory[:, None].expand_as(self.temporal_confidence)
 
 
@@ -218,7 +223,7 @@ class InstanceBank(nn.Module):
         dt = torch.where(has, gap, torch.full_like(gap, cfg.default_dt))
         motion = relative_pose(memory.ego_pose.to(feature.dtype), ego_pose.to(feature.dtype))  # (B, 3)
         warped = self.warp(memory.anchor, motion, torch.where(has, gap, torch.zeros_like(gap)))
-        keep = has[:, None]
+        keep = has[:, None] & (memory.confidence >= cfg.memory_threshold)  # (B, Q_t)
         return BankQueries(
             feature=feature,
             anchor=anchor,
@@ -229,6 +234,7 @@ class InstanceBank(nn.Module):
             has_memory=has,
             dt=dt,
             next_track_id=torch.where(first, torch.zeros_like(memory.next_track_id), memory.next_track_id),
+            temporal_valid=keep,
         )
 
     def merge(
@@ -236,13 +242,14 @@ class InstanceBank(nn.Module):
     ) -> MergedInstances:
         """After the first layer: keep the top Q - Q_t current instances and append the remembered Q_t ones.
 
-        Slots without memory keep all Q current instances (sorted by confidence). feature (B, Q, C), anchor
-        (B, Q, D), confidence (B, Q).
+        Slots without memory keep all Q current instances (sorted by confidence), and so does each remembered slot
+        below the memory threshold (BankQueries.temporal_mask). feature (B, Q, C), anchor (B, Q, D), confidence
+        (B, Q).
         """
         q, qt = feature.shape[1], self.config.num_temporal
         order = confidence.detach().argsort(1, descending=True)  # (B, Q)
         feature, anchor = _gather(feature, order), _gather(anchor, order)  # (B, Q, C), (B, Q, D)
-        keep = queries.has_memory[:, None]  # (B, 1)
+        keep = queries.temporal_mask  # (B, Q_t)
         new_ids = torch.full(feature.shape[:2], -1, dtype=torch.long, device=feature.device)
         tail = slice(q - qt, q)
         merged_feature = torch.cat(

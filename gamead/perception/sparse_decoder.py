@@ -195,10 +195,18 @@ class SparseDecoder(nn.Module):
         self.norm_ffn = nn.ModuleList(nn.LayerNorm(c) for _ in range(n))
         self.refine = nn.ModuleList(refine() for _ in range(n))
 
-    def begin(self, ctx: FrameContext, memory: InstanceMemory | None) -> DecoderState:
-        """The state before layer 0: the bank's anchors and zero features, and the warped memory (None: no memory)."""
+    def begin(
+        self, ctx: FrameContext, memory: InstanceMemory | None, seeds: torch.Tensor | None = None
+    ) -> DecoderState:
+        """The state before layer 0: the bank's anchors and zero features, and the warped memory (None: no memory).
+
+        seeds (B, S, D), detached, replace the last S learned anchors for this frame (queries started near objects
+        found in the images: dense_heads.lift_peaks)."""
         memory = memory if self.config.temporal else None
         queries = self.bank.get(ctx.timestamp, ctx.ego_pose, ctx.is_first, memory)
+        if seeds is not None and seeds.shape[1] > 0:
+            learned = queries.anchor[:, : queries.anchor.shape[1] - seeds.shape[1]]
+            queries = dataclasses.replace(queries, anchor=torch.cat([learned, seeds.detach().to(learned.dtype)], 1))
         b, q = queries.feature.shape[:2]
         return DecoderState(
             feature=queries.feature,

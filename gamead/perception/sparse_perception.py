@@ -19,8 +19,10 @@ section 1 "Training"): stage 1 builds the model without a planner and the encode
 (gamead/checkpoint.py `initialise_weights`), with the backbone on a lower learning rate (`parameter_groups`).
 
 Settings: `gamead.config.CameraConfig`, one config per component (backbone, decoder, detection, map) that each
-component takes as it is, with C = `CameraConfig.embed_dim`; RTA's is `ModulesConfig.rta`. Auxiliary dense depth is
-not implemented (the reference makes it optional).
+component takes as it is, with C = `CameraConfig.embed_dim`; RTA's is `ModulesConfig.rta`. The dense auxiliary heads
+(dense_heads.py: SparseDrive's depth branch, a 2D centre head that can also seed detection queries) are
+`CameraConfig.dense_depth` and `CameraConfig.aux2d`, each None for off; they run in training (the 2D head also at
+inference when it seeds) and their maps go out in `PerceptionOutput.depth` / `.aux2d` for the losses.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ import torch
 from torch import nn
 
 from gamead.config import CameraConfig, ExperimentConfig, RTAConfig
-from gamead.outputs import HeadOutput, ImageFeatures, ObjectTokens, PerceptionMemory, PerceptionOutput
+from gamead.outputs import Aux2DOutput, HeadOutput, ImageFeatures, ObjectTokens, PerceptionMemory, PerceptionOutput
 from gamead.perception.backbone import ImageEncoder, load_backbone_weights
 from gamead.perception.deformable import FeatureTable
+from gamead.perception.dense_heads import Aux2DHead, DenseDepthHead, lift_peaks
 from gamead.perception.detection import DetectionHead, QualityIndex, random_box_anchors
 from gamead.perception.instance_bank import AnchorIndex, anchor_size, anchor_yaw, boxes_to_anchor
 from gamead.perception.online_map import MapHead, random_polyline_anchors
@@ -122,6 +125,8 @@ class SparsePerception(nn.Module):
         self.detection = DetectionHead(det, cfg.decoder, c, levels, detection_anchors(anchors, det.bank.num_queries))
         self.online_map = MapHead(mp, cfg.decoder, c, levels, map_anchors(anchors, mp.bank.num_queries))
         self.rta = None if rta is None else build_rta(rta, c, cfg.decoder.num_heads)
+        self.depth_head = None if cfg.dense_depth is None else DenseDepthHead(cfg.dense_depth, c)
+        self.aux2d = None if cfg.aux2d is None else Aux2DHead(cfg.aux2d, c, det.num_classes)
         self.agent_proj = _token_proj(c, token_dim)
         self.map_proj = _token_proj(c, token_dim)
         self.ego_proj = _token_proj(c, token_dim)
@@ -135,12 +140,29 @@ class SparsePerception(nn.Module):
         features = self.image_encoder(batch.images)
         table = FeatureTable.from_levels(features.levels, groups=self.cfg.decoder.num_groups)  # as both heads group
         ctx = FrameContext.from_batch(batch, table)
-        heads = run_anchored_heads(self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map)
+        aux2d, seeds = self._aux2d(features, batch)
+        heads = run_anchored_heads(
+            self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map, detection_seeds=seeds
+        )
         tokens, agent_query = None, None
         if self.planner_tokens:
             tokens, agent_query = self._tokens(heads.detection, heads.map, self._ego_feature(features))
-        out = PerceptionOutput(heads.detection, heads.map, features, agent_query)
+        depth = None
+        if self.depth_head is not None and self.training:
+            depth = self.depth_head(features, batch.intrinsics)
+        out = PerceptionOutput(heads.detection, heads.map, features, agent_query, depth=depth, aux2d=aux2d)
         return tokens, out, PerceptionMemory(heads.detection_memory, heads.map_memory)
+
+    def _aux2d(self, features: ImageFeatures, batch: Batch) -> tuple[Aux2DOutput | None, torch.Tensor | None]:
+        """The 2D head's maps (training, or when seeding) and the seed anchors (B, S, 11) lifted from its peaks."""
+        cfg = self.cfg.aux2d
+        if self.aux2d is None or cfg is None or not (self.training or cfg.num_seeds > 0):
+            return None, None
+        out = self.aux2d(features, batch.intrinsics)
+        seeds = None
+        if cfg.num_seeds > 0:
+            seeds = lift_peaks(out, batch.lidar2img.float(), cfg.num_seeds, DEFAULT_BOX_SIZE)
+        return out, seeds
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
         """AdamW groups: everything but the ResNet trunk (FPN included) at lr first (so the loop's logged lr is

@@ -180,12 +180,14 @@ def run_anchored_heads(
     ctx: FrameContext,
     detection_memory: InstanceMemory | None = None,
     map_memory: InstanceMemory | None = None,
+    detection_seeds: torch.Tensor | None = None,
 ) -> AnchoredPerception:
     """Run the detection and map heads (each with a `.decoder: SparseDecoder`) layer by layer with RTA between them.
 
     rta None gives SparseDrive's parallel heads. A TopologyAnchoring gates detection layer i by map layer i. The
     bidirectional variant also gates map layer i by detection layer i - 1 (nothing at layer 0), so that each
-    direction reads features that already exist.
+    direction reads features that already exist. detection_seeds (B, S, 11) replace the detection head's last S
+    learned anchors (SparseDecoder.begin).
     """
     det, mp = _decoder(detection, "detection"), _decoder(online_map, "online_map")
     if det.config.num_layers != mp.config.num_layers:
@@ -193,7 +195,7 @@ def run_anchored_heads(
             f"run_anchored_heads: the heads need the same number of layers, got {det.config.num_layers} (detection) "
             f"and {mp.config.num_layers} (map)"
         )
-    d, m = det.begin(ctx, detection_memory), mp.begin(ctx, map_memory)
+    d, m = det.begin(ctx, detection_memory, detection_seeds), mp.begin(ctx, map_memory)
     for i in range(det.config.num_layers):
         map_gate = None
         if isinstance(rta, BidirectionalTopologyAnchoring) and i > 0:
