@@ -299,6 +299,7 @@ def _add_record(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="dataset root directory")
     p.add_argument("--cameras", action="store_true", help="render the 6-camera nuScenes rig into every frame")
     p.add_argument("--resolution", type=int, nargs=2, default=[352, 128], metavar=("W", "H"))
+    p.add_argument("--no-depth", action="store_true", help="with --cameras: store no depth maps (stored by default)")
     p.add_argument("--workers", type=int, default=1, help="processes recording scenes in parallel")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keyframes", type=int, default=None, help="episode length in keyframes (default 40 = 20 s)")
@@ -319,6 +320,7 @@ def _run_record(args: argparse.Namespace) -> int:
         seed=args.seed,
         resolution=tuple(args.resolution),
         world_overrides=overrides,
+        depth=not args.no_depth,
     )
     print(f"recorded {len(result['recorded'])} scenes, {len(result['skipped'])} already complete, in {args.out}")
     print(expert.format_stats(result["stats"]))

@@ -5,10 +5,13 @@ each scene go to `<out>/expert_log/<scene id>.json` right after the scene itself
 without redoing finished scenes (store.scene_complete) and still reports statistics over all of them.
 
 Reruns never mix parameters: each scene's scene.json carries the parameters that produced it ("generation": family,
-index, seed, world seed, cameras, resolution, world overrides). A rerun into the same `out` first checks every scene
-already there against what it would record for it and refuses, naming the flags that differ, instead of skipping
-scenes made otherwise. So every scene of a store shares seed, cameras, resolution and world overrides, and
-dataset.json states them with the families present.
+index, seed, world seed, cameras, resolution, depth, world overrides). A rerun into the same `out` first checks every
+scene already there against what it would record for it and refuses, naming the flags that differ, instead of
+skipping scenes made otherwise. So every scene of a store shares seed, cameras, resolution, depth and world overrides,
+and dataset.json states them with the families present.
+
+Camera recordings store each frame's depth maps by default (`--no-depth` leaves them out) and mark the agents the
+cameras cannot see with num_points 0 (World.frames).
 """
 
 from __future__ import annotations
@@ -21,10 +24,10 @@ from pathlib import Path
 
 from gamead import io
 from gamead.data import store
+from gamead.workers import worker_pool
 from gamead.world import expert as expert_lib
 from gamead.world.families import FAMILIES, WorldConfig, family_config
 from gamead.world.world import World
-from gamead.workers import worker_pool
 
 EXPERT_LOG = "expert_log"
 """Sub-directory of the output holding one expert-statistics JSON per recorded scene."""
@@ -41,6 +44,7 @@ class SceneJob:
         out: dataset root.
         cameras: render the nuScenes rig into every frame.
         resolution: (width, height) of the rendered images.
+        depth: with cameras, also store each frame's (V, H, W) depth maps (metres, 0 for sky).
         world_overrides: WorldConfig fields to replace (e.g. episode_keyframes, traffic), as (name, value) pairs.
     """
 
@@ -51,6 +55,7 @@ class SceneJob:
     cameras: bool = False
     resolution: tuple[int, int] = (352, 128)
     world_overrides: tuple[tuple[str, object], ...] = ()
+    depth: bool = True
 
     @property
     def scene_id(self) -> str:
@@ -59,8 +64,9 @@ class SceneJob:
     def generation(self) -> dict:
         """The parameters that determine this scene, as stored in its scene.json (JSON types).
 
-        resolution is null without cameras (it changes nothing then); world_overrides keeps only the fields that
-        differ from the family's defaults, so `--keyframes 40` and no `--keyframes` describe the same scenes.
+        resolution and depth are null without cameras (they change nothing then); world_overrides keeps only the
+        fields that differ from the family's defaults, so `--keyframes 40` and no `--keyframes` describe the same
+        scenes.
         """
         return {
             "family": self.family,
@@ -69,6 +75,7 @@ class SceneJob:
             "world_seed": expert_lib.episode_seed(self.seed, self.family, self.index),
             "cameras": self.cameras,
             "resolution": list(self.resolution) if self.cameras else None,
+            "depth": self.depth if self.cameras else None,
             "world_overrides": effective_overrides(self.family, dict(self.world_overrides)),
         }
 
@@ -111,7 +118,7 @@ def record_scene(job: SceneJob) -> dict:
     result = expert_lib.run_episode(
         world, expert_lib.Expert(), expert_lib.episode_seed(job.seed, job.family, job.index)
     )
-    frames = world.frames(job.scene_id, cameras=job.cameras, resolution=job.resolution)
+    frames = world.frames(job.scene_id, cameras=job.cameras, resolution=job.resolution, depth=job.depth)
     generation = job.generation()
     store.write_scene(job.out, job.scene_id, frames, generation=generation)
     stats = {**dataclasses.asdict(result), "scene_id": job.scene_id, "frames": len(frames), "generation": generation}
@@ -125,13 +132,15 @@ def pending_jobs(jobs: Sequence[SceneJob]) -> list[SceneJob]:
 
 
 # Store-wide parameters (equal for every scene of a store) and the flag of `gamead record` that sets each.
-_FLAGS = {"seed": "--seed", "cameras": "--cameras", "resolution": "--resolution"}
+_FLAGS = {"seed": "--seed", "cameras": "--cameras", "resolution": "--resolution", "depth": "--no-depth"}
 _OVERRIDE_FLAGS = {"episode_keyframes": "--keyframes"}
 
 
 def _show(flag: str, value: object) -> str:
     if flag == "--cameras":
         return f"{flag} {'on' if value else 'off'}"
+    if flag == "--no-depth":
+        return "depth (no --no-depth)" if value else flag
     if isinstance(value, list):
         return f"{flag} {' '.join(str(v) for v in value)}"
     return f"{flag} {'default' if value is None else value}"
@@ -142,8 +151,8 @@ def _differences(recorded: dict, wanted: dict) -> list[tuple[str, object, object
     `recorded` are unknown and not compared (scenes of an older gamead)."""
     out = []
     for key, flag in _FLAGS.items():
-        if key == "resolution" and recorded.get("cameras") != wanted["cameras"]:
-            continue  # the camera switch already differs; resolution follows it
+        if key in ("resolution", "depth") and recorded.get("cameras") != wanted["cameras"]:
+            continue  # the camera switch already differs; resolution and depth follow it
         if key in recorded and recorded[key] != wanted[key]:
             out.append((flag, recorded[key], wanted[key]))
     if "world_overrides" in recorded:
@@ -163,13 +172,33 @@ def _legacy_generation(out: Path) -> dict:
     return claims
 
 
+def _as_recorded(recorded: dict, scene_meta: dict) -> dict:
+    """The recorded generation, completed for a scene of an older gamead (no "depth" key) with what it was made
+    with: its depth as on disk (scene.json's cameras) and, with cameras, num_points without the visibility rule
+    (min_visible_pixels 0)."""
+    if "depth" in recorded or "cameras" not in recorded:
+        return recorded
+    cams = scene_meta.get("cameras")
+    out = {**recorded, "depth": bool(cams["depth"]) if cams else None}
+    if recorded["cameras"] and "world_overrides" in recorded:
+        out["world_overrides"] = {**recorded["world_overrides"], "min_visible_pixels": 0}
+    return out
+
+
 def recorded_families(out: str | os.PathLike) -> list[str]:
     """Families of the complete scenes under `out`, in FAMILIES order (from each id's prefix)."""
     present = {name.rsplit("-", 1)[0] for name in store.list_scenes(out)}
     return [f for f in FAMILIES if f in present]
 
 
-def check_store(out: str | os.PathLike, seed: int, cameras: bool, resolution: tuple[int, int], overrides: dict) -> None:
+def check_store(
+    out: str | os.PathLike,
+    seed: int,
+    cameras: bool,
+    resolution: tuple[int, int],
+    overrides: dict,
+    depth: bool = True,
+) -> None:
     """Refuse (ValueError naming the flags, recorded and asked values) to record into a store made otherwise.
 
     Every complete scene under `out` is compared with the scene this run would record for it; a dataset.json of
@@ -190,11 +219,13 @@ def check_store(out: str | os.PathLike, seed: int, cameras: bool, resolution: tu
             raise ValueError(
                 f"{out / name}: expected a recorded scene <family>-<index>, got {name!r}: use another --out"
             )
-        recorded = store.read_scene_meta(out / name).get("generation")
+        scene_meta = store.read_scene_meta(out / name)
+        recorded = scene_meta.get("generation")
         if recorded is None:
             legacy = _legacy_generation(out) if legacy is None else legacy
             recorded = legacy
-        wanted = SceneJob(family, int(index), seed, str(out), cameras, resolution, tuple(overrides.items()))
+        recorded = _as_recorded(recorded, scene_meta)
+        wanted = SceneJob(family, int(index), seed, str(out), cameras, resolution, tuple(overrides.items()), depth)
         diffs = _differences(recorded, wanted.generation())
         if diffs:
             clashes.setdefault(json.dumps(diffs), (diffs, []))[1].append(name)
@@ -210,14 +241,14 @@ def check_store(out: str | os.PathLike, seed: int, cameras: bool, resolution: tu
         )
 
 
-def _write_meta(out: str | os.PathLike, seed: int, cameras: bool, resolution: tuple[int, int], overrides: dict):
-    """dataset.json: the store-wide parameters (true of every scene: check_store) and the families present."""
+def _write_meta(out: str | os.PathLike, job: SceneJob, overrides: dict) -> None:
+    """dataset.json: the store-wide parameters (true of every scene: check_store; those of `job`, any scene of the
+    run) and the families present."""
+    generation = job.generation()
     meta = {
         "source": "world",
         "families": recorded_families(out),
-        "seed": seed,
-        "cameras": cameras,
-        "resolution": list(resolution) if cameras else None,
+        **{key: generation[key] for key in _FLAGS},
         "world_overrides": _jsonable(dict(sorted(overrides.items()))),
     }
     store.write_dataset_meta(out, meta)
@@ -233,12 +264,14 @@ def record_dataset(
     resolution: tuple[int, int] = (352, 128),
     world_overrides: dict | None = None,
     progress: bool = True,
+    depth: bool = True,
 ) -> dict:
     """Record `num_scenes` scenes per family (`family` may be "all") into `out`, resuming finished work.
 
     Returns {"recorded": ids run now, "skipped": ids already complete, "stats": expert statistics per family over
     every requested scene that has an expert log}. Raises ValueError when `out` holds scenes recorded with another
-    seed, camera switch, resolution or world overrides (check_store). Stale temporary scene directories of killed
+    seed, camera switch, resolution, depth switch or world overrides (check_store). With cameras, depth maps are
+    stored unless depth=False. Stale temporary scene directories of killed
     recorders (older than store.remove_stale_temporaries' guard) are removed first.
     """
     from tqdm import tqdm
@@ -248,17 +281,14 @@ def record_dataset(
     overrides = dict(sorted((world_overrides or {}).items()))
     check_overrides(overrides)
     resolution = tuple(resolution)
-    jobs = [
-        SceneJob(f, i, seed, str(out), cameras, resolution, tuple(overrides.items()))
-        for f in families_of(family)
-        for i in range(num_scenes)
-    ]
-    check_store(out, seed, cameras, resolution, overrides)
+    first = SceneJob(families_of(family)[0], 0, seed, str(out), cameras, resolution, tuple(overrides.items()), depth)
+    jobs = [dataclasses.replace(first, family=f, index=i) for f in families_of(family) for i in range(num_scenes)]
+    check_store(out, seed, cameras, resolution, overrides, depth)
     Path(out).mkdir(parents=True, exist_ok=True)
     store.remove_stale_temporaries(out)  # before this run's workers start; the age guard spares other live writers
     todo = pending_jobs(jobs)
     done = [j.scene_id for j in jobs if j not in todo]
-    _write_meta(out, seed, cameras, resolution, overrides)
+    _write_meta(out, first, overrides)
     bar = tqdm(total=len(todo), desc="record", disable=not progress)
     if workers > 1 and len(todo) > 1:
         with worker_pool(workers, context=None) as pool:  # the platform's start method, as before
@@ -269,7 +299,7 @@ def record_dataset(
             record_scene(job)
             bar.update(1)
     bar.close()
-    _write_meta(out, seed, cameras, resolution, overrides)  # now with the families recorded in this run
+    _write_meta(out, first, overrides)  # now with the families recorded in this run
     return {"recorded": [j.scene_id for j in todo], "skipped": done, "stats": _stats(jobs)}
 
 

@@ -61,6 +61,16 @@ def test_cameras_are_rendered_and_stored(tmp_path):
     assert cams is not None and cams.images.shape == (6, 48, 96, 3)
     assert cams.images.std() > 5  # road, sky and cars, not a blank image
     assert cams.intrinsics.shape == (6, 3, 3) and cams.sensor2ego.shape == (6, 4, 4)
+    assert cams.depth.shape == (6, 48, 96) and cams.depth.dtype == np.float32  # recorded by default
+    assert (cams.depth == 0).any() and cams.depth.max() > 10.0  # sky, and the ground far below the horizon
+    assert (tmp_path / "merge-000000" / "depth" / "000000.npz").is_file()
+    # num_points: the LiDAR proxy of the same episode without cameras, zero where the cameras see too little
+    record.record_dataset("merge", 1, tmp_path / "plain", world_overrides={"episode_keyframes": 1}, progress=False)
+    plain = store.read_scene(tmp_path / "plain", "merge-000000")
+    for cam_frame, obj_frame in zip(frames, plain, strict=True):
+        kept = cam_frame.agent_num_points > 0
+        np.testing.assert_array_equal(cam_frame.agent_num_points[kept], obj_frame.agent_num_points[kept])
+        assert (obj_frame.agent_num_points >= cam_frame.agent_num_points).all()
 
 
 def test_families_and_bad_input():

@@ -38,6 +38,7 @@ def test_scenes_carry_their_generation_parameters(tmp_path):
         "world_seed": E.episode_seed(3, "intersection", 1),
         "cameras": False,
         "resolution": None,
+        "depth": None,
         "world_overrides": {"episode_keyframes": 2},
     }
     log = json.loads((tmp_path / "expert_log" / "intersection-000001.json").read_text())
@@ -73,6 +74,38 @@ def test_resolution_counts_only_with_cameras(tmp_path):
     other = tmp_path / "plain"
     _record(other, resolution=(96, 48))
     assert _record(other, resolution=(64, 32))["skipped"] == ["intersection-000000"]  # no images: same scenes
+
+
+CAMERAS = {"cameras": True, "resolution": (32, 16), "world_overrides": {"episode_keyframes": 1}}
+
+
+def test_depth_is_recorded_by_default_and_counts_only_with_cameras(tmp_path):
+    _record(tmp_path, **CAMERAS)
+    assert store.read_scene_meta(tmp_path / "intersection-000000")["generation"]["depth"] is True
+    assert _dataset_json(tmp_path)["depth"] is True
+    with pytest.raises(ValueError, match=r"recorded with depth \(no --no-depth\); this run asks for --no-depth"):
+        _record(tmp_path, depth=False, **CAMERAS)
+    plain = tmp_path / "plain"
+    _record(plain)
+    assert _dataset_json(plain)["depth"] is None
+    assert _record(plain, depth=False)["skipped"] == ["intersection-000000"]  # no images: same scenes
+
+
+def test_camera_scenes_of_an_older_gamead_count_as_without_depth_and_visibility(tmp_path):
+    """Before depth and the visibility rule, camera scenes had no depth and num_points from the LiDAR proxy alone:
+    a rerun asking for either is refused."""
+    _record(tmp_path, depth=False, **CAMERAS)
+    meta_path = tmp_path / "intersection-000000" / "scene.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["generation"]["depth"]  # as written before depth was a recording option
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError) as err:
+        _record(tmp_path, scenes=2, **CAMERAS)
+    message = str(err.value)
+    assert "recorded with --no-depth, world override min_visible_pixels 0;" in message
+    assert "asks for depth (no --no-depth), world override min_visible_pixels default" in message
+    older = {**CAMERAS, "world_overrides": {**CAMERAS["world_overrides"], "min_visible_pixels": 0}}
+    assert _record(tmp_path, scenes=2, depth=False, **older)["skipped"] == ["intersection-000000"]
 
 
 def test_same_parameters_add_scenes_and_families_and_dataset_json_lists_them(tmp_path):
@@ -125,6 +158,15 @@ def test_cli_record_rerun_with_another_seed_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "gamead record: error:" in err and "--seed 0" in err and "--seed 7" in err
     assert _dataset_json(out)["seed"] == 0
+
+
+def test_cli_record_no_depth(tmp_path):
+    out = tmp_path / "ds"
+    args = ["record", "--family", "merge", "--scenes", "1", "--out", str(out), "--keyframes", "1", "--cameras"]
+    assert cli.main([*args, "--resolution", "32", "16", "--no-depth"]) == 0
+    [frame, _] = store.read_scene(out, "merge-000000")
+    assert frame.cameras.images.shape == (6, 16, 32, 3) and frame.cameras.depth is None
+    assert _dataset_json(out)["depth"] is False
 
 
 # --- stale temporaries of killed writers (item 9) ------------------------------------------------------------------
