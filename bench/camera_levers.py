@@ -38,6 +38,7 @@ LEVER_CHANGES: dict[str, dict[str, Any]] = {
     "seeds": {"camera__aux2d": Aux2DConfig(num_seeds=30)},
     "memory": {"camera__detection__bank__memory_threshold": 0.2},
     "reference": {"camera__detection__loss__match_code_weights": REFERENCE_MATCH_WEIGHTS, "train__min_lr_ratio": 1e-3},
+    "decoder": {"camera__decoder__first_layer_attention": False, "camera__decoder__detach_anchors": False},
 }
 """Each lever's config changes on top of range30."""
 VARIANTS = ["old", "range30", *LEVER_CHANGES, "all"]

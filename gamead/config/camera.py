@@ -76,6 +76,11 @@ class DecoderConfig:
             chunk's gather near 200 MB.
         recompute: rebuild the deformable gather in the backward pass instead of keeping it (less memory when
             training large batches).
+        detach_anchors: each layer refines the previous layer's anchors detached (no gradient from a later layer's
+            box reaches an earlier layer's refinement). False keeps them in the graph, as Sparse4D does.
+        first_layer_attention: layer 0 runs temporal and self-attention (on the bank's all-zero features). False
+            starts layer 0 at the deformable aggregation, as Sparse4D's operation order does (no attention modules
+            are built for it).
     """
 
     num_heads: int = 4
@@ -88,6 +93,8 @@ class DecoderConfig:
     temporal: bool = True
     max_elements: int = 2**24
     recompute: bool = False
+    detach_anchors: bool = True
+    first_layer_attention: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,8 +2,9 @@
 "Deformable feature aggregation").
 
 Each layer = temporal attention (to the remembered instances), self-attention, norm, deformable aggregation, FFN on
-concat(aggregated, input), norm, refine. Attention is decoupled: queries and keys are concat(feature, anchor embedding)
-(2C), values are projected to 2C and the output back to C. After the first layer the instance bank merges the top
+concat(aggregated, input), norm, refine; with `first_layer_attention` off layer 0 starts at the aggregation, as in
+Sparse4D. Attention is decoupled: queries and keys are concat(feature, anchor embedding) (2C), values are projected
+to 2C and the output back to C. After the first layer the instance bank merges the top
 current instances with the remembered ones. The decoder is stepped layer by layer (`begin` / `step` / `finish`) so
 that a caller can put RTA between the map head's and the detection head's layers (REFERENCE section 6); `forward` runs
 all layers. What kind of instance it decodes (boxes in detection.py, polylines in online_map.py) comes in as the
@@ -181,13 +182,17 @@ class SparseDecoder(nn.Module):
         super().__init__()
         self.config = config
         c, n = embed_dim, config.num_layers
+        self.first_attention = 0 if config.first_layer_attention else 1
+        attending = n - self.first_attention  # layers with attention: all, or all but layer 0
         self.bank = bank
         self.anchor_encoder = anchor_encoder
         self.temporal_attn = nn.ModuleList(
-            DecoupledAttention(c, config.num_heads, config.dropout) for _ in range(n if config.temporal else 0)
+            DecoupledAttention(c, config.num_heads, config.dropout) for _ in range(attending if config.temporal else 0)
         )
-        self.self_attn = nn.ModuleList(DecoupledAttention(c, config.num_heads, config.dropout) for _ in range(n))
-        self.norm_attn = nn.ModuleList(nn.LayerNorm(c) for _ in range(n))
+        self.self_attn = nn.ModuleList(
+            DecoupledAttention(c, config.num_heads, config.dropout) for _ in range(attending)
+        )
+        self.norm_attn = nn.ModuleList(nn.LayerNorm(c) for _ in range(attending))
         self.keypoints = nn.ModuleList(keypoints() for _ in range(n))
         deformable = deformable_config(config, c, num_levels, num_points)
         self.aggregate = nn.ModuleList(DeformableAggregation(deformable) for _ in range(n))
@@ -232,11 +237,13 @@ class SparseDecoder(nn.Module):
         """
         i = state.layer
         x, embed = state.feature, state.anchor_embed
-        if self.config.temporal:
+        a = i - self.first_attention  # this layer's attention modules (none at layer 0 without first_layer_attention)
+        if self.config.temporal and a >= 0:
             qs = state.queries
             temporal_embed = self.anchor_encoder(qs.temporal_anchor)
-            x = self.temporal_attn[i](x, embed, qs.temporal_feature, temporal_embed, qs.temporal_mask)
-        x = self.norm_attn[i](self.self_attn[i](x, embed, x, embed))
+            x = self.temporal_attn[a](x, embed, qs.temporal_feature, temporal_embed, qs.temporal_mask)
+        if a >= 0:
+            x = self.norm_attn[a](self.self_attn[a](x, embed, x, embed))
         points = self.keypoints[i](state.anchor, x + embed)
         sampled = self.aggregate[i](x, embed, points, ctx.features, ctx.lidar2img, ctx.image_size)
         x = self.norm_ffn[i](self.ffn[i](torch.cat([sampled, x], -1)))
@@ -244,7 +251,8 @@ class SparseDecoder(nn.Module):
             x = modulate(x)
         pred = self.refine[i](x, state.anchor, embed, state.queries.dt)
         state = dataclasses.replace(state, layers=[*state.layers, pred], layer=i + 1)
-        anchor, track_id, prior = pred.anchor.detach(), state.track_id, state.prior_confidence
+        anchor = pred.anchor.detach() if self.config.detach_anchors else pred.anchor
+        track_id, prior = state.track_id, state.prior_confidence
         if i == 0 and self.config.temporal:
             merged = self.bank.merge(x, anchor, pred.cls_logits.sigmoid().amax(-1), state.queries)
             x, anchor, track_id, prior = merged.feature, merged.anchor, merged.track_id, merged.prior_confidence

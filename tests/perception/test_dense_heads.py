@@ -215,3 +215,26 @@ def test_dense_config_is_checked() -> None:
         cfg.replace(camera__detection__bank__memory_threshold=1.5)
     with pytest.raises(ValueError, match="match_code_weights"):
         cfg.replace(camera__detection__loss__match_code_weights=(1.0, 2.0))
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_reference_decoder_order_and_anchors_in_the_graph(detach: bool) -> None:
+    """first_layer_attention off builds no attention for layer 0 and every parameter still learns; with anchors kept
+    in the graph, the last layer's box loss reaches layer 0's box refinement, detached it does not."""
+    torch.manual_seed(0)
+    cfg = get_config("tiny-camera").replace(
+        **SMALL, camera__stage=1, camera__decoder__first_layer_attention=False, camera__decoder__detach_anchors=detach
+    )
+    model = build_model(cfg).train()
+    decoder = model.encoder.detection.decoder
+    assert len(decoder.self_attn) == len(decoder.temporal_attn) == cfg.camera.decoder.num_layers - 1
+    batch = _batch(0, True)
+    out, _ = model(batch)
+    compute_losses(out, batch, cfg).total.backward()
+    unused = {"agent_proj", "map_proj", "ego_proj"}  # the planner's token projections: no planner in stage 1
+    assert [n for n, p in model.named_parameters() if p.grad is None and n.split(".")[1] not in unused] == []
+    model.zero_grad()
+    out, _ = model(batch)
+    out.perception.detection.last.anchor[..., :3].sum().backward()
+    reg0 = decoder.refine[0].reg[-1].weight.grad
+    assert (reg0 is not None and reg0.abs().sum() > 0) == (not detach)
