@@ -3,9 +3,10 @@
 #   1. bench/model_latency.py, tiny-camera and paper-camera, GameAD and baseline, batch 1, bf16, channels_last,
 #      eager and then torch.compile;
 #   2. bench/deformable_speed.py, forward and forward + backward, Q = 900, batch 1 and 2;
-#   3. bench/device_report.py train-loop, 50 paper-camera training steps on random frames (steps/s, peak memory);
+#   3. bench/device_report.py train-loop, 50 paper-camera training steps on random frames (steps/s, peak memory), and
+#      50 of small-camera (issue 30's CPU recipe: dense depth, 2D head, seeded queries) at batch 2;
 # and writes results/gpu.md (atomically) from what the parts wrote. Each part has its own timeout; together they stay
-# under 8 minutes (a part that times out is named in the report, the rest still run). Commit results/gpu.md after.
+# under 8.5 minutes (a part that times out is named in the report, the rest still run). Commit results/gpu.md after.
 #
 # Without CUDA it prints "no CUDA device: skipping <part>" for each part, runs a seconds-long CPU smoke of each
 # instead ("cpu smoke <part>: ok"), leaves results/gpu.md alone, writes the dry run's report to
@@ -73,6 +74,8 @@ if [ "$CUDA" = "1" ]; then
         --repeats 10 --warmup 3 --backward --out "$PARTS/deformable_2_backward.json"
     part train_loop 110 "${PY[@]}" bench/device_report.py train-loop --preset paper-camera --steps 50 --warmup 5 \
         --device cuda --json "$PARTS/train_paper.json"
+    part train_small 45 "${PY[@]}" bench/device_report.py train-loop --preset small-camera --steps 50 --warmup 5 \
+        --batch 2 --device cuda --json "$PARTS/train_small.json"
     "$PYTHON" - "$STATUS" "$PARTS/status.json" <<'EOF'
 import json, sys
 status = dict(line.split() for line in open(sys.argv[1]) if line.strip())
@@ -99,6 +102,8 @@ smoke deformable_speed "${PY[@]}" bench/deformable_speed.py --batch-sizes 1 --qu
     --out "$PARTS/deformable_smoke.json"
 smoke train_loop "${PY[@]}" bench/device_report.py train-loop --preset paper-camera --smoke --steps 3 --warmup 1 \
     --device cpu --json "$PARTS/train_smoke.json"
+smoke train_small "${PY[@]}" bench/device_report.py train-loop --preset small-camera --smoke --steps 3 --warmup 1 \
+    --batch 2 --device cpu --json "$PARTS/train_small_smoke.json"
 "$PYTHON" - "$STATUS" "$PARTS/status.json" <<'EOF'
 import json, sys
 status = dict(line.split() for line in open(sys.argv[1]) if line.strip())
