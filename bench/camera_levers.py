@@ -41,7 +41,14 @@ LEVER_CHANGES: dict[str, dict[str, Any]] = {
     "decoder": {"camera__decoder__first_layer_attention": False, "camera__decoder__detach_anchors": False},
 }
 """Each lever's config changes on top of range30."""
-VARIANTS = ["old", "range30", *LEVER_CHANGES, "all"]
+TUNING: dict[str, dict[str, Any]] = {
+    "seeds50": {"camera__aux2d": Aux2DConfig(num_seeds=50)},
+    "seeds-lr6e-4": {"camera__aux2d": Aux2DConfig(num_seeds=30), "train__lr": 6e-4},
+    "seeds50-lr6e-4": {"camera__aux2d": Aux2DConfig(num_seeds=50), "train__lr": 6e-4},
+    "seeds-memory": {"camera__aux2d": Aux2DConfig(num_seeds=30), "camera__detection__bank__memory_threshold": 0.2},
+}
+"""Settings tried around the seeded queries, each on top of range30 (after the lever table: seeds were the lever)."""
+VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING]
 
 
 def variant_config(name: str, base: str = "tiny-camera") -> ExperimentConfig:
@@ -55,6 +62,7 @@ def variant_config(name: str, base: str = "tiny-camera") -> ExperimentConfig:
             changes.update(extra)
     if name == "all":  # seeds and aux2d share one head: the seeded one
         changes["camera__aux2d"] = LEVER_CHANGES["seeds"]["camera__aux2d"]
+    changes.update(TUNING.get(name, {}))
     return cfg.replace(**changes)
 
 
