@@ -23,7 +23,11 @@ Per keyframe (one `Frame`):
   clipped to the patch and resampled to MAP_POINTS points;
 - cameras: the 6 images resized by width and bottom-cropped (REFERENCE: 1600 x 900 -> x0.44 -> 704 x 396 -> bottom 256
   rows; by default x0.22 -> 352 x 128), intrinsics adjusted to match, camera -> canonical transforms through the global
-  frame (each camera has its own timestamp and ego pose).
+  frame (each camera has its own timestamp and ego pose);
+- depth (with cameras, `ConvertConfig.lidar_depth`): the keyframe's LIDAR_TOP sweep projected into each stored image
+  through the devkit's chain (lidar -> ego at the LiDAR's timestamp -> global -> ego at the camera's timestamp ->
+  camera, as `NuScenes.explorer.map_pointcloud_to_image`), points >= MIN_LIDAR_DEPTH ahead kept, each pixel holding
+  its nearest point's depth along the camera axis, 0 where no point lands (SparseDrive's dense depth target).
 """
 
 from __future__ import annotations
@@ -60,6 +64,10 @@ from gamead.workers import worker_pool
 
 SOURCE = "nuscenes"
 LIDAR = "LIDAR_TOP"
+LIDAR_FIELDS = 5
+"""float32 values per point in a nuScenes .pcd.bin: x, y, z (sensor frame, metres), intensity, ring index."""
+MIN_LIDAR_DEPTH = 1.0
+"""Metres along the camera axis below which LiDAR points are dropped (the devkit's map_pointcloud_to_image min_dist)."""
 
 
 class CanBusMissingWarning(UserWarning):
@@ -85,23 +93,37 @@ class ConvertConfig:
         map_patch: (longitudinal, lateral) size in metres of the map patch centred on the ego (x, y extents).
         min_future_points: LiDAR points an annotation needs to count as a future box (collision metric).
         workers: scene-level worker processes (1: in this process).
+        lidar_depth: with cameras, also store each frame's (V, H, W) float32 depth maps: the keyframe's LIDAR_TOP
+            points projected into each stored image, per pixel the nearest point's depth in metres along the camera
+            axis, 0 where no point lands (module docstring); False: no depth maps. Changes nothing without cameras.
     """
 
     image_size: tuple[int, int] | None = (352, 128)
     map_patch: tuple[float, float] = (60.0, 30.0)
     min_future_points: int = 1
     workers: int = 1
+    lidar_depth: bool = True
 
     def __post_init__(self) -> None:
         check_convert_config(self.image_size, self.map_patch, self.workers)
 
     def meta(self) -> dict[str, Any]:
-        """The settings that define the records (stored in dataset.json, checked on resume)."""
+        """The settings that define the records (stored in dataset.json, checked on resume); lidar_depth is null
+        without cameras (it changes nothing then)."""
         return {
             "image_size": None if self.image_size is None else list(self.image_size),
             "map_patch": list(self.map_patch),
             "min_future_points": self.min_future_points,
+            "lidar_depth": None if self.image_size is None else self.lidar_depth,
         }
+
+
+def recorded_meta(converter: dict[str, Any]) -> dict[str, Any]:
+    """A dataset.json "converter" entry completed for a store of an older gamead (no "lidar_depth" key): it was
+    converted without depth maps, so it counts as lidar_depth False with cameras and null without."""
+    if "lidar_depth" in converter:
+        return converter
+    return {**converter, "lidar_depth": None if converter.get("image_size") is None else False}
 
 
 # --- poses and boxes (the quaternion and transform helpers are in nuscenes_poses.py) ------------------------
@@ -318,26 +340,106 @@ def resize_crop(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int])
     return np.ascontiguousarray(resized[top:]), k
 
 
-def load_cameras(nusc: Any, sample: dict, c2g: np.ndarray, size: tuple[int, int]) -> CameraSet:
-    """The 6 cameras of a sample: RGB images at `size`, intrinsics, camera -> canonical (through the global frame)."""
+def load_cameras(
+    nusc: Any, sample: dict, c2g: np.ndarray, size: tuple[int, int], points: np.ndarray | None = None
+) -> CameraSet:
+    """The 6 cameras of a sample: RGB images at `size`, intrinsics, camera -> canonical (through the global frame),
+    and with `points` (P, 3) (global LiDAR points, `load_lidar`) each camera's sparse depth map (`sparse_depth`)."""
     g2c = np.linalg.inv(c2g)
-    images, intrinsics, sensor2ego = [], [], []
+    images, intrinsics, sensor2ego, depth = [], [], [], []
     for name in CAMERA_NAMES:
-        if name not in sample["data"]:
-            raise ValueError(f"sample {sample['token']}: data: expected camera {name}, got {sorted(sample['data'])}")
-        sd = nusc.get("sample_data", sample["data"][name])
-        calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        ego = nusc.get("ego_pose", sd["ego_pose_token"])
-        path = Path(nusc.dataroot) / sd["filename"]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FileNotFoundError(f"{path}: camera image missing or unreadable (sample_data {sd['token']})")
-        image, k = resize_crop(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.asarray(calib["camera_intrinsic"]), size)
-        cam2global = transform(ego["translation"], ego["rotation"]) @ transform(calib["translation"], calib["rotation"])
+        image, k, cam2global = _load_camera(nusc, sample, name, size)
         images.append(image)
         intrinsics.append(k)
         sensor2ego.append(g2c @ cam2global)
-    return CameraSet(np.stack(images), np.stack(intrinsics), np.stack(sensor2ego), CAMERA_NAMES)
+        if points is not None:
+            depth.append(sparse_depth(apply_transform(np.linalg.inv(cam2global), points), k, size))
+    depth_maps = np.stack(depth) if points is not None else None  # (V, H, W)
+    return CameraSet(np.stack(images), np.stack(intrinsics), np.stack(sensor2ego), CAMERA_NAMES, depth_maps)
+
+
+def _load_camera(
+    nusc: Any, sample: dict, name: str, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One camera of a sample: (H, W, 3) RGB image at `size`, its (3, 3) intrinsics, (4, 4) camera -> global."""
+    if name not in sample["data"]:
+        raise ValueError(f"sample {sample['token']}: data: expected camera {name}, got {sorted(sample['data'])}")
+    sd = nusc.get("sample_data", sample["data"][name])
+    calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    ego = nusc.get("ego_pose", sd["ego_pose_token"])
+    path = Path(nusc.dataroot) / sd["filename"]
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FileNotFoundError(f"{path}: camera image missing or unreadable (sample_data {sd['token']})")
+    image, k = resize_crop(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.asarray(calib["camera_intrinsic"]), size)
+    cam2global = transform(ego["translation"], ego["rotation"]) @ transform(calib["translation"], calib["rotation"])
+    return image, k, cam2global
+
+
+# --- LiDAR depth --------------------------------------------------------------------------------------------------
+
+
+def read_lidar_file(path: str | os.PathLike) -> np.ndarray:
+    """(P, 3) float64 x, y, z (sensor frame, metres) of a nuScenes .pcd.bin (LIDAR_FIELDS float32 per point)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: LiDAR sweep missing")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % LIDAR_FIELDS:
+        raise ValueError(
+            f"{path}: expected float32 points of {LIDAR_FIELDS} values (x, y, z, intensity, ring), got {raw.size}"
+            f" values, not a multiple of {LIDAR_FIELDS}"
+        )
+    return raw.reshape(-1, LIDAR_FIELDS)[:, :3].astype(np.float64)  # (P, 3)
+
+
+def load_lidar(nusc: Any, sample: dict) -> np.ndarray:
+    """(P, 3) global coordinates of a sample's LIDAR_TOP points: lidar -> ego (pose at the LiDAR's timestamp) ->
+    global."""
+    if LIDAR not in sample["data"]:
+        raise ValueError(
+            f"sample {sample['token']}: data: expected a {LIDAR} sample_data, got {sorted(sample['data'])}"
+        )
+    sd = nusc.get("sample_data", sample["data"][LIDAR])
+    calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    ego = nusc.get("ego_pose", sd["ego_pose_token"])
+    try:
+        points = read_lidar_file(Path(nusc.dataroot) / sd["filename"])
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{err} (sample_data {sd['token']} of sample {sample['token']})") from err
+    lidar2global = transform(ego["translation"], ego["rotation"]) @ transform(calib["translation"], calib["rotation"])
+    return apply_transform(lidar2global, points)
+
+
+def apply_transform(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P, 3) points through a (4, 4) rigid transform."""
+    return points @ matrix[:3, :3].T + matrix[:3, 3]  # (P, 3)
+
+
+def sparse_depth(
+    points: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int], min_depth: float = MIN_LIDAR_DEPTH
+) -> np.ndarray:
+    """(H, W) float32 depth map of camera-frame points (P, 3) (x right, y down, z forward) for a (W, H) image.
+
+    Points with z >= min_depth are projected with the (3, 3) intrinsics; a point at (u, v) lands on pixel
+    (floor(v), floor(u)) (the renderer's convention: pixel (i, j) covers [j, j + 1) x [i, i + 1)); each pixel holds the
+    smallest z among its points, 0 where none lands.
+    """
+    width, height = size
+    ahead = points[points[:, 2] >= min_depth]  # (P', 3)
+    uvz = ahead @ np.asarray(intrinsic, dtype=np.float64).T  # (P', 3): u z, v z, z
+    col = np.floor(uvz[:, 0] / uvz[:, 2])
+    row = np.floor(uvz[:, 1] / uvz[:, 2])
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    pixel = row[inside].astype(np.int64) * width + col[inside].astype(np.int64)  # (M,) flat index
+    z = ahead[inside, 2]
+    order = np.lexsort((z, pixel))  # by pixel, nearest first within a pixel
+    pixel, z = pixel[order], z[order]
+    nearest = np.ones(len(pixel), dtype=bool)
+    nearest[1:] = pixel[1:] != pixel[:-1]
+    out = np.zeros(height * width, dtype=np.float32)
+    out[pixel[nearest]] = z[nearest]
+    return out.reshape(height, width)
 
 
 # --- scenes -------------------------------------------------------------------------------------------------------
@@ -408,6 +510,14 @@ def _future_boxes(nusc: Any, index: _SceneIndex, k: int, min_points: int) -> dic
     return future_box_arrays(steps)
 
 
+def _cameras(nusc: Any, sample: dict, c2g: np.ndarray, config: ConvertConfig) -> CameraSet | None:
+    """The sample's cameras as the config asks: None without image_size, depth maps with lidar_depth."""
+    if config.image_size is None:
+        return None
+    points = load_lidar(nusc, sample) if config.lidar_depth else None
+    return load_cameras(nusc, sample, c2g, config.image_size, points)
+
+
 def convert_scene(
     nusc: Any,
     scene_name: str,
@@ -439,7 +549,7 @@ def convert_scene(
             command=command_from_future(future, future_mask),
             map_polylines=polylines,
             map_class=map_class,
-            cameras=None if config.image_size is None else load_cameras(nusc, sample, index.c2g[k], config.image_size),
+            cameras=_cameras(nusc, sample, index.c2g[k], config),
             source=SOURCE,
             **_agents(nusc, index, k),
             **_future_boxes(nusc, index, k, config.min_future_points),
@@ -533,7 +643,9 @@ def convert_nuscenes(
     meta = {"source": SOURCE, "nuscenes_version": version, "converter": config.meta()}
     if (out / "dataset.json").is_file():
         old = read_dataset_meta(out)
-        if "converter" in old and (old["converter"] != meta["converter"] or old.get("nuscenes_version") != version):
+        if "converter" in old and (
+            recorded_meta(old["converter"]) != meta["converter"] or old.get("nuscenes_version") != version
+        ):
             raise ValueError(
                 f"{out}/dataset.json: converter settings: expected {meta['converter']} for {version} (this run), got"
                 f" {old.get('converter')} for {old.get('nuscenes_version')}: use another --out or the same settings"
