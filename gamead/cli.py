@@ -83,6 +83,11 @@ def _add_convert_nuscenes(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="scene-level worker processes")
     p.add_argument("--image-size", type=int, nargs=2, default=[352, 128], metavar=("W", "H"))
     p.add_argument("--no-cameras", action="store_true", help="store no images (object-mode records)")
+    p.add_argument(
+        "--no-lidar-depth",
+        action="store_true",
+        help="with cameras: store no LiDAR depth maps (stored by default, for the dense depth branch)",
+    )
     p.set_defaults(func=_run_convert_nuscenes)
 
 
@@ -102,7 +107,9 @@ def _run_convert_nuscenes(args: argparse.Namespace) -> int:
     _check_nuscenes_root(args.dataroot, args.version)
 
     config = nuscenes.ConvertConfig(
-        image_size=None if args.no_cameras else tuple(args.image_size), workers=args.workers
+        image_size=None if args.no_cameras else tuple(args.image_size),
+        workers=args.workers,
+        lidar_depth=not args.no_lidar_depth,
     )
     done = nuscenes.convert_nuscenes(args.dataroot, args.version, args.out, config, split=args.split)
     print(f"converted {len(done)} scenes into {args.out}")

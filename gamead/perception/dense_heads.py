@@ -57,23 +57,27 @@ class DenseDepthHead(nn.Module):
         return out
 
 
-def sample_cell_centres(image: torch.Tensor, shape: tuple[int, int], stride: int) -> torch.Tensor:
-    """image (..., H, W) read at the pixel under each cell centre of a (h, w) map of `stride` -> (..., h, w)."""
-    height, width = image.shape[-2:]
-    rows = (torch.arange(shape[0], device=image.device) * stride + stride // 2).clamp(max=height - 1)
-    cols = (torch.arange(shape[1], device=image.device) * stride + stride // 2).clamp(max=width - 1)
-    return image[..., rows, :][..., cols]
+def nearest_per_cell(depth: torch.Tensor, shape: tuple[int, int], stride: int, max_depth: float) -> torch.Tensor:
+    """depth (B, V, H, W) -> (B, V, h, w): per `stride` x `stride` cell of an (h, w) map, the nearest valid depth
+    (0 < depth <= max_depth) among its pixels, 0 where the cell has none. Dense rendered depth and sparse LiDAR
+    points (most pixels 0) give targets alike: a cell is supervised wherever any of its pixels is known."""
+    b, v, height, width = depth.shape
+    known = torch.where((depth > 0) & (depth <= max_depth), depth, torch.full_like(depth, torch.inf))
+    pad_h, pad_w = max(0, shape[0] * stride - height), max(0, shape[1] * stride - width)
+    known = F.pad(known.flatten(0, 1)[:, None], (0, pad_w, 0, pad_h), value=torch.inf)
+    nearest = -F.max_pool2d(-known, stride, stride)[:, 0, : shape[0], : shape[1]]  # (B*V, h, w)
+    return torch.where(torch.isfinite(nearest), nearest, torch.zeros_like(nearest)).view(b, v, *shape)
 
 
 def depth_loss(
     pred: list[torch.Tensor], depth: torch.Tensor, strides: tuple[int, ...], cfg: DepthConfig
 ) -> torch.Tensor:
-    """Weighted L1 (metres) of each level's depth against `depth` (B, V, H, W) at its cell centres, per valid cell
-    (0 < depth <= max_depth), summed over the levels."""
+    """Weighted L1 (metres) of each level's depth against `depth` (B, V, H, W), the nearest known depth of each cell
+    (nearest_per_cell), per supervised cell, summed over the levels."""
     total = depth.new_zeros(())
     for level, stride in zip(pred, strides, strict=False):
-        gt = sample_cell_centres(depth, tuple(level.shape[-2:]), stride)
-        valid = (gt > 0) & (gt <= cfg.max_depth)
+        gt = nearest_per_cell(depth, tuple(level.shape[-2:]), stride, cfg.max_depth)
+        valid = gt > 0
         error = (level - gt).abs() * valid
         total = total + error.sum() / valid.sum().clamp_min(1)
     return total * cfg.weight

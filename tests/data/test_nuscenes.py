@@ -434,6 +434,10 @@ def test_cli_make_fixture_and_convert(tmp_path, capsys):
     assert list_scenes(tmp_path / "store") == ["scene-0001"]
     assert "converted 1 scenes" in capsys.readouterr().out
     assert cli.main([*args, "--out", str(tmp_path / "bad"), "--split", "no_such_split"]) == 2
+    flat = ["--out", str(tmp_path / "nodepth"), "--split", "fixture_first", "--image-size", "64", "32"]
+    assert cli.main([*args, *flat, "--no-lidar-depth"]) == 0  # cameras without their LiDAR depth maps
+    assert (tmp_path / "nodepth" / "scene-0001" / "images").is_dir()
+    assert not (tmp_path / "nodepth" / "scene-0001" / "depth").exists()
 
 
 def test_fixture_scene_table_builds_the_scripted_scenes():

@@ -19,8 +19,8 @@ from gamead.perception.dense_heads import (
     depth_loss,
     gaussian_focal_loss,
     lift_peaks,
+    nearest_per_cell,
     project,
-    sample_cell_centres,
 )
 from gamead.perception.instance_bank import boxes_to_anchor
 from gamead.testing.fakes import random_cameras, random_frame
@@ -48,13 +48,15 @@ def _anchor(xyz: list[tuple[float, float, float]]) -> torch.Tensor:
     return boxes_to_anchor(boxes)
 
 
-def test_sample_cell_centres_reads_the_centre_pixel() -> None:
-    image = torch.arange(8 * 16, dtype=torch.float32).view(8, 16)
-    out = sample_cell_centres(image, (2, 4), 4)  # cell (i, j) centre pixel (4i + 2, 4j + 2)
-    assert out.tolist() == [
-        [image[2, 2 + 4 * j].item() for j in range(4)],
-        [image[6, 2 + 4 * j].item() for j in range(4)],
-    ]
+def test_nearest_per_cell_takes_the_nearest_known_pixel() -> None:
+    depth = torch.zeros(1, 1, 4, 6)
+    depth[0, 0, 0, 0], depth[0, 0, 1, 1] = 20.0, 8.0  # cell (0, 0): nearest 8
+    depth[0, 0, 3, 5] = 90.0  # cell (1, 2): beyond max_depth only -> 0
+    depth[0, 0, 2, 2] = 5.0  # cell (1, 1)
+    out = nearest_per_cell(depth, (2, 3), 2, 60.0)
+    assert out[0, 0].tolist() == [[8.0, 0.0, 0.0], [0.0, 5.0, 0.0]]
+    ragged = nearest_per_cell(torch.full((1, 1, 5, 5), 3.0), (3, 3), 2, 60.0)  # the last row and column half cells
+    assert ragged.shape == (1, 1, 3, 3) and (ragged == 3.0).all()
 
 
 def test_depth_loss_known_value_ignores_sky_and_far_pixels() -> None:
