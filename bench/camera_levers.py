@@ -29,31 +29,35 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from camera_detection_errors import probe
 from report_io import checkout_commit, write_results
 
-from gamead.config import REFERENCE_MATCH_WEIGHTS, Aux2DConfig, DepthConfig, ExperimentConfig, get_config
+from gamead.config import REFERENCE_MATCH_WEIGHTS, Aux2DConfig, CameraConfig, DepthConfig, ExperimentConfig, get_config
 
 RANGE30 = {"camera__detection__loss__target_range": 30.0}
 LEVER_CHANGES: dict[str, dict[str, Any]] = {
     "depth": {"camera__dense_depth": DepthConfig()},
     "aux2d": {"camera__aux2d": Aux2DConfig()},
-    "seeds": {"camera__aux2d": Aux2DConfig(num_seeds=30)},
+    "seeds": {"camera__aux2d": Aux2DConfig(seed_fraction=0.3)},
     "memory": {"camera__detection__bank__memory_threshold": 0.2},
     "reference": {"camera__detection__loss__match_code_weights": REFERENCE_MATCH_WEIGHTS, "train__min_lr_ratio": 1e-3},
     "decoder": {"camera__decoder__first_layer_attention": False, "camera__decoder__detach_anchors": False},
 }
 """Each lever's config changes on top of range30."""
 TUNING: dict[str, dict[str, Any]] = {
-    "seeds50": {"camera__aux2d": Aux2DConfig(num_seeds=50)},
-    "seeds-lr6e-4": {"camera__aux2d": Aux2DConfig(num_seeds=30), "train__lr": 6e-4},
-    "seeds50-lr6e-4": {"camera__aux2d": Aux2DConfig(num_seeds=50), "train__lr": 6e-4},
-    "seeds-memory": {"camera__aux2d": Aux2DConfig(num_seeds=30), "camera__detection__bank__memory_threshold": 0.2},
+    "seeds50": {"camera__aux2d": Aux2DConfig(seed_fraction=0.5)},
+    "seeds-lr6e-4": {"camera__aux2d": Aux2DConfig(seed_fraction=0.3), "train__lr": 6e-4},
+    "seeds50-lr6e-4": {"camera__aux2d": Aux2DConfig(seed_fraction=0.5), "train__lr": 6e-4},
+    "seeds-memory": {"camera__aux2d": Aux2DConfig(seed_fraction=0.3), "camera__detection__bank__memory_threshold": 0.2},
 }
 """Settings tried around the seeded queries, each on top of range30 (after the lever table: seeds were the lever)."""
-VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING]
+VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING, "recipe"]
 
 
-def variant_config(name: str, base: str = "tiny-camera") -> ExperimentConfig:
-    """The stage-1 config of a variant (module docstring)."""
-    cfg = get_config(base).replace(camera__stage=1)
+def variant_config(name: str) -> ExperimentConfig:
+    """The stage-1 config of a variant (module docstring): `recipe` is today's tiny-camera preset, every other one
+    starts from tiny-camera with every lever off (CameraConfig's defaults and no cosine floor: the preset before issue
+    30)."""
+    if name == "recipe":
+        return get_config("tiny-camera").replace(camera__stage=1)
+    cfg = get_config("tiny-camera").replace(camera=CameraConfig(), train__min_lr_ratio=0.0, camera__stage=1)
     if name == "old":
         return cfg
     changes = dict(RANGE30)

@@ -99,9 +99,7 @@ def build_pair(cfg: ExperimentConfig, opts: RunOptions) -> dict[str, torch.nn.Mo
 
 def smoke_config(cfg: ExperimentConfig) -> ExperimentConfig:
     """`cfg` shrunk to seconds on a CPU (32x64 images, C = 16, few queries and layers): the dry runs' size."""
-    seeds = {} if cfg.camera.aux2d is None else {"camera__aux2d__num_seeds": min(4, cfg.camera.aux2d.num_seeds)}
     return cfg.replace(
-        **seeds,
         camera__embed_dim=16, camera__image_height=32, camera__image_width=64, camera__backbone__depth=18,
         camera__backbone__grad_checkpoint=False, camera__decoder__num_layers=2, camera__decoder__ffn_dim=32,
         camera__decoder__num_heads=2, camera__decoder__num_groups=2, camera__detection__bank__num_queries=16,

@@ -50,7 +50,7 @@ class LossTerms:
         det_cls, det_box, det_centerness, det_yawness: detection head, summed over decoder layers and weighted by
             camera.detection.loss (its term weights and its `weight`; None without perception outputs).
         map_cls, map_reg: online map head, weighted by camera.map.loss (None without perception outputs).
-        depth: the dense depth branch's L1 (camera.dense_depth; None when it is off or the batch has no depth map).
+        depth: the dense depth branch's L1 (camera.dense_depth; None when it is off, 0 when the batch has no depth map).
         aux_heatmap, aux_offset, aux_depth: the 2D auxiliary head's terms (camera.aux2d; None when it is off).
         motion_cls, motion_reg, plan_cls, plan_reg, ego_status: the planner's final-layer weighted terms (None
             without a planner: camera training stage 1).
@@ -273,8 +273,11 @@ def dense_losses(
     batch has a depth map, the 2D head's against the detection targets projected into each camera."""
     terms: dict[str, torch.Tensor] = {}
     strides = perception.features.strides
-    if perception.depth is not None and cam.dense_depth is not None and batch.depth is not None:
-        terms["depth"] = depth_loss(perception.depth, batch.depth, strides, cam.dense_depth)
+    if perception.depth is not None and cam.dense_depth is not None:
+        if batch.depth is not None:
+            terms["depth"] = depth_loss(perception.depth, batch.depth, strides, cam.dense_depth)
+        else:  # a store without depth maps: 0, kept in the graph so every parameter has a gradient (DDP)
+            terms["depth"] = sum(level.sum() for level in perception.depth) * 0.0
     aux = perception.aux2d
     if aux is not None and cam.aux2d is not None:
         if batch.lidar2img is None or batch.intrinsics is None or batch.images is None:

@@ -297,8 +297,8 @@ class Aux2DConfig:
     convergence of a sparse detector: on one FPN level, a per-class heatmap of the detection targets' projected
     centres (CenterNet's Gaussian focal loss), the sub-cell offset of each centre and its log depth along the
     camera axis (exact from the GT box, so the flat world's ground geometry needs no shortcut). Training only, unless
-    `num_seeds` > 0: then the heatmap's peaks, lifted to 3D with the predicted depth, replace that many learned
-    detection anchors in every frame (training and inference).
+    `seed_fraction` > 0: then the heatmap's peaks, lifted to 3D with the predicted depth, replace that share of the
+    learned detection anchors in every frame (training and inference).
 
     Attributes:
         level: index into the FPN levels (1 = stride 8 with out_stages 1..4).
@@ -308,7 +308,8 @@ class Aux2DConfig:
         sigma_scale: a centre's Gaussian sigma, in cells, is this times the smaller side of the box's projected
             extent (floored at min_sigma).
         min_sigma: cells.
-        num_seeds: detection queries seeded from heatmap peaks per frame (0 = none); must be < the queries.
+        seed_fraction: share of the detection queries seeded from heatmap peaks in every frame (0 = none, below 1;
+            `seeds_of(num_queries)` of them: at least one when > 0).
     """
 
     level: int = 1
@@ -317,13 +318,17 @@ class Aux2DConfig:
     depth_weight: float = 1.0
     sigma_scale: float = 1.0 / 6.0
     min_sigma: float = 0.5
-    num_seeds: int = 0
+    seed_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.level < 0:
             raise ValueError(f"Aux2DConfig.level: expected >= 0, got {self.level}")
-        if self.num_seeds < 0 or not self.min_sigma > 0:
-            raise ValueError("Aux2DConfig: num_seeds must be >= 0 and min_sigma > 0")
+        if not 0.0 <= self.seed_fraction < 1.0 or not self.min_sigma > 0:
+            raise ValueError("Aux2DConfig: seed_fraction must be in [0, 1) and min_sigma > 0")
+
+    def seeds_of(self, num_queries: int) -> int:
+        """How many of `num_queries` detection queries are seeded."""
+        return 0 if self.seed_fraction == 0 else max(1, min(num_queries - 1, round(self.seed_fraction * num_queries)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -366,8 +371,6 @@ class CameraConfig:
             raise ValueError(f"config.camera.dense_depth.num_levels: expected <= the {levels} FPN levels")
         if self.aux2d is not None and self.aux2d.level >= levels:
             raise ValueError(f"config.camera.aux2d.level: expected < the {levels} FPN levels, got {self.aux2d.level}")
-        if self.aux2d is not None and self.aux2d.num_seeds >= self.detection.bank.num_queries:
-            raise ValueError("config.camera.aux2d.num_seeds: expected fewer than detection.bank.num_queries")
         if self.stage not in (1, 2):
             raise ValueError(f"config.camera.stage: expected 1 (perception) or 2 (end to end), got {self.stage}")
         if self.decoder.num_layers < 2:

@@ -13,6 +13,7 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from gamead.config.camera import (
     REFERENCE_MATCH_WEIGHTS,
@@ -60,39 +61,48 @@ def small_object() -> ExperimentConfig:
     )  # fmt: skip
 
 
-def tiny_camera() -> ExperimentConfig:
-    """CPU camera preset: ResNet-18, FPN 64, 128x352 input, 100 detection / 20 map queries, 2 decoder layers."""
-    return ExperimentConfig(
-        name="tiny-camera",
-        mode="camera",
-        train=TrainConfig(steps=300, batch_size=2, lr=3e-4, warmup_steps=20, checkpoint_every=50),
-    )
-
-
 WORLD_TARGET_RANGE = 30.0
 """Metres: detection targets of the world-sized camera presets (a car at 50 m is 3.8 px tall at 176 x 64; the
 evaluation counts boxes within 30 m). paper-camera keeps SparseDrive's 50 m for nuScenes."""
 
 
+def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -> CameraConfig:
+    """Issue 30's recipe for a from-scratch camera detector (results/camera_levers.md): targets within 30 m, the 2D
+    centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit: car AP
+    +0.13 to +0.15 at each of 3 seeds), and the details aligned with Sparse4D / SparseDrive where the fit measured no
+    harm: the dense depth branch, a temporal memory carrying only instances scoring >= 0.2, the matching weights,
+    layer 0 without attention and anchors kept in the graph."""
+    return CameraConfig(
+        decoder=DecoderConfig(num_layers=layers, first_layer_attention=False, detach_anchors=False),
+        detection=DetectionConfig(
+            bank=InstanceBankConfig(num_queries=queries, num_temporal=temporal, memory_threshold=0.2),
+            loss=DetectionLossConfig(target_range=WORLD_TARGET_RANGE, match_code_weights=REFERENCE_MATCH_WEIGHTS),
+        ),
+        dense_depth=DepthConfig(),
+        aux2d=Aux2DConfig(seed_fraction=0.5),
+        **camera,
+    )
+
+
+def tiny_camera() -> ExperimentConfig:
+    """CPU camera preset (the suite's): ResNet-18, FPN 64, 128x352 input, 100 detection / 20 map queries, 2 decoder
+    layers, with issue 30's recipe (seeing_camera) and the cosine floor at 1e-3 of the peak."""
+    return ExperimentConfig(
+        name="tiny-camera",
+        mode="camera",
+        camera=seeing_camera(100, 50),
+        train=TrainConfig(steps=300, batch_size=2, lr=3e-4, warmup_steps=20, min_lr_ratio=1e-3, checkpoint_every=50),
+    )
+
+
 def small_camera() -> ExperimentConfig:
-    """The CPU camera recipe that is meant to see (issue 30): 352 x 128 input, ResNet-18, FPN 64, 3 decoder layers,
-    200 detection / 30 map queries; detection targets within 30 m, SparseDrive's dense depth branch, the 2D centre
-    head seeding 50 queries, a temporal memory that carries only instances scoring >= 0.2, Sparse4D's matching
-    weights, a cosine floor at 1e-3 of the peak."""
+    """The CPU camera preset at 352 x 128 for held-out training (issue 30): tiny-camera's recipe with 3 decoder
+    layers and 200 detection / 30 map queries."""
     return ExperimentConfig(
         name="small-camera",
         mode="camera",
-        camera=CameraConfig(
-            image_height=128, image_width=352,
-            decoder=DecoderConfig(num_layers=3),
-            detection=DetectionConfig(
-                bank=InstanceBankConfig(num_queries=200, num_temporal=100, memory_threshold=0.2),
-                loss=DetectionLossConfig(target_range=WORLD_TARGET_RANGE, match_code_weights=REFERENCE_MATCH_WEIGHTS),
-            ),
-            map=MapConfig(bank=InstanceBankConfig(num_queries=30, num_temporal=10)),
-            dense_depth=DepthConfig(),
-            aux2d=Aux2DConfig(num_seeds=50),
-        ),
+        camera=seeing_camera(200, 100, layers=3, image_height=128, image_width=352,
+                             map=MapConfig(bank=InstanceBankConfig(num_queries=30, num_temporal=10))),
         train=TrainConfig(steps=20000, batch_size=2, lr=3e-4, warmup_steps=200, min_lr_ratio=1e-3,
                           checkpoint_every=250, log_every=25),
     )  # fmt: skip

@@ -9,7 +9,7 @@ Two dense heads give every pixel a target:
   targets' projected centres, their sub-cell offsets and log depths (`aux2d_loss`, CenterNet's Gaussian focal loss
   and L1). `lift_peaks` turns its heatmap peaks into 3D box anchors that can seed detection queries.
 
-Both run in training; the 2D head also at inference when it seeds queries (config.camera.aux2d.num_seeds).
+Both run in training; the 2D head also at inference when it seeds queries (config.camera.aux2d.seed_fraction).
 """
 
 from __future__ import annotations

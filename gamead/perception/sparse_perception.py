@@ -156,12 +156,13 @@ class SparsePerception(nn.Module):
     def _aux2d(self, features: ImageFeatures, batch: Batch) -> tuple[Aux2DOutput | None, torch.Tensor | None]:
         """The 2D head's maps (training, or when seeding) and the seed anchors (B, S, 11) lifted from its peaks."""
         cfg = self.cfg.aux2d
-        if self.aux2d is None or cfg is None or not (self.training or cfg.num_seeds > 0):
+        num = 0 if cfg is None else cfg.seeds_of(self.cfg.detection.bank.num_queries)
+        if self.aux2d is None or cfg is None or not (self.training or num > 0):
             return None, None
         out = self.aux2d(features, batch.intrinsics)
         seeds = None
-        if cfg.num_seeds > 0:
-            seeds = lift_peaks(out, batch.lidar2img.float(), cfg.num_seeds, DEFAULT_BOX_SIZE)
+        if num > 0:
+            seeds = lift_peaks(out, batch.lidar2img.float(), num, DEFAULT_BOX_SIZE)
         return out, seeds
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:

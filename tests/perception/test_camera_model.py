@@ -234,8 +234,8 @@ def test_memory_round_trips_through_a_weights_only_checkpoint(tmp_path) -> None:
 
 
 def test_memory_is_used_and_reset_by_is_first() -> None:
-    torch.manual_seed(0)
-    cfg = tiny_cfg()
+    torch.manual_seed(0)  # an untrained model's confidences lie below the preset's memory_threshold: carry them all
+    cfg = tiny_cfg(camera__detection__bank__memory_threshold=0.0, camera__map__bank__memory_threshold=0.0)
     model = build_model(cfg).eval()
     with torch.no_grad():
         _, memory = model(camera_batch(0))

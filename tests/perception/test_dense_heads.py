@@ -162,7 +162,7 @@ def test_a_memory_below_threshold_is_not_carried() -> None:
 
 def test_seeds_replace_the_last_learned_anchors_and_reach_inference() -> None:
     torch.manual_seed(0)
-    cfg = get_config("tiny-camera").replace(**SMALL, camera__stage=1, camera__aux2d=Aux2DConfig(num_seeds=4))
+    cfg = get_config("tiny-camera").replace(**SMALL, camera__stage=1, camera__aux2d=Aux2DConfig(seed_fraction=0.25))
     model = build_model(cfg).eval()
     batch = _batch(0, True)
     with torch.no_grad():
@@ -183,7 +183,7 @@ def test_dense_terms_fall_in_a_short_fit() -> None:
     """Depth branch and 2D head on a fixed pair of frames: their terms fall over 25 steps."""
     torch.manual_seed(0)
     cfg = get_config("tiny-camera").replace(
-        **SMALL, camera__stage=1, camera__dense_depth=DepthConfig(), camera__aux2d=Aux2DConfig(num_seeds=2),
+        **SMALL, camera__stage=1, camera__dense_depth=DepthConfig(), camera__aux2d=Aux2DConfig(seed_fraction=0.125),
         camera__detection__loss__match_code_weights=REFERENCE_MATCH_WEIGHTS,
     )  # fmt: skip
     model = build_model(cfg).train()
@@ -211,8 +211,9 @@ def test_dense_config_is_checked() -> None:
         cfg.replace(camera__aux2d=Aux2DConfig(level=4))
     with pytest.raises(ValueError, match=r"dense_depth\.num_levels"):
         cfg.replace(camera__dense_depth=DepthConfig(num_levels=5))
-    with pytest.raises(ValueError, match="num_seeds"):
-        cfg.replace(camera__aux2d=Aux2DConfig(num_seeds=100))
+    with pytest.raises(ValueError, match="seed_fraction"):
+        cfg.replace(camera__aux2d=Aux2DConfig(seed_fraction=1.0))
+    assert [Aux2DConfig(seed_fraction=f).seeds_of(16) for f in (0.0, 0.01, 0.5, 0.99)] == [0, 1, 8, 15]
     with pytest.raises(ValueError, match="memory_threshold"):
         cfg.replace(camera__detection__bank__memory_threshold=1.5)
     with pytest.raises(ValueError, match="match_code_weights"):
