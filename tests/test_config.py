@@ -30,7 +30,7 @@ from gamead.config import (
     migrate_config,
 )
 from gamead.types import KEYFRAME_DT
-from tests.flat_configs import OLD_DEFAULTS, saved
+from tests.flat_configs import BEFORE_SEEING, OLD_DEFAULTS, saved
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -147,7 +147,7 @@ def test_nested_unknown_keys_and_wrong_shapes_name_their_dotted_path(data, fragm
 def test_replace_reaches_any_depth_and_refuses_what_is_not_there() -> None:
     cfg = get_config("tiny-camera")
     new = cfg.replace(camera__detection__bank__num_queries=16, camera__detection__bank__num_temporal=8)
-    assert new.camera.detection.bank == InstanceBankConfig(num_queries=16, num_temporal=8)
+    assert new.camera.detection.bank == InstanceBankConfig(num_queries=16, num_temporal=8, memory_threshold=0.2)
     assert new.camera.map == cfg.camera.map and cfg.camera.detection.bank.num_queries == 100
     both = cfg.replace(modules=ModulesConfig().baseline(), modules__spa=SPAConfig(num_layers=2))
     assert both.modules == ModulesConfig(spa=SPAConfig(num_layers=2), mrsa=None, rces=None, rta=None)
@@ -175,7 +175,8 @@ def test_the_risk_defaults_have_one_home() -> None:
 def test_the_saved_flat_presets_migrate_to_todays() -> None:
     old = OLD_DEFAULTS
     assert ExperimentConfig.from_dict(migrate_config(saved("tiny_object"))) == ExperimentConfig().replace(**old)
-    assert ExperimentConfig.from_dict(migrate_config(saved("tiny_camera"))) == get_config("tiny-camera").replace(**old)
+    before = get_config("tiny-camera").replace(**BEFORE_SEEING)
+    assert ExperimentConfig.from_dict(migrate_config(saved("tiny_camera"))) == before.replace(**old)
 
 
 def test_every_flat_field_lands_in_its_nested_home() -> None:
@@ -250,7 +251,7 @@ def test_the_flat_layout_is_read_only_through_the_migration(tmp_path) -> None:
     path = tmp_path / "old.json"
     path.write_text(json.dumps(saved("tiny_camera")))
     old = OLD_DEFAULTS
-    assert get_config(str(path)) == get_config("tiny-camera").replace(**old)
+    assert get_config(str(path)) == get_config("tiny-camera").replace(**BEFORE_SEEING).replace(**old)
 
 
 @pytest.mark.parametrize(

@@ -141,7 +141,8 @@ def test_one_model_one_output_type_losses_by_the_outputs_present(mode: str) -> N
     planner_terms = {"motion_cls", "motion_reg", "plan_cls", "plan_reg", "ego_status"}
     if cfg.modules.spa is not None:
         planner_terms.add("spa_anchor")  # SPA's refined anchors are supervised
-    perception_terms = {"det_cls", "det_box", "det_centerness", "det_yawness", "map_cls", "map_reg"}
+    perception_terms = {"det_cls", "det_box", "det_centerness", "det_yawness", "map_cls", "map_reg", "depth",
+                        "aux_heatmap", "aux_offset", "aux_depth"}  # fmt: skip
     expected = {"total"} | (planner_terms if out.planner else set()) | (perception_terms if out.perception else set())
     assert set(terms) == expected
     assert list(terms)[-1] == "total"

@@ -143,7 +143,9 @@ def _batch(seed: int, first: bool, index: int = 0):
 def test_a_memory_below_threshold_is_not_carried() -> None:
     """With memory_threshold 1 no remembered instance reaches the next frame: its outputs equal a memoryless run."""
     torch.manual_seed(0)
-    cfg = get_config("tiny-camera").replace(**SMALL, camera__stage=1)
+    cfg = get_config("tiny-camera").replace(
+        **SMALL, camera__stage=1, camera__detection__bank__memory_threshold=0.0, camera__map__bank__memory_threshold=0.0
+    )
     gated = cfg.replace(camera__detection__bank__memory_threshold=1.0, camera__map__bank__memory_threshold=1.0)
     model = build_model(gated).eval()
     with torch.no_grad():
