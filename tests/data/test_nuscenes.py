@@ -33,15 +33,6 @@ pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes.CanBusMiss
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("nuscenes")
-    info = fx.make_nuscenes_fixture(root)
-    from nuscenes.nuscenes import NuScenes
-
-    return info, NuScenes(info.version, str(root), verbose=False)
-
-
-@pytest.fixture(scope="module")
 def geometry(dataset):
     from nuscenes.map_expansion.map_api import NuScenesMap
 

@@ -22,15 +22,6 @@ SCALE, TOP = 0.44, 70
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    from nuscenes.nuscenes import NuScenes
-
-    root = tmp_path_factory.mktemp("nuscenes_depth")
-    info = fx.make_nuscenes_fixture(root)
-    return info, NuScenes(info.version, str(root), verbose=False)
-
-
-@pytest.fixture(scope="module")
 def frames(dataset):
     """Converted frames (cameras with depth, no map) of both scenes, by scene name."""
     info, nusc = dataset
