@@ -51,12 +51,12 @@ TUNING: dict[str, dict[str, Any]] = {
 VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING, "recipe"]
 
 
-def variant_config(name: str) -> ExperimentConfig:
-    """The stage-1 config of a variant (module docstring): `recipe` is today's tiny-camera preset, every other one
-    starts from tiny-camera with every lever off (CameraConfig's defaults and no cosine floor: the preset before issue
-    30)."""
+def variant_config(name: str, preset: str = "tiny-camera") -> ExperimentConfig:
+    """The stage-1 config of a variant (module docstring): `recipe` is the preset as it is (tiny-camera or
+    small-camera), every other one starts from tiny-camera with every lever off (CameraConfig's defaults and no cosine
+    floor: the preset before issue 30)."""
     if name == "recipe":
-        return get_config("tiny-camera").replace(camera__stage=1)
+        return get_config(preset).replace(camera__stage=1)
     cfg = get_config("tiny-camera").replace(camera=CameraConfig(), train__min_lr_ratio=0.0, camera__stage=1)
     if name == "old":
         return cfg
@@ -82,13 +82,14 @@ def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
         if result["steps"] == args.steps and result["scenes"] == args.scenes:
             return result
     start = time.perf_counter()
-    train(variant_config(name), args.data, out, scenes=args.scenes, steps=args.steps, seed=int(seed),
+    train(variant_config(name, args.preset), args.data, out, scenes=args.scenes, steps=args.steps, seed=int(seed),
           progress=False, overwrite=True)  # fmt: skip
     trained = time.perf_counter() - start
     scored = probe(str(out / "checkpoint.pt"), args.data, args.scenes, batch_size=2)
     losses = json.loads((out / "losses.json").read_text())
     result = {
-        "variant": name, "seed": int(seed), "steps": args.steps, "scenes": args.scenes, "commit": checkout_commit(),
+        "variant": name, "preset": args.preset if name == "recipe" else "tiny-camera", "seed": int(seed),
+        "steps": args.steps, "scenes": args.scenes, "commit": checkout_commit(),
         "command": shlex.join(["bench/camera_levers.py", *sys.argv[1:]]), "train_seconds": trained,
         "probe": scored, "first_loss": _mean_total(losses[:25]), "last_loss": _mean_total(losses[-25:]),
     }  # fmt: skip
@@ -110,8 +111,9 @@ def report(runs: str, out: str) -> None:
     first = results[0]
     lines = [
         "# Issue 30's levers on a camera detector fitted to a few scenes (bench/camera_levers.py)", "",
-        f"tiny-camera stage 1, {first['steps']} steps at batch 2, scenes {', '.join(first['scenes'])} (trained and "
-        f"scored on the same scenes), seeds {seeds}. Commit(s) {sorted({r['commit'] for r in results})}; "
+        f"{first.get('preset', 'tiny-camera')} stage 1, {first['steps']} steps at batch 2, scenes "
+        f"{', '.join(first['scenes'])} (trained and scored on the same scenes), seeds {seeds}. "
+        f"Commit(s) {sorted({r['commit'] for r in results})}; "
         f"command of the first job: `{first['command']}`. Car AP within 30 m is the mean over the 0.5 / 1 / 2 / 4 m "
         "thresholds; found = a prediction of the class within 4 m among the frame's 50 best; score = the median "
         "score of the found boxes; Δ = the variant minus range30 at the same seed.", "",
@@ -138,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="a record store with cameras")
     p.add_argument("--scenes", nargs="+", help="the scenes trained on and scored")
     p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--preset", default="tiny-camera", help="the preset of the `recipe` variant")
     p.add_argument("--jobs", nargs="+", default=[], help=f"variant/seed, variants {VARIANTS}")
     p.add_argument("--runs", default="runs/levers")
     p.add_argument("--report", default=None, help="gather the finished jobs into REPORT.md / REPORT.json")
