@@ -8,7 +8,7 @@ the preset as it was (targets within 50 m), `all` every lever together.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/camera_levers.py --data runs/levers/world \
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
-    .venv/bin/python bench/camera_levers.py --runs runs/levers --report results/camera_levers
+    .venv/bin/python bench/camera_levers.py --runs runs/levers --report results/camera_levers/levers_300
 
 A job whose run directory already holds its `levers.json` is not redone (the file names the steps and seed), so the
 jobs of one call can be split over two processes and the report gathered at the end.
