@@ -67,11 +67,12 @@ evaluation counts boxes within 30 m). paper-camera keeps SparseDrive's 50 m for 
 
 
 def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -> CameraConfig:
-    """Issue 30's recipe for a from-scratch camera detector (results/camera_levers/levers_300.md): targets within 30 m, the 2D
-    centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit: car AP
-    +0.13 to +0.15 at each of 3 seeds), and the details aligned with Sparse4D / SparseDrive where the fit measured no
-    harm: the dense depth branch, a temporal memory carrying only instances scoring >= 0.2, the matching weights,
-    layer 0 without attention and anchors kept in the graph."""
+    """Issue 30's recipe for a from-scratch camera detector (results/camera_levers/levers_300.md): targets within
+    30 m, the 2D centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit:
+    car AP +0.13 to +0.15 at each of 3 seeds), and the details aligned with Sparse4D / SparseDrive, which the fit
+    found neutral or slightly negative (depth and the memory gate -0.004 to -0.033): the dense depth branch, a
+    temporal memory carrying only instances scoring >= 0.2, the matching weights, layer 0 without attention and
+    anchors kept in the graph."""
     return CameraConfig(
         decoder=DecoderConfig(num_layers=layers, first_layer_attention=False, detach_anchors=False),
         detection=DetectionConfig(
