@@ -10,8 +10,9 @@ the preset as it was (targets within 50 m), `all` every lever together.
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
     .venv/bin/python bench/camera_levers.py --runs runs/levers --report results/camera_levers/levers_300
 
-A job whose run directory already holds its `levers.json` is not redone (the file names the steps and seed), so the
-jobs of one call can be split over two processes and the report gathered at the end.
+A job whose run directory already holds a `levers.json` of the same config, store, scenes and steps is not redone,
+so the jobs of one call can be split over two processes and the report gathered at the end; any other file there is
+trained again over.
 """
 
 from __future__ import annotations
@@ -77,19 +78,22 @@ def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
     name, seed = job.split("/")
     out = Path(args.runs) / f"{name}-seed{seed}"
     done = out / "levers.json"
-    if done.is_file():
+    cfg = variant_config(name, args.preset)
+    if done.is_file():  # reused only when it computed the same thing: config, steps and scenes
         result = json.loads(done.read_text())
-        if result["steps"] == args.steps and result["scenes"] == args.scenes:
+        same = result.get("config") == cfg.to_dict() and result.get("data") == str(args.data)
+        if same and result["steps"] == args.steps and result["scenes"] == args.scenes:
             return result
     start = time.perf_counter()
-    train(variant_config(name, args.preset), args.data, out, scenes=args.scenes, steps=args.steps, seed=int(seed),
+    train(cfg, args.data, out, scenes=args.scenes, steps=args.steps, seed=int(seed),
           progress=False, overwrite=True)  # fmt: skip
     trained = time.perf_counter() - start
     scored = probe(str(out / "checkpoint.pt"), args.data, args.scenes, batch_size=2)
     losses = json.loads((out / "losses.json").read_text())
     result = {
         "variant": name, "preset": args.preset if name == "recipe" else "tiny-camera", "seed": int(seed),
-        "steps": args.steps, "scenes": args.scenes, "commit": checkout_commit(),
+        "steps": args.steps, "scenes": args.scenes, "data": str(args.data), "config": cfg.to_dict(),
+        "commit": checkout_commit(),
         "command": shlex.join(["bench/camera_levers.py", *sys.argv[1:]]), "train_seconds": trained,
         "probe": scored, "first_loss": _mean_total(losses[:25]), "last_loss": _mean_total(losses[-25:]),
     }  # fmt: skip
