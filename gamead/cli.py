@@ -228,14 +228,14 @@ def _run_train(args: argparse.Namespace) -> int:
 
 def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="open-loop planning evaluation of a checkpoint on a record store")
-    p.add_argument("--ckpt", required=True, help="checkpoint.pt written by `gamead train`")
+    p.add_argument("--ckpt", required=True, help="checkpoint.pt of `gamead train` or a `gamead export` .onnx")
     p.add_argument("--data", required=True, help="record store directory")
     p.add_argument("--out", required=True, help="directory for planning.npz and metrics.json")
     p.add_argument("--scenes", default=None, help="a text file of scene ids to evaluate (default: every scene)")
     p.add_argument("--nuscenes", nargs=3, default=None, metavar=("DATAROOT", "VERSION", "SPLIT"),
                    help="camera checkpoint on converted nuScenes: also detection (devkit)")  # fmt: skip
     p.add_argument("--convention", choices=["cumulative", "at-step"], default="cumulative")
-    p.add_argument("--batch-size", type=int, default=8, help="scenes walked in parallel")
+    p.add_argument("--batch-size", type=int, default=8, help="scenes walked in parallel (an .onnx file: its own)")
     p.add_argument("--no-rescore", dest="rescore", action="store_false",
                    help="switch the planner's collision-aware rescoring off (report both: issue 12)")  # fmt: skip
     p.add_argument("--risk-select", type=float, default=None, metavar="W",
@@ -363,7 +363,11 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("closed-loop", help="drive a planner through seeded world episodes; Bench2Drive-style scores")
-    p.add_argument("--planner", required=True, help="CKPT (checkpoint .pt, object or camera mode), expert, cv or idm")
+    p.add_argument(
+        "--planner",
+        required=True,
+        help="CKPT (checkpoint .pt or exported .onnx, object or camera mode), expert, cv or idm",
+    )
     p.add_argument("--family", required=True, help="world family: intersection, roundabout, merge, highway")
     p.add_argument("--episodes", type=int, default=100, help="episodes; seeds SEED, SEED+1, ...")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
@@ -410,6 +414,44 @@ def _run_closed_loop(args: argparse.Namespace) -> int:
     failed = closed_loop.failure_message(summary)
     if failed:
         raise EpisodesFailed(failed)
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="a trained checkpoint as one ONNX file that onnxruntime runs (docs/export.md)")
+    p.add_argument("--ckpt", required=True, help="checkpoint.pt written by `gamead train` (object or camera mode)")
+    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--batch-size", type=int, default=1, help="the graph's batch size (closed loop and agent: 1)")
+    p.add_argument("--max-agents", type=int, default=64, help="object mode: agents per frame the graph takes")
+    p.add_argument("--max-map", type=int, default=64, help="object mode: map elements per frame the graph takes")
+    p.add_argument("--no-rescore", dest="rescore", action="store_false",
+                   help="the graph chooses the best-scoring mode without collision-aware rescoring")  # fmt: skip
+    p.add_argument("--risk-select", type=float, default=None, metavar="W",
+                   help="risk-aware mode choice weight in the graph (default: as saved)")  # fmt: skip
+    p.add_argument(
+        "--check-frames",
+        type=int,
+        default=6,
+        help="keyframes of a world episode on which onnxruntime must match PyTorch (memory carried)",
+    )
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gamead.export import ExportConfig, export_checkpoint
+
+    if Path(args.out).suffix.lower() != ".onnx":
+        raise ValueError(f"--out {args.out}: expected a file name ending in .onnx (the consumers tell files by it)")
+    export = ExportConfig(
+        batch_size=args.batch_size, max_agents=args.max_agents, max_map=args.max_map, rescore=args.rescore,
+        risk_select=args.risk_select, check_frames=args.check_frames,
+    )  # fmt: skip
+    result = export_checkpoint(args.ckpt, args.out, export)
+    print(f"wrote {args.out} ({result['bytes'] / 1e6:.1f} MB); onnxruntime against PyTorch over "
+          f"{result['frames']} frames: " + ", ".join(f"max |diff| {k} {v:.1e}" for k, v in result.items()
+                                                      if k not in ("frames", "bytes")))  # fmt: skip
     return 0
 
 
@@ -588,6 +630,7 @@ _VERBS = [
     _add_record,
     _add_demo,
     _add_closed_loop,
+    _add_export,
     _add_replay,
     _add_study,
     _add_camera_study,
@@ -613,7 +656,7 @@ _OUTPUT_DIRS = {
     "convert-bench2drive": ("out", "--out"), "make-bench2drive-fixture": ("out", "--out"),
     "study": ("out", "--out"), "camera-study": ("out", "--out"),
 }  # fmt: skip
-_OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out")}
+_OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out"), "export": ("out", "--out")}
 
 # What an interrupted verb leaves behind, and how to go on (Ctrl-C or SIGTERM).
 _KEPT = {

@@ -154,25 +154,25 @@ def evaluate(
     the metrics record which.
     `risk_select` sets the weight of the risk-aware mode choice (PlannerConfig.risk_select; None: the checkpoint's).
     """
-    from gamead.checkpoint import model_from_checkpoint
     from gamead.io import write_npz
     from gamead.metrics import planning
+    from gamead.onnx_runtime import OnnxModel, load_model, set_postprocessing
 
-    model, cfg, state = model_from_checkpoint(ckpt)
+    model, cfg, state = load_model(ckpt)
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    if isinstance(model, OnnxModel):  # the file's graph takes its own batch size; onnxruntime picked its device
+        batch_size, device = model.batch_size, "cpu"
     if model.planner is None:
         return _evaluate_perception_only(model, cfg, state, ckpt, data, out, scenes, batch_size, device, progress)
-    model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
-    if risk_select is not None:  # PlannerConfig refuses a negative or NaN weight
-        model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
-    model = place_model(model, cfg, device)
+    set_postprocessing(model, rescore, risk_select, str(ckpt))  # PlannerConfig refuses a negative or NaN weight
+    model = _placed(model, cfg, device)
     samples = CameraSamples()
     rows = run_model(model, data, scenes, batch_size, device, progress, samples.add, amp=cfg.train.amp)
     out = Path(out)
     write_npz(out / RESULTS_NPZ, **rows)
     inputs = planning.load_results(out / RESULTS_NPZ)
     result = planning.evaluate_planning(inputs, convention=convention)
-    result.update({"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data),
+    result.update({"checkpoint": str(ckpt), "step": state.get("step"), "config": cfg.name, "data": str(data),
                    "rescore": rescore, "risk_select": model.planner.cfg.risk_select})  # fmt: skip
     if samples.map:
         result.update(samples.metrics())
@@ -182,14 +182,21 @@ def evaluate(
     return result
 
 
+def _placed(model: Any, cfg: Any, device: str) -> Any:
+    """place_model for a GameAD; an exported file (OnnxModel) runs where its session put it."""
+    from gamead.onnx_runtime import OnnxModel
+
+    return model if isinstance(model, OnnxModel) else place_model(model, cfg, device)
+
+
 def _evaluate_perception_only(
     model: GameAD, cfg: Any, state: dict, ckpt: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike,
     scenes: Sequence[str] | None, batch_size: int, device: str, progress: bool,
 ) -> dict[str, Any]:  # fmt: skip
     from gamead.io import write_json
 
-    result = {"checkpoint": str(ckpt), "step": int(state["step"]), "config": cfg.name, "data": str(data), "stage": 1}
-    result.update(evaluate_perception(place_model(model, cfg, device), data, scenes, batch_size, device, progress,
+    result = {"checkpoint": str(ckpt), "step": state.get("step"), "config": cfg.name, "data": str(data), "stage": 1}
+    result.update(evaluate_perception(_placed(model, cfg, device), data, scenes, batch_size, device, progress,
                                       amp=cfg.train.amp))  # fmt: skip
     write_json(result, Path(out) / METRICS_JSON)
     return result

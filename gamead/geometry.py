@@ -239,3 +239,43 @@ def _corner_edge_distance(points: torch.Tensor, polygon: torch.Tensor) -> torch.
     t = (rel * seg[..., None, :, :]).sum(-1) / (seg**2).sum(-1)[..., None, :].clamp_min(1e-12)
     closest = start[..., None, :, :] + t.clamp(0.0, 1.0)[..., None] * seg[..., None, :, :]
     return (points[..., :, None, :] - closest).norm(dim=-1).amin(dim=(-1, -2))
+
+
+def inverse_4x4(m: torch.Tensor) -> torch.Tensor:
+    """The inverse of homogeneous matrices (..., 4, 4) by the adjugate over 2 x 2 minors (Laplace expansion).
+
+    The same values as torch.linalg.inv for well-conditioned matrices (lidar2img, poses: to ~1e-15 relative in
+    float64), written in plain products so that it exports to ONNX, which has no matrix inverse.
+    """
+    a = [[m[..., i, j] for j in range(4)] for i in range(4)]
+    s = [a[0][0] * a[1][1] - a[1][0] * a[0][1], a[0][0] * a[1][2] - a[1][0] * a[0][2],
+         a[0][0] * a[1][3] - a[1][0] * a[0][3], a[0][1] * a[1][2] - a[1][1] * a[0][2],
+         a[0][1] * a[1][3] - a[1][1] * a[0][3], a[0][2] * a[1][3] - a[1][2] * a[0][3]]  # fmt: skip
+    c = [a[2][0] * a[3][1] - a[3][0] * a[2][1], a[2][0] * a[3][2] - a[3][0] * a[2][2],
+         a[2][0] * a[3][3] - a[3][0] * a[2][3], a[2][1] * a[3][2] - a[3][1] * a[2][2],
+         a[2][1] * a[3][3] - a[3][1] * a[2][3], a[2][2] * a[3][3] - a[3][2] * a[2][3]]  # fmt: skip
+    det = s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+    rows = [
+        [a[1][1] * c[5] - a[1][2] * c[4] + a[1][3] * c[3], -a[0][1] * c[5] + a[0][2] * c[4] - a[0][3] * c[3],
+         a[3][1] * s[5] - a[3][2] * s[4] + a[3][3] * s[3], -a[2][1] * s[5] + a[2][2] * s[4] - a[2][3] * s[3]],
+        [-a[1][0] * c[5] + a[1][2] * c[2] - a[1][3] * c[1], a[0][0] * c[5] - a[0][2] * c[2] + a[0][3] * c[1],
+         -a[3][0] * s[5] + a[3][2] * s[2] - a[3][3] * s[1], a[2][0] * s[5] - a[2][2] * s[2] + a[2][3] * s[1]],
+        [a[1][0] * c[4] - a[1][1] * c[2] + a[1][3] * c[0], -a[0][0] * c[4] + a[0][1] * c[2] - a[0][3] * c[0],
+         a[3][0] * s[4] - a[3][1] * s[2] + a[3][3] * s[0], -a[2][0] * s[4] + a[2][1] * s[2] - a[2][3] * s[0]],
+        [-a[1][0] * c[3] + a[1][1] * c[1] - a[1][2] * c[0], a[0][0] * c[3] - a[0][1] * c[1] + a[0][2] * c[0],
+         -a[3][0] * s[3] + a[3][1] * s[1] - a[3][2] * s[0], a[2][0] * s[3] - a[2][1] * s[1] + a[2][2] * s[0]],
+    ]  # fmt: skip
+    adjugate = torch.stack([torch.stack(row, -1) for row in rows], -2)  # (..., 4, 4)
+    return adjugate / det[..., None, None]
+
+
+def top_k_indices(x: torch.Tensor, k: int, dim: int = -1) -> torch.Tensor:
+    """Indices of the k largest entries along `dim`, largest first, ties broken toward the lower index.
+
+    torch.topk leaves the order of equal values unspecified, while ONNX's TopK takes the lower index first; a
+    rendered image's uniform sky and road make equal scores common, so the model picks with this rule in PyTorch
+    (a stable descending sort) and in an exported graph (TopK itself), and the two choose the same entries.
+    """
+    if torch.onnx.is_in_onnx_export():
+        return x.topk(k, dim=dim).indices
+    return torch.sort(x, dim=dim, descending=True, stable=True).indices.narrow(dim, 0, k)

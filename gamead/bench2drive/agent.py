@@ -119,10 +119,11 @@ def read_config(path_to_conf_file: str) -> AgentConfig:
 
 @functools.lru_cache(maxsize=2)
 def _load(checkpoint: str, mtime: float) -> tuple[Any, Any]:
-    """(model, ExperimentConfig) of a checkpoint, loaded once per file version (routes re-create the agent)."""
-    from gamead.checkpoint import model_from_checkpoint
+    """(model, ExperimentConfig) of a checkpoint or an exported .onnx file, loaded once per file version (routes
+    re-create the agent)."""
+    from gamead.onnx_runtime import load_model
 
-    model, cfg, _ = model_from_checkpoint(checkpoint)
+    model, cfg, _ = load_model(checkpoint)
     if model.planner is None:
         raise ValueError(f"{checkpoint}: a stage-1 (perception-only) camera checkpoint has no planner; use stage 2")
     return model.eval(), cfg
@@ -160,7 +161,9 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
     # --- the leaderboard contract -------------------------------------------------------------------------------
 
     def setup(self, path_to_conf_file: str) -> None:
-        """Load the checkpoint (path or .json AgentConfig; Bench2Drive's '+save name' suffix is ignored)."""
+        """Load the checkpoint or exported .onnx file (path or .json AgentConfig; Bench2Drive's '+save name' suffix
+        is ignored)."""
+        from gamead.onnx_runtime import set_postprocessing
         from gamead.sim.planners import CheckpointPlanner
 
         self.config = dataclasses.replace(read_config(path_to_conf_file), **dict(self.config_overrides))
@@ -168,7 +171,7 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
         if not path.is_file():
             raise FileNotFoundError(f"{path_to_conf_file}: checkpoint {path} does not exist")
         model, cfg = _load(str(path.resolve()), path.stat().st_mtime)
-        model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=self.config.rescore)
+        set_postprocessing(model, self.config.rescore, None, str(path))
         self.needs_images = bool(model.needs_images)
         if not self.needs_images and self.privileged is None:
             raise ValueError(

@@ -262,9 +262,9 @@ def _copy_rows(levels: Sequence[torch.Tensor], groups: int) -> tuple[torch.Tenso
     sizes = [lvl.shape[0] * lvl.shape[1] * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
     offsets = [sum(sizes[:i]) for i in range(len(levels))]
     grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
-    if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
+    if torch.onnx.is_in_onnx_export() or (torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels)):
         # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
-        # would clone the whole gradient once per level)
+        # would clone the whole gradient once per level), and the ONNX tracer records it (it drops copies into views)
         return torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1), offsets  # (G, N, C/G)
     rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # inference: each level straight into its slice
     for x, start, size in zip(grouped, offsets, sizes):
@@ -397,16 +397,25 @@ def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) 
                 else:
                     index, per_tap = rows * k + j if k > 1 else rows, coef * w_t[:, :, j, ..., None]
                 bags = b * q * (k if j is None else 1)
-                sampled = F.embedding_bag(
+                sampled = _weighted_rows(
                     index.reshape(bags, -1),
                     group_rows.reshape(n, width),
-                    per_sample_weights=per_tap.to(group_rows.dtype).reshape(bags, -1),  # bf16 table: one dtype
-                    mode="sum",
+                    per_tap.to(group_rows.dtype).reshape(bags, -1),  # bf16 table: one dtype
                 )  # (bags, C/G)
                 parts.append(sampled.view(b, q, -1))  # (B, Q, C/G or k * C/G)
         segment_out = parts[0] if len(parts) == 1 else torch.cat(parts, -1)  # (B, Q, C)
         out = segment_out if out is None else out + segment_out
     return out
+
+
+def _weighted_rows(index: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """sum_k weights[i, k] * rows[index[i, k]] for index / weights (bags, K), rows (N, C) -> (bags, C).
+
+    F.embedding_bag in PyTorch; while torch.onnx exports a graph, the same sum as a Gather and a weighted reduction
+    (ONNX has no EmbeddingBag, and the exporter's loop form of it is slow), equal to float rounding."""
+    if torch.onnx.is_in_onnx_export():
+        return (rows[index.long()] * weights[..., None]).sum(1)  # (bags, K, C) -> (bags, C)
+    return F.embedding_bag(index, rows, per_sample_weights=weights, mode="sum")
 
 
 def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from gamead.config import Aux2DConfig, DepthConfig
+from gamead.geometry import inverse_4x4, top_k_indices
 from gamead.outputs import Aux2DOutput, ImageFeatures
 from gamead.perception.instance_bank import AnchorIndex, boxes_to_anchor
 from gamead.types import BoxIndex
@@ -214,7 +215,7 @@ def lift_peaks(
     b, v, h, w = score.shape
     flat = score.flatten(0, 1)[:, None]
     peaks = flat * (flat == F.max_pool2d(flat, 3, stride=1, padding=1))
-    top = peaks.view(b, -1).topk(min(num, v * h * w), dim=1).indices  # (B, S) over V*h*w
+    top = top_k_indices(peaks.view(b, -1), min(num, v * h * w), dim=1)  # (B, S) over V*h*w
     cam, cell = top // (h * w), top % (h * w)
     row, col = cell // w, cell % w
     bi = torch.arange(b, device=top.device)[:, None].expand_as(top)
@@ -223,7 +224,7 @@ def lift_peaks(
     u = (col + 0.5 + off[..., 0]) * out.stride
     vv = (row + 0.5 + off[..., 1]) * out.stride
     pixel = torch.stack([u * z, vv * z, z, torch.ones_like(z)], -1)  # (B, S, 4)
-    inverse = torch.linalg.inv(lidar2img.double()).to(pixel.dtype)[bi, cam]  # (B, S, 4, 4)
+    inverse = inverse_4x4(lidar2img.double()).to(pixel.dtype)[bi, cam]  # (B, S, 4, 4)
     centre = (inverse @ pixel[..., None])[..., :3, 0]  # (B, S, 3)
     boxes = centre.new_zeros(*centre.shape[:2], len(BoxIndex))
     boxes[..., BoxIndex.X : BoxIndex.Z + 1] = centre

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from gamead.config import InstanceBankConfig
-from gamead.geometry import from_frame, relative_pose, rotate
+from gamead.geometry import from_frame, relative_pose, rotate, top_k_indices
 from gamead.outputs import InstanceMemory
 from gamead.types import BoxIndex
 
@@ -247,7 +247,7 @@ class InstanceBank(nn.Module):
         (B, Q).
         """
         q, qt = feature.shape[1], self.config.num_temporal
-        order = confidence.detach().argsort(1, descending=True)  # (B, Q)
+        order = top_k_indices(confidence.detach(), confidence.shape[1], dim=1)  # (B, Q) best first, ties by index
         feature, anchor = _gather(feature, order), _gather(anchor, order)  # (B, Q, C), (B, Q, D)
         keep = queries.temporal_mask  # (B, Q_t)
         new_ids = torch.full(feature.shape[:2], -1, dtype=torch.long, device=feature.device)
@@ -286,7 +286,7 @@ class InstanceBank(nn.Module):
     ) -> InstanceMemory:
         """The memory for the next frame: top Q_t of max(confidence, decay x prior confidence), all detached."""
         conf = torch.maximum(confidence.detach(), prior_confidence.detach() * self.config.confidence_decay)
-        top = conf.topk(self.config.num_temporal, dim=1).indices  # (B, Q_t)
+        top = top_k_indices(conf, self.config.num_temporal, dim=1)  # (B, Q_t)
         return InstanceMemory(
             feature=_gather(feature.detach(), top),  # (B, Q_t, C)
             anchor=_gather(anchor.detach(), top),  # (B, Q_t, D)

@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from gamead.config import CameraConfig, ExperimentConfig, RTAConfig
+from gamead.geometry import top_k_indices
 from gamead.outputs import Aux2DOutput, HeadOutput, ImageFeatures, ObjectTokens, PerceptionMemory, PerceptionOutput
 from gamead.perception.backbone import ImageEncoder, load_backbone_weights
 from gamead.perception.deformable import FeatureTable
@@ -192,7 +193,7 @@ class SparsePerception(nn.Module):
         confidence = confidence.detach()  # (B, Q)
         b, q = confidence.shape
         k = self.cfg.planner_agents or q
-        query = confidence.topk(k, dim=1).indices if k < q else torch.arange(q, device=confidence.device).expand(b, q)
+        query = top_k_indices(confidence, k, dim=1) if k < q else torch.arange(q, device=confidence.device).expand(b, q)
         anchor = _gather(last.anchor.detach(), query)  # (B, N, 11)
         agent_feat = self.agent_proj(_gather(det.feature + det.anchor_embed, query))  # (B, N, token_dim)
         lines = mp.last.anchor.detach().unflatten(-1, (MAP_POINTS, 2))  # (B, K, L, 2)

@@ -122,8 +122,8 @@ def topk_mask(score: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     if n <= k:
         return mask
     masked = torch.where(mask, score, torch.full_like(score, -torch.inf))
-    idx = masked.topk(k, dim=1).indices  # (B, k)
-    keep = torch.zeros_like(mask).scatter(1, idx, True)
+    idx = geometry.top_k_indices(masked, k, dim=1)  # (B, k)
+    keep = torch.zeros_like(mask).scatter(1, idx, torch.ones_like(idx, dtype=torch.bool))  # tensor src: traceable
     return keep & mask
 
 
@@ -643,7 +643,7 @@ def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps:
         k = min(modes, a)
         score = pred.motion_score
         # K = 1 keeps argmax's tie-breaking (the first best), so SparseDrive's rule drives exactly as it did before
-        best = score.argmax(-1, keepdim=True) if k == 1 else score.topk(k, dim=-1).indices  # (B, N, K)
+        best = score.argmax(-1, keepdim=True) if k == 1 else geometry.top_k_indices(score, k)  # (B, N, K)
         idx = best[..., None, None].expand(-1, -1, -1, tm, 2)  # (B, N, K, Tm, 2)
         traj = pred.motion.detach().gather(2, idx)[:, :, :, :steps]  # (B, N, K, T, 2)
     else:

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from gamead.config import SPAConfig
+from gamead.geometry import top_k_indices
 from gamead.types import EGO_STATUS_DIM
 
 
@@ -41,7 +42,7 @@ def top_k_tokens(
     """
     k = min(k, feat.shape[1])
     ranked = score.detach().masked_fill(~mask, -torch.inf)  # (B, N)
-    idx = ranked.topk(k, dim=-1).indices  # (B, K)
+    idx = top_k_indices(ranked, k)  # (B, K)
     picked = feat.gather(1, idx[..., None].expand(-1, -1, feat.shape[-1]))  # (B, K, C)
     return picked, mask.gather(1, idx)  # (B, K, C), (B, K)
 

@@ -123,7 +123,7 @@ def _risk_matrix_of_most_confident(
     """risk_matrix over the `cfg.max_agents` most confident real agents, scattered back to (B, P, N), 0 elsewhere."""
     b, n, a, t, _ = motion.shape
     ranked = confidence.detach().masked_fill(~agent_mask, -torch.inf)  # (B, N)
-    idx = ranked.topk(cfg.max_agents, dim=-1).indices  # (B, K)
+    idx = geometry.top_k_indices(ranked, cfg.max_agents)  # (B, K)
     sub_motion = motion.gather(1, idx[:, :, None, None, None].expand(-1, -1, a, t, 2))  # (B, K, A, T, 2)
     sub_pos = agent_pos.gather(1, idx[..., None].expand(-1, -1, 2))  # (B, K, 2)
     sub_conf, sub_mask = confidence.gather(1, idx), agent_mask.gather(1, idx)  # (B, K)

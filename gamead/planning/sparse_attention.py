@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from gamead.config import MRSAConfig
+from gamead.geometry import top_k_indices
 
 
 def _check_inputs(
@@ -157,7 +158,7 @@ def select_top_m(risk: torch.Tensor, key_mask: torch.Tensor, top_m: int) -> tupl
     """
     m = min(top_m, risk.shape[-1])
     masked = risk.masked_fill(~key_mask[:, None, :], -math.inf)  # (B, P, N)
-    idx = masked.detach().topk(m, dim=-1).indices.sort(-1).values  # (B, P, M)
+    idx = top_k_indices(masked.detach(), m).sort(-1).values  # (B, P, M)
     valid = key_mask[:, None, :].expand_as(risk).gather(-1, idx)  # (B, P, M)
     return idx, valid
 

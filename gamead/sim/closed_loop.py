@@ -276,7 +276,7 @@ def episode_trace(
 
 DRIVING_CODE: tuple[str, ...] = (
     "world", "sim", "planning", "perception", "bench2drive", "config", "metrics/closed_loop.py", "model.py",
-    "outputs.py", "types.py", "geometry.py", "checkpoint.py",
+    "outputs.py", "types.py", "geometry.py", "checkpoint.py", "onnx_runtime.py",
 )  # fmt: skip
 """The parts of the gamead package (paths under gamead/) whose source decides an episode's record: the world, the
 closed loop and its drivers, the model, the scores. Their content hash is part of every run identity, so that episodes

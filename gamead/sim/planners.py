@@ -247,8 +247,9 @@ def planner_identity(spec: str, rescore: bool = True, risk_select: float | None 
         return {"name": "cv"}
     path = Path(spec)
     if not path.is_file():
-        raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS} or a checkpoint file")
-    identity: dict[str, Any] = {"name": "checkpoint", "sha256": file_sha256(path)}
+        raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS}, a checkpoint or an .onnx file")
+    kind = "onnx" if path.suffix.lower() == ".onnx" else "checkpoint"
+    identity: dict[str, Any] = {"name": kind, "sha256": file_sha256(path)}
     if not rescore:
         identity["rescore"] = False
     if risk_select is not None:
@@ -279,15 +280,13 @@ def planner_factory(spec: str, rescore: bool = True, risk_select: float | None =
         return IDMPlanner
     path = Path(spec)
     if not path.is_file():
-        raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS} or a checkpoint file")
-    from gamead.checkpoint import model_from_checkpoint
+        raise FileNotFoundError(f"--planner {spec}: expected one of {BUILTIN_PLANNERS}, a checkpoint or an .onnx file")
+    from gamead.onnx_runtime import load_model, set_postprocessing
 
-    model, cfg, _ = model_from_checkpoint(path)
+    model, cfg, _ = load_model(path)
     if model.planner is None:
         raise ValueError(f"{path}: a stage-1 (perception-only) camera checkpoint has no planner; drive a stage-2 one")
-    model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
-    if risk_select is not None:
-        model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
+    set_postprocessing(model, rescore, risk_select, f"--planner {path}")
     if not model.needs_images:
         return lambda world: CheckpointPlanner(model)
     size = (cfg.camera.image_width, cfg.camera.image_height)

@@ -1,0 +1,293 @@
+"""`gamead export`: a trained model as one ONNX file that onnxruntime runs (docs/export.md).
+
+The graph is traced from the model itself (torch.onnx's TorchScript exporter, opset 17: no custom op, since the
+deformable aggregation is plain PyTorch) through a wrapper that takes flat tensors: the Batch fields the model reads
+at inference (gamead.onnx_runtime.input_fields) and the previous frame's memory, and returns the whole `Outputs` and
+the next `Memory` as flat tensors. Shapes are fixed: the batch size, and in object mode the padded agent and map
+counts. The example the trace runs on is a real observation of the embedded world (a city episode, with the
+nuScenes-rig cameras rendered at the model's image size in camera mode): the first keyframe makes the memory, the
+second is traced with it. After writing, the file is run by onnxruntime over `check_frames` keyframes of that episode
+with the memory carried, against the model in PyTorch, and the largest differences are returned (and refused above
+`tolerance`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import os
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from gamead import __version__
+from gamead.config import ExperimentConfig
+from gamead.io import atomic_open
+from gamead.model import GameAD
+from gamead.onnx_runtime import (
+    METADATA_KEY,
+    OnnxModel,
+    TensorSpec,
+    flatten,
+    input_fields,
+    pad_batch,
+    set_postprocessing,
+    unflatten,
+)
+from gamead.outputs import Memory, Outputs
+from gamead.types import Batch, Frame, collate
+
+OPSET = 17
+"""The ONNX opset of exported files (GridSample needs 16)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportConfig:
+    """How a model is exported.
+
+    Attributes:
+        batch_size: the graph's batch size (closed loop and the agent drive one episode: 1).
+        max_agents, max_map: object mode: the agent and map-element counts the graph takes (frames are padded to
+            them; one with more is refused).
+        rescore: the planner's collision-aware rescoring in the graph (PlannerConfig.rescore).
+        risk_select: the risk-aware mode choice's weight in the graph (None: the checkpoint's own).
+        family, seed: the world episode the trace and the check run on.
+        check_frames: keyframes of that episode the check runs with the memory carried.
+        tolerance: the largest absolute difference of plans and scores the check accepts.
+    """
+
+    batch_size: int = 1
+    max_agents: int = 64
+    max_map: int = 64
+    rescore: bool = True
+    risk_select: float | None = None
+    family: str = "city"
+    seed: int = 0
+    check_frames: int = 6
+    tolerance: float = 1e-4
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "max_agents", "max_map", "check_frames"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"export {name}: expected >= 1, got {getattr(self, name)}")
+
+
+def example_frames(cfg: ExperimentConfig, export: ExportConfig, count: int) -> list[Frame]:
+    """`count` consecutive observations of a world episode (export.family, export.seed), driven by the expert, with
+    cameras at the model's image size when the model reads them."""
+    from gamead.world.cameras import nuscenes_rig
+    from gamead.world.expert import Expert
+    from gamead.world.families import WorldConfig
+    from gamead.world.scene import render_cameras
+    from gamead.world.world import World
+
+    world = World(WorldConfig(family=export.family))
+    expert = Expert()
+    frame = world.reset(export.seed)
+    expert.reset(world)
+    rig = nuscenes_rig(cfg.camera.image_width, cfg.camera.image_height) if cfg.mode == "camera" else None
+    frames = []
+    for _ in range(count):
+        if rig is not None:
+            frame = dataclasses.replace(frame, cameras=render_cameras(frame, world.geometry, world.config, rig))
+        frames.append(frame)
+        frame = world.step(np.asarray(expert.plan(world), dtype=np.float64))
+    return frames
+
+
+def example_batches(frames: Sequence[Frame], batch_size: int) -> list[Batch]:
+    """One batch per frame, each slot holding the same frame (is_first only at the first)."""
+    return [collate([f] * batch_size, is_first=[i == 0] * batch_size) for i, f in enumerate(frames)]
+
+
+class _FlatModel(nn.Module):
+    """The model over flat tensors: (Batch fields..., memory tensors...) -> (outputs and next memory tensors...)."""
+
+    def __init__(self, model: GameAD, fields: Sequence[str], batch: Batch, memory_schema: Any) -> None:
+        super().__init__()
+        self.model = model
+        self.fields = tuple(fields)
+        self.template = batch
+        self.memory_schema = memory_schema
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        n = len(self.fields)
+        batch = dataclasses.replace(self.template, **dict(zip(self.fields, tensors[:n], strict=True)))
+        outputs, memory = self.model(batch, unflatten(self.memory_schema, tensors[n:]))
+        return tuple(tensor for _, tensor in flat_results(outputs, memory)[1])
+
+
+def flat_results(outputs: Outputs, memory: Memory) -> tuple[Any, list[tuple[str, torch.Tensor]]]:
+    """flatten((outputs, memory)) with the names "outputs...." and "next_memory....": one list, tensors shared once."""
+    schema, named = flatten((outputs, memory))
+    rename = {"0": "outputs", "1": "next_memory"}
+    return schema, [(rename[name.split(".", 1)[0]] + name[1:], tensor) for name, tensor in named]
+
+
+def export_model(
+    model: GameAD,
+    cfg: ExperimentConfig,
+    out: str | os.PathLike,
+    export: ExportConfig = ExportConfig(),
+    extra: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """Write `model` (trained with `cfg`) to `out` as one ONNX file (module docstring); returns the check's largest
+    differences {"plan": ..., "scores": ..., "frames": n}. `extra`: more metadata (the checkpoint's hash, step)."""
+    model = model.eval()
+    set_postprocessing(model, export.rescore, export.risk_select, "export")
+    fields = input_fields(cfg.mode)
+    frames = example_frames(cfg, export, max(2, export.check_frames))
+    batches = example_batches(frames, export.batch_size)
+    first, second = (_padded(b, cfg, export) for b in batches[:2])
+    with torch.no_grad():
+        _, memory = model(first, None)
+        outputs, next_memory = model(second, memory)
+    memory_schema, memory_named = flatten(memory, "memory", dedupe=False)
+    schema, out_named = flat_results(outputs, next_memory)
+    inputs = [(name, getattr(second, name)) for name in fields] + memory_named
+    wrapper = _FlatModel(model, fields, second, memory_schema).eval()  # export restores the wrapper's mode after
+    buffer = io.BytesIO()
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)  # nn.MultiheadAttention's fused eval kernel has no ONNX form
+    try:
+        _trace(wrapper, inputs, [n for n, _ in out_named], buffer)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
+    meta = {
+        "version": __version__,
+        "preset": cfg.name,
+        "config": cfg.to_dict(),
+        "mode": cfg.mode,
+        "planner": model.planner is not None,
+        "batch_size": export.batch_size,
+        "max_agents": export.max_agents if cfg.mode == "object" else None,
+        "max_map": export.max_map if cfg.mode == "object" else None,
+        "rescore": export.rescore,
+        "risk_select": None if model.planner is None else model.planner.cfg.risk_select,
+        "fields": list(fields),
+        "inputs": [TensorSpec.of(name, t).to_json() for name, t in inputs],
+        "outputs": schema["tuple"][0],
+        "memory": schema["tuple"][1],
+        "output_names": [n for n, _ in out_named],
+        "checkpoint_sha256": None,
+        "step": None,
+        **(extra or {}),
+    }
+    _write_with_metadata(buffer.getvalue(), meta, Path(out))
+    return check_parity(model, OnnxModel(out), batches[: export.check_frames], export.tolerance)
+
+
+def _atan2(g: Any, y: Any, x: Any) -> Any:
+    """aten::atan2 in ONNX (which has no atan2) with torch's values at zeros: atan(y / x) moved by +-pi where x is
+    negative or -0 (the sign of a zero read from 1 / zero), and 0 where both are zeros. torch.onnx's own form gives
+    NaN at (0, 0), which a standing agent's heading meets."""
+
+    def const(value: float) -> Any:
+        return g.op("CastLike", g.op("Constant", value_t=torch.tensor(value)), x)
+
+    zero, one, pi = const(0.0), const(1.0), const(float(np.pi))
+
+    def negative(v: Any) -> Any:  # v < 0, or v is -0
+        return g.op("Or", g.op("Less", v, zero), g.op("Less", g.op("Div", one, v), zero))
+
+    both_zero = g.op("And", g.op("Equal", x, zero), g.op("Equal", y, zero))
+    safe_x = g.op("Where", both_zero, one, x)
+    base = g.op("Where", both_zero, zero, g.op("Atan", g.op("Div", y, safe_x)))
+    turned = g.op("Where", negative(y), g.op("Sub", base, pi), g.op("Add", base, pi))
+    return g.op("Where", negative(x), turned, base)
+
+
+def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_names: list[str], buffer: io.BytesIO):
+    """torch.onnx.export of the flat wrapper (TorchScript tracer, fixed shapes) into `buffer`, with `_atan2`."""
+    torch.onnx.register_custom_op_symbolic("aten::atan2", _atan2, OPSET)
+    try:
+        _export(wrapper, inputs, output_names, buffer)
+    finally:
+        torch.onnx.unregister_custom_op_symbolic("aten::atan2", OPSET)
+
+
+def _export(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_names: list[str], buffer: io.BytesIO):
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
+        torch.onnx.export(
+            wrapper, tuple(t for _, t in inputs), buffer, input_names=[n for n, _ in inputs],
+            output_names=output_names, opset_version=OPSET, dynamo=False, do_constant_folding=True,
+        )  # fmt: skip
+
+
+def _padded(batch: Batch, cfg: ExperimentConfig, export: ExportConfig) -> Batch:
+    if cfg.mode != "object":
+        return batch
+    return pad_batch(batch, export.max_agents, export.max_map, "export")
+
+
+def _write_with_metadata(model_bytes: bytes, meta: dict[str, Any], out: Path) -> None:
+    """The exported bytes with the gamead record in metadata_props, written atomically."""
+    import json
+
+    import onnx
+
+    proto = onnx.load_from_string(model_bytes)
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, json.dumps(meta, sort_keys=True)
+    proto.producer_name, proto.producer_version = "gamead", __version__
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(out, "wb") as handle:
+        handle.write(proto.SerializeToString())
+
+
+def check_parity(model: GameAD, onnx_model: OnnxModel, batches: Sequence[Batch], tolerance: float) -> dict[str, float]:
+    """Run both over `batches` in order with each one's own memory carried; the largest absolute differences of the
+    chosen plan and the command's rescored scores (and of the detection scores in camera mode). Raises ValueError
+    above `tolerance`."""
+    torch_memory: Memory | None = None
+    onnx_memory: Memory | None = None
+    worst = {"plan": 0.0, "scores": 0.0}
+    for batch in batches:
+        with torch.no_grad():
+            expected, torch_memory = model(batch, torch_memory)
+        got, onnx_memory = onnx_model(batch, onnx_memory)
+        for name, (a, b) in _compared(expected, got).items():
+            worst[name] = max(worst.get(name, 0.0), largest_difference(a, b))
+    worst["frames"] = len(batches)
+    bad = {k: v for k, v in worst.items() if k != "frames" and not v <= tolerance}
+    if bad:
+        raise ValueError(f"export: onnxruntime differs from PyTorch by {bad} (tolerance {tolerance})")
+    return worst
+
+
+def largest_difference(a: torch.Tensor, b: torch.Tensor) -> float:
+    """max |a - b| (0 for empty tensors), inf where exactly one of them is NaN or they differ in shape."""
+    if a.shape != b.shape:
+        return float("inf")
+    if not a.numel():
+        return 0.0
+    a, b = a.double(), b.double()
+    differ = torch.where(torch.isnan(a) & torch.isnan(b), torch.zeros_like(a), (a - b).abs())
+    return float(torch.nan_to_num(differ, nan=float("inf")).max())
+
+
+def _compared(expected: Outputs, got: Outputs) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    pairs = {}
+    if expected.planner is not None:
+        pairs["plan"] = (expected.planner.plan, got.planner.plan)
+        pairs["scores"] = (expected.planner.command_scores, got.planner.command_scores)
+    if expected.perception is not None:
+        pairs["detection_confidence"] = (expected.perception.detection.confidence, got.perception.detection.confidence)
+    return pairs
+
+
+def export_checkpoint(ckpt: str | os.PathLike, out: str | os.PathLike, export: ExportConfig = ExportConfig()) -> dict:
+    """`gamead export`: load a checkpoint, export it to `out`; returns the check's differences and the file's size."""
+    from gamead.checkpoint import model_from_checkpoint
+
+    model, cfg, state = model_from_checkpoint(ckpt)
+    digest = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest()
+    result = export_model(model, cfg, out, export, {"checkpoint_sha256": digest, "step": int(state["step"])})
+    return {**result, "bytes": Path(out).stat().st_size}
