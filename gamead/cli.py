@@ -422,8 +422,13 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, help="checkpoint.pt written by `gamead train` (object or camera mode)")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--batch-size", type=int, default=1, help="the graph's batch size (closed loop and agent: 1)")
-    p.add_argument("--max-agents", type=int, default=64, help="object mode: agents per frame the graph takes")
-    p.add_argument("--max-map", type=int, default=64, help="object mode: map elements per frame the graph takes")
+    p.add_argument(
+        "--max-agents",
+        type=int,
+        default=160,
+        help="object mode: agents per frame the graph takes (the world's city: up to 149)",
+    )
+    p.add_argument("--max-map", type=int, default=48, help="object mode: map elements per frame the graph takes")
     p.add_argument("--no-rescore", dest="rescore", action="store_false",
                    help="the graph chooses the best-scoring mode without collision-aware rescoring")  # fmt: skip
     p.add_argument("--risk-select", type=float, default=None, metavar="W",

@@ -45,6 +45,8 @@ from gamead.types import Batch, Frame, collate
 
 OPSET = 17
 """The ONNX opset of exported files (GridSample needs 16)."""
+MAX_AGENTS = 512
+"""The most agents an object-mode graph takes (below MRSA's gathered form at 18 plan modes x 32 kept agents)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +55,10 @@ class ExportConfig:
 
     Attributes:
         batch_size: the graph's batch size (closed loop and the agent drive one episode: 1).
-        max_agents, max_map: object mode: the agent and map-element counts the graph takes (frames are padded to
-            them; one with more is refused).
+        max_agents, max_map: object mode: the most agents and map elements per frame the graph takes (its axes
+            take any count up to these; the check runs frames padded to them too). The world's crowded city has up to
+            149 agents and 29 map elements in a frame. At most MAX_AGENTS: MRSA's gathered form (more agents than
+            modes x top_m) is not in the graph.
         rescore: the planner's collision-aware rescoring in the graph (PlannerConfig.rescore).
         risk_select: the risk-aware mode choice's weight in the graph (None: the checkpoint's own).
         family, seed: the world episode the trace and the check run on.
@@ -63,8 +67,8 @@ class ExportConfig:
     """
 
     batch_size: int = 1
-    max_agents: int = 64
-    max_map: int = 64
+    max_agents: int = 160
+    max_map: int = 48
     rescore: bool = True
     risk_select: float | None = None
     family: str = "city"
@@ -76,6 +80,8 @@ class ExportConfig:
         for name in ("batch_size", "max_agents", "max_map", "check_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"export {name}: expected >= 1, got {getattr(self, name)}")
+        if self.max_agents > MAX_AGENTS:
+            raise ValueError(f"export max_agents: expected at most {MAX_AGENTS}, got {self.max_agents}")
 
 
 def example_frames(cfg: ExperimentConfig, export: ExportConfig, count: int) -> list[Frame]:
@@ -83,11 +89,11 @@ def example_frames(cfg: ExperimentConfig, export: ExportConfig, count: int) -> l
     cameras at the model's image size when the model reads them."""
     from gamead.world.cameras import nuscenes_rig
     from gamead.world.expert import Expert
-    from gamead.world.families import WorldConfig
+    from gamead.world.families import family_config
     from gamead.world.scene import render_cameras
     from gamead.world.world import World
 
-    world = World(WorldConfig(family=export.family))
+    world = World(family_config(export.family))
     expert = Expert()
     frame = world.reset(export.seed)
     expert.reset(world)
@@ -144,10 +150,11 @@ def export_model(
     fields = input_fields(cfg.mode)
     frames = example_frames(cfg, export, max(2, export.check_frames))
     batches = example_batches(frames, export.batch_size)
-    first, second = (_padded(b, cfg, export) for b in batches[:2])
+    first, second = (pad_batch(b, 1, 1) for b in batches[:2])
     with torch.no_grad():
         _, memory = model(first, None)
         outputs, next_memory = model(second, memory)
+    axes = _dynamic_axes(model, cfg, first, second) if cfg.mode == "object" else {}
     memory_schema, memory_named = flatten(memory, "memory", dedupe=False)
     schema, out_named = flat_results(outputs, next_memory)
     inputs = [(name, getattr(second, name)) for name in fields] + memory_named
@@ -156,7 +163,7 @@ def export_model(
     fastpath = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)  # nn.MultiheadAttention's fused eval kernel has no ONNX form
     try:
-        _trace(wrapper, inputs, [n for n, _ in out_named], buffer)
+        _trace(wrapper, inputs, [n for n, _ in out_named], buffer, axes)
     finally:
         torch.backends.mha.set_fastpath_enabled(fastpath)
     meta = {
@@ -171,7 +178,7 @@ def export_model(
         "rescore": export.rescore,
         "risk_select": None if model.planner is None else model.planner.cfg.risk_select,
         "fields": list(fields),
-        "inputs": [TensorSpec.of(name, t).to_json() for name, t in inputs],
+        "inputs": [TensorSpec.of(name, t, list(axes.get(name, {}))).to_json() for name, t in inputs],
         "outputs": schema["tuple"][0],
         "memory": schema["tuple"][1],
         "output_names": [n for n, _ in out_named],
@@ -180,7 +187,13 @@ def export_model(
         **(extra or {}),
     }
     _write_with_metadata(buffer.getvalue(), meta, Path(out))
-    return check_parity(model, OnnxModel(out), batches[: export.check_frames], export.tolerance)
+    runtime = OnnxModel(out)
+    result = check_parity(model, runtime, batches[: export.check_frames], export.tolerance)
+    if cfg.mode == "object":  # the largest frames the file takes: the same episode's first keyframes, padded
+        full = [pad_batch(b, export.max_agents, export.max_map) for b in batches[:2]]
+        padded = check_parity(model, runtime, full, export.tolerance)
+        result = {k: max(v, padded.get(k, 0.0)) if k != "frames" else v + padded[k] for k, v in result.items()}
+    return result
 
 
 def _atan2(g: Any, y: Any, x: Any) -> Any:
@@ -203,28 +216,44 @@ def _atan2(g: Any, y: Any, x: Any) -> Any:
     return g.op("Where", negative(x), turned, base)
 
 
-def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_names: list[str], buffer: io.BytesIO):
-    """torch.onnx.export of the flat wrapper (TorchScript tracer, fixed shapes) into `buffer`, with `_atan2`."""
+Axes = dict[str, dict[int, str]]
+"""torch.onnx's dynamic_axes: per input or output name, its axes of any size and their names."""
+
+
+def _dynamic_axes(model: GameAD, cfg: ExperimentConfig, first: Batch, second: Batch) -> Axes:
+    """The axes of every input, memory tensor and output that follow the agent and map counts (object mode): those
+    whose sizes change when both frames get 3 more masked agents and map elements."""
+    grown = [pad_batch(b, b.agent_boxes.shape[1] + 3, b.map_polylines.shape[1] + 3) for b in (first, second)]
+    named = []
+    for a, b in ((first, second), grown):
+        with torch.no_grad():
+            _, memory = model(a, None)
+            outputs, next_memory = model(b, memory)
+        inputs = [(name, getattr(b, name)) for name in input_fields(cfg.mode)] + flatten(memory, "memory", False)[1]
+        named.append(inputs + flat_results(outputs, next_memory)[1])
+    axes: Axes = {}
+    for (name, x), (_, y) in zip(*named, strict=True):
+        changed = {d: f"{name}.{d}" for d in range(x.dim()) if x.shape[d] != y.shape[d]}
+        if changed:
+            axes[name] = changed
+    return axes
+
+
+def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_names: list[str], buffer: io.BytesIO,
+           axes: Axes) -> None:  # fmt: skip
+    """torch.onnx.export of the flat wrapper (TorchScript tracer) into `buffer`, with `_atan2` and the dynamic
+    `axes`."""
     torch.onnx.register_custom_op_symbolic("aten::atan2", _atan2, OPSET)
     try:
-        _export(wrapper, inputs, output_names, buffer)
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
+            torch.onnx.export(
+                wrapper, tuple(t for _, t in inputs), buffer, input_names=[n for n, _ in inputs],
+                output_names=output_names, opset_version=OPSET, dynamo=False, do_constant_folding=True,
+                dynamic_axes=axes,
+            )  # fmt: skip
     finally:
         torch.onnx.unregister_custom_op_symbolic("aten::atan2", OPSET)
-
-
-def _export(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_names: list[str], buffer: io.BytesIO):
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
-        torch.onnx.export(
-            wrapper, tuple(t for _, t in inputs), buffer, input_names=[n for n, _ in inputs],
-            output_names=output_names, opset_version=OPSET, dynamo=False, do_constant_folding=True,
-        )  # fmt: skip
-
-
-def _padded(batch: Batch, cfg: ExperimentConfig, export: ExportConfig) -> Batch:
-    if cfg.mode != "object":
-        return batch
-    return pad_batch(batch, export.max_agents, export.max_map, "export")
 
 
 def _write_with_metadata(model_bytes: bytes, meta: dict[str, Any], out: Path) -> None:
@@ -244,11 +273,11 @@ def _write_with_metadata(model_bytes: bytes, meta: dict[str, Any], out: Path) ->
 
 def check_parity(model: GameAD, onnx_model: OnnxModel, batches: Sequence[Batch], tolerance: float) -> dict[str, float]:
     """Run both over `batches` in order with each one's own memory carried; the largest absolute differences of the
-    chosen plan and the command's rescored scores (and of the detection scores in camera mode). Raises ValueError
-    above `tolerance`."""
+    chosen plan and the command's rescored scores (and in camera mode of the detection scores, sorted: `_compared`).
+    Raises ValueError above `tolerance`."""
     torch_memory: Memory | None = None
     onnx_memory: Memory | None = None
-    worst = {"plan": 0.0, "scores": 0.0}
+    worst: dict[str, float] = {}
     for batch in batches:
         with torch.no_grad():
             expected, torch_memory = model(batch, torch_memory)
@@ -278,8 +307,13 @@ def _compared(expected: Outputs, got: Outputs) -> dict[str, tuple[torch.Tensor, 
     if expected.planner is not None:
         pairs["plan"] = (expected.planner.plan, got.planner.plan)
         pairs["scores"] = (expected.planner.command_scores, got.planner.command_scores)
-    if expected.perception is not None:
-        pairs["detection_confidence"] = (expected.perception.detection.confidence, got.perception.detection.confidence)
+    if expected.perception is not None:  # sorted: the decoder orders its queries by confidence after the first layer,
+        # so queries whose confidences are within float rounding may trade places (the same detections, permuted)
+        sort = lambda x: x.sort(-1, descending=True).values  # noqa: E731
+        pairs["detection_confidence"] = (
+            sort(expected.perception.detection.confidence),
+            sort(got.perception.detection.confidence),
+        )
     return pairs
 
 

@@ -279,3 +279,15 @@ def top_k_indices(x: torch.Tensor, k: int, dim: int = -1) -> torch.Tensor:
     if torch.onnx.is_in_onnx_export():
         return x.topk(k, dim=dim).indices
     return torch.sort(x, dim=dim, descending=True, stable=True).indices.narrow(dim, 0, k)
+
+
+def append_zeros(x: torch.Tensor, count: int, dim: int = 1) -> torch.Tensor:
+    """x with `count` zero (False) entries appended along `dim`.
+
+    An exported graph takes any number of agents and map elements, but a traced graph keeps the branch its example
+    took, and a top-k of min(k, n) entries branches on n. Where torch.onnx is exporting, the model's top-k selections
+    therefore first append k masked entries (this), select, and drop them again: the same result for every n, since
+    each of them ranks masked entries last and ignores them (docs/export.md)."""
+    shape = list(x.shape)
+    shape[dim] = count
+    return torch.cat([x, x.new_zeros(shape)], dim)

@@ -6,8 +6,8 @@ closed loop, `gamead eval` and the Bench2Drive agent drive a .onnx file where th
 metadata under `gamead`, a JSON record (docs/export.md):
 
 - `config` (ExperimentConfig.to_dict), `preset`, `version` (gamead's), `checkpoint_sha256`, `step`;
-- `batch_size`, and in object mode `max_agents` / `max_map`: the padded sizes the graph takes (a frame with fewer
-  agents or map elements is padded with masked entries; one with more is refused, naming the field);
+- `batch_size` (fixed), and in object mode `max_agents` / `max_map`: the most agents and map elements the graph
+  was checked for (their axes take any size up to these; a frame with more is refused, naming the field);
 - `rescore` and `risk_select`: the planner's post-processing baked into the graph;
 - `inputs`: the Batch fields the graph reads, then the memory tensors (name, shape, dtype), in the graph's order;
 - `outputs` and `memory`: the trees (`flatten`'s schema) that turn the output tensors back into `Outputs` and the
@@ -135,9 +135,18 @@ def _join(prefix: str, name: str) -> str:
 # --- the file's inputs ------------------------------------------------------------------------------------------
 
 
-def pad_batch(batch: Batch, max_agents: int, max_map: int, where: str = "model") -> Batch:
-    """`batch` with its agent axis padded to `max_agents` and its map axis to `max_map` (masked entries, track id
-    -1); a ValueError naming the field when the batch holds more than the file takes."""
+def pad_batch(batch: Batch, agents: int, map_elements: int) -> Batch:
+    """`batch` with its agent axis padded to at least `agents` and its map axis to at least `map_elements` (masked
+    entries, track id -1). The model's outputs do not change (tests/test_export.py checks it)."""
+    n, k = batch.agent_boxes.shape[1], batch.map_polylines.shape[1]
+    changes = {name: _pad_axis1(getattr(batch, name), max(n, agents), _PAD_VALUE.get(name, 0)) for name in AGENT_FIELDS}
+    changes.update({name: _pad_axis1(getattr(batch, name), max(k, map_elements), 0) for name in MAP_FIELDS})
+    return dataclasses.replace(batch, **changes)
+
+
+def check_counts(batch: Batch, max_agents: int, max_map: int, where: str = "model") -> None:
+    """A ValueError naming the field when a frame holds more agents or map elements than an exported graph was
+    checked for (`gamead export --max-agents / --max-map`)."""
     n, k = batch.agent_boxes.shape[1], batch.map_polylines.shape[1]
     if n > max_agents:
         raise ValueError(f"{where}: the frame has {n} agents (agent_boxes), the file takes at most {max_agents} "
@@ -145,9 +154,6 @@ def pad_batch(batch: Batch, max_agents: int, max_map: int, where: str = "model")
     if k > max_map:
         raise ValueError(f"{where}: the frame has {k} map elements (map_polylines), the file takes at most {max_map} "
                          f"(export again with a larger --max-map)")  # fmt: skip
-    changes = {name: _pad_axis1(getattr(batch, name), max_agents, _PAD_VALUE.get(name, 0)) for name in AGENT_FIELDS}
-    changes.update({name: _pad_axis1(getattr(batch, name), max_map, 0) for name in MAP_FIELDS})
-    return dataclasses.replace(batch, **changes)
 
 
 def _pad_axis1(x: torch.Tensor, size: int, value: float) -> torch.Tensor:
@@ -160,22 +166,28 @@ def _pad_axis1(x: torch.Tensor, size: int, value: float) -> torch.Tensor:
 
 @dataclasses.dataclass(frozen=True)
 class TensorSpec:
-    """One graph input: its name, shape and dtype (a numpy dtype name)."""
+    """One graph input: its name, shape (None for an axis of any size: agents, map elements) and dtype (numpy's
+    name)."""
 
     name: str
-    shape: tuple[int, ...]
+    shape: tuple[int | None, ...]
     dtype: str
 
     @staticmethod
-    def of(name: str, tensor: torch.Tensor) -> TensorSpec:
-        return TensorSpec(name, tuple(tensor.shape), str(tensor.numpy().dtype) if tensor.numel() else _dtype(tensor))
+    def of(name: str, tensor: torch.Tensor, dynamic: Sequence[int] = ()) -> TensorSpec:
+        shape = tuple(None if d in dynamic else int(s) for d, s in enumerate(tensor.shape))
+        return TensorSpec(name, shape, _dtype(tensor))
+
+    def accepts(self, shape: Sequence[int]) -> bool:
+        return len(shape) == len(self.shape) and all(e is None or e == s for e, s in zip(self.shape, shape))
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype}
 
     @staticmethod
     def from_json(data: dict[str, Any]) -> TensorSpec:
-        return TensorSpec(str(data["name"]), tuple(int(s) for s in data["shape"]), str(data["dtype"]))
+        shape = tuple(None if s is None else int(s) for s in data["shape"])
+        return TensorSpec(str(data["name"]), shape, str(data["dtype"]))
 
 
 def _dtype(tensor: torch.Tensor) -> str:
@@ -185,8 +197,9 @@ def _dtype(tensor: torch.Tensor) -> str:
 # --- running the file -------------------------------------------------------------------------------------------
 
 
-def _session(path: Path, providers: Sequence[str] | None) -> Any:
-    """An onnxruntime InferenceSession of `path` (CUDA first where its provider is present, then the CPU)."""
+def _session(path: Path, providers: Sequence[str] | None, threads: int | None = None) -> Any:
+    """An onnxruntime InferenceSession of `path` (CUDA first where its provider is present, then the CPU), with
+    `threads` intra-op threads (None: onnxruntime's default, every core)."""
     try:
         import onnxruntime
     except ImportError as err:
@@ -196,6 +209,8 @@ def _session(path: Path, providers: Sequence[str] | None) -> Any:
         providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in available]
     options = onnxruntime.SessionOptions()
     options.log_severity_level = 3
+    if threads is not None:
+        options.intra_op_num_threads = threads
     try:
         return onnxruntime.InferenceSession(str(path), sess_options=options, providers=list(providers))
     except Exception as err:  # onnxruntime raises its own error types for unreadable / invalid files
@@ -230,16 +245,22 @@ class OnnxPlanner:
 class OnnxModel:
     """An exported file run by onnxruntime: `outputs, memory = model(batch, memory)` like the GameAD it came from.
 
+    Args:
+        path: the file.  providers: onnxruntime execution providers (None: CUDA where present, then the CPU).
+        threads: intra-op threads (None: onnxruntime's default).
+
     Attributes:
         path: the file.  meta: its gamead record.  config: the ExperimentConfig it was exported from.
         planner: an OnnxPlanner (the planner config with the baked post-processing) or None for a stage-1 file.
     """
 
-    def __init__(self, path: str | os.PathLike, providers: Sequence[str] | None = None) -> None:
+    def __init__(
+        self, path: str | os.PathLike, providers: Sequence[str] | None = None, threads: int | None = None
+    ) -> None:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such ONNX file")
-        self.session = _session(self.path, providers)
+        self.session = _session(self.path, providers, threads)
         self.meta = _metadata_of(self.session, self.path)
         try:
             self.config = ExperimentConfig.from_dict(migrate_config(self.meta["config"]))
@@ -275,8 +296,9 @@ class OnnxModel:
         if batch.batch_size != self.batch_size:
             raise ValueError(f"{self.path}: exported for batch size {self.batch_size}, got a batch of "
                              f"{batch.batch_size} (export again with --batch-size {batch.batch_size})")  # fmt: skip
-        if self.config.mode == "object":
-            batch = pad_batch(batch, int(self.meta["max_agents"]), int(self.meta["max_map"]), str(self.path))
+        if self.config.mode == "object":  # at least one (masked) agent and map element: the graph's own minimum
+            check_counts(batch, int(self.meta["max_agents"]), int(self.meta["max_map"]), str(self.path))
+            batch = pad_batch(batch, 1, 1)
         feeds = {name: getattr(batch, name) for name in self.fields}
         if memory is None:  # no memory yet: empty tensors, reset inside the graph by is_first (module docstring)
             feeds["is_first"] = torch.ones_like(batch.is_first)
@@ -303,7 +325,7 @@ class OnnxModel:
             if spec.name not in self._graph_inputs:
                 continue
             array = value.detach().cpu().numpy()
-            if tuple(array.shape) != spec.shape:
+            if not spec.accepts(array.shape):
                 raise ValueError(f"{self.path}: input {spec.name}: expected shape {spec.shape}, got "
                                  f"{tuple(array.shape)}")  # fmt: skip
             arrays[spec.name] = array.astype(spec.dtype, copy=False)
@@ -314,7 +336,7 @@ def _empty(spec: TensorSpec) -> torch.Tensor:
     """A memory tensor before the first frame: -1 for integers (track ids, commands: "none"), else 0 / False."""
     dtype = _torch_dtype(spec.dtype)
     fill = -1 if not dtype.is_floating_point and dtype != torch.bool else 0
-    return torch.full(spec.shape, fill, dtype=dtype)
+    return torch.full(tuple(1 if s is None else s for s in spec.shape), fill, dtype=dtype)
 
 
 def _torch_dtype(name: str) -> torch.dtype:

@@ -17,7 +17,15 @@ from gamead.config import ExperimentConfig, tiny_object
 from gamead.export import ExportConfig, check_parity, example_batches, example_frames, export_checkpoint
 from gamead.io import save_torch
 from gamead.model import build_model
-from gamead.onnx_runtime import OnnxModel, flatten, load_model, pad_batch, set_postprocessing, unflatten
+from gamead.onnx_runtime import (
+    OnnxModel,
+    check_counts,
+    flatten,
+    load_model,
+    pad_batch,
+    set_postprocessing,
+    unflatten,
+)
 from gamead.outputs import Memory, PlanMemory
 from gamead.sim import closed_loop as cl
 from gamead.types import collate
@@ -41,7 +49,7 @@ def object_file(tmp_path_factory) -> tuple[str, str, dict]:
     root = tmp_path_factory.mktemp("object")
     ckpt = _save(tiny_object(), root / "run" / "checkpoint.pt")
     out = str(root / "model.onnx")
-    return ckpt, out, export_checkpoint(ckpt, out, ExportConfig(max_agents=48, max_map=48))
+    return ckpt, out, export_checkpoint(ckpt, out)
 
 
 @pytest.fixture(scope="module")
@@ -52,20 +60,29 @@ def camera_file(tmp_path_factory) -> tuple[str, str, dict]:
     return ckpt, out, export_checkpoint(ckpt, out)
 
 
-def _two_scenes(cfg: ExperimentConfig, frames: int = 6) -> list:
-    """Batches of two world episodes in a row (another family and seed than the export's), is_first at each start."""
-    scenes = [dataclasses.replace(ExportConfig(), family=f, seed=s) for f, s in (("merge", 3), ("intersection", 5))]
-    return [b for scene in scenes for b in example_batches(example_frames(cfg, scene, frames), 1)]
+SCENES = (("merge", 3), ("intersection", 5), ("city", 2))
+"""Episodes the parity runs on besides the export's own: few agents (merge: about 10), and a crowd (city: 60-100,
+above every top-k of the planner: 32 kept by MRSA, 50 agent keys, 64 risk agents)."""
+
+
+def _two_scenes(cfg: ExperimentConfig, frames: int = 6, scenes: tuple = SCENES[:2]) -> list:
+    """Batches of world episodes in a row (other families and seeds than the export's), is_first at each start."""
+    configs = [dataclasses.replace(ExportConfig(), family=f, seed=s) for f, s in scenes]
+    return [b for scene in configs for b in example_batches(example_frames(cfg, scene, frames), 1)]
 
 
 @pytest.mark.parametrize("which", ["object_file", "camera_file"])
 def test_onnxruntime_matches_pytorch_over_two_scenes_with_memory(which: str, request) -> None:
     torch.set_num_threads(1)
     ckpt, out, result = request.getfixturevalue(which)
-    assert result["plan"] <= TOLERANCE and result["scores"] <= TOLERANCE and result["frames"] == 6
+    assert result["plan"] <= TOLERANCE and result["scores"] <= TOLERANCE and result["frames"] >= 6
     model, cfg, _ = load_model(ckpt)
-    diff = check_parity(model.eval(), OnnxModel(out), _two_scenes(cfg), TOLERANCE)
-    assert diff["frames"] == 12 and diff["plan"] <= TOLERANCE and diff["scores"] <= TOLERANCE
+    batches = _two_scenes(cfg, scenes=SCENES if cfg.mode == "object" else SCENES[:2])
+    diff = check_parity(model.eval(), OnnxModel(out), batches, TOLERANCE)
+    assert diff["frames"] == len(batches) and diff["plan"] <= TOLERANCE and diff["scores"] <= TOLERANCE
+    counts = {int(b.agent_boxes.shape[1]) for b in batches}
+    if cfg.mode == "object":  # the file took every agent count of these frames, from few to a crowd
+        assert min(counts) < 32 and max(counts) > 64, counts
     if cfg.mode == "camera":
         assert diff["detection_confidence"] <= TOLERANCE
 
@@ -87,7 +104,9 @@ def test_the_file_says_what_it_holds(object_file) -> None:
     assert meta["checkpoint_sha256"] == __import__("hashlib").sha256(Path(ckpt).read_bytes()).hexdigest()
     assert meta["step"] == 7 and meta["preset"] == "tiny-object" and meta["version"] == __import__("gamead").__version__
     assert model.config == load_model(ckpt)[1]
-    assert meta["batch_size"] == 1 and meta["max_agents"] == 48 and meta["rescore"] is True
+    assert meta["batch_size"] == 1 and meta["max_agents"] == 160 and meta["rescore"] is True
+    specs = {spec["name"]: spec["shape"] for spec in meta["inputs"]}
+    assert specs["agent_boxes"] == [1, None, 7] and specs["map_polylines"][1] is None  # any count
     names = [spec["name"] for spec in meta["inputs"]]
     assert names[:3] == ["timestamp", "is_first", "ego_pose"] and "memory.planner.queue_feat" in names
     assert result["bytes"] == Path(out).stat().st_size > 0
@@ -98,7 +117,7 @@ def test_a_stage1_camera_file_gives_perception_only(tmp_path) -> None:
     torch.set_num_threads(1)
     ckpt = _save(_camera_cfg(stage=1), tmp_path / "s1" / "checkpoint.pt")
     result = export_checkpoint(ckpt, str(tmp_path / "s1.onnx"), ExportConfig(check_frames=3))
-    assert result["detection_confidence"] <= TOLERANCE and "plan" not in result or result["plan"] == 0.0
+    assert result["detection_confidence"] <= TOLERANCE and "plan" not in result  # no planner: nothing to compare
     model = OnnxModel(tmp_path / "s1.onnx")
     outputs, memory = model(example_batches(example_frames(model.config, ExportConfig(), 1), 1)[0])
     assert model.planner is None and outputs.planner is None and memory.planner is None
@@ -152,16 +171,20 @@ def test_refusals_name_the_file_and_the_flag(object_file, tmp_path, capsys) -> N
     model = OnnxModel(out)
     with pytest.raises(ValueError, match="export it again with --no-rescore"):
         set_postprocessing(model, False, None, out)
-    with pytest.raises(ValueError, match="--risk-select 0.5"):
+    with pytest.raises(ValueError, match=r"--risk-select 0\.5"):
         set_postprocessing(model, True, 0.5, out)
     frames = example_frames(model.config, ExportConfig(), 1)
     with pytest.raises(ValueError, match="--batch-size 2"):
         model(collate(frames * 2))
     with pytest.raises(ValueError, match=r"at most 2 \(export again with a larger --max-agents\)"):
-        pad_batch(collate(frames), 2, 64, out)
+        check_counts(collate(frames), 2, 64, out)
+    small = OnnxModel(out)
+    small.meta["max_map"] = 1
+    with pytest.raises(ValueError, match=r"map elements \(map_polylines\), the file takes at most 1"):
+        small(collate(frames))
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not a model")
-    with pytest.raises(ValueError, match="bad.onnx: not a readable ONNX file"):
+    with pytest.raises(ValueError, match=r"bad\.onnx: not a readable ONNX file"):
         OnnxModel(bad)
     assert cli.main(["export", "--ckpt", ckpt, "--out", str(tmp_path / "m.pt")]) == 2
     assert "expected a file name ending in .onnx" in capsys.readouterr().err

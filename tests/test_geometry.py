@@ -140,3 +140,32 @@ def test_resample_polyline_known_values_and_degenerate_inputs() -> None:
     np.testing.assert_allclose(g.resample_polyline(np.array([[1.0, 2.0], [1.0, 2.0]]), 2), [[1, 2]] * 2)
     with pytest.raises(ValueError, match="expected a \\(L, 2\\) polyline"):
         g.resample_polyline(np.zeros((0, 2)), 4)
+
+
+@given(st.integers(0, 2**31 - 1))
+@settings(max_examples=40, deadline=None)
+def test_inverse_4x4_is_the_inverse(seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    m = torch.randn(5, 4, 4, generator=gen, dtype=torch.float64) + 4.0 * torch.eye(4, dtype=torch.float64)
+    inverse = g.inverse_4x4(m)
+    assert torch.allclose(inverse, torch.linalg.inv(m), atol=1e-10, rtol=1e-10)
+    assert torch.allclose(m @ inverse, torch.eye(4, dtype=torch.float64).expand(5, 4, 4), atol=1e-10)
+
+
+def test_inverse_4x4_of_a_projection() -> None:
+    intrinsics = torch.tensor([[100.0, 0, 80, 0], [0, 100.0, 40, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, 3] = torch.tensor([1.5, -0.2, 1.6])
+    pose[:2, :2] = torch.tensor([[0.0, -1.0], [1.0, 0.0]])
+    lidar2img = intrinsics @ pose
+    assert torch.allclose(g.inverse_4x4(lidar2img) @ lidar2img, torch.eye(4, dtype=torch.float64), atol=1e-12)
+
+
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=40), st.integers(1, 40))
+@settings(max_examples=60, deadline=None)
+def test_top_k_indices_breaks_ties_toward_the_lower_index(values: list[int], k: int) -> None:
+    x = torch.tensor(values, dtype=torch.float32)[None]
+    k = min(k, x.shape[1])
+    got = g.top_k_indices(x, k, dim=1)[0].tolist()
+    expected = sorted(range(len(values)), key=lambda i: (-values[i], i))[:k]  # value descending, then index
+    assert got == expected

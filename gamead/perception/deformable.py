@@ -203,6 +203,8 @@ class FeatureTable:
         offsets: first row of each level within its segment.
         batch: B.  cameras: V.  channels: C.
         shapes: (H_l, W_l) of each level.
+        levels: the (B, V, C, H_l, W_l) maps themselves (references, nothing copied): an exported graph samples them
+            with GridSample (`sample_multiview`).
     """
 
     segments: tuple[torch.Tensor, ...]
@@ -212,6 +214,7 @@ class FeatureTable:
     cameras: int
     channels: int
     shapes: tuple[tuple[int, int], ...]
+    levels: tuple[torch.Tensor, ...] = ()
 
     @classmethod
     def from_levels(cls, levels: Sequence[torch.Tensor], groups: int = 1) -> FeatureTable:
@@ -244,7 +247,7 @@ class FeatureTable:
             spans.append((first, end))
             first = end
         shapes = tuple((int(lvl.shape[-2]), int(lvl.shape[-1])) for lvl in levels)
-        return cls(tuple(segments), tuple(spans), tuple(offsets), b, v, c, shapes)
+        return cls(tuple(segments), tuple(spans), tuple(offsets), b, v, c, shapes, tuple(levels))
 
     @property
     def num_levels(self) -> int:
@@ -262,9 +265,9 @@ def _copy_rows(levels: Sequence[torch.Tensor], groups: int) -> tuple[torch.Tenso
     sizes = [lvl.shape[0] * lvl.shape[1] * lvl.shape[-2] * lvl.shape[-1] for lvl in levels]
     offsets = [sum(sizes[:i]) for i in range(len(levels))]
     grouped = [lvl.unflatten(2, (groups, c // groups)).permute(2, 0, 1, 4, 5, 3) for lvl in levels]  # views
-    if torch.onnx.is_in_onnx_export() or (torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels)):
+    if torch.is_grad_enabled() and any(lvl.requires_grad for lvl in levels):
         # per-level copies and one concatenation: its backward slices the gradient once (copies into a buffer
-        # would clone the whole gradient once per level), and the ONNX tracer records it (it drops copies into views)
+        # would clone the whole gradient once per level)
         return torch.cat([x.reshape(groups, -1, c // groups) for x in grouped], 1), offsets  # (G, N, C/G)
     rows = levels[0].new_empty(groups, sum(sizes), c // groups)  # inference: each level straight into its slice
     for x, start, size in zip(grouped, offsets, sizes):
@@ -301,6 +304,8 @@ def sample_multiview(
     Returns:
         (B, Q, C): sum over cameras, levels and points of weight x bilinear sample, per channel group.
     """
+    if torch.onnx.is_in_onnx_export() and table.levels:
+        return sample_grid(table.levels, uv, weights)
     b, v, q, p = uv.shape[:4]
     g = weights.shape[-1]
     if any(g % groups for groups in table.groups):
@@ -397,25 +402,16 @@ def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) 
                 else:
                     index, per_tap = rows * k + j if k > 1 else rows, coef * w_t[:, :, j, ..., None]
                 bags = b * q * (k if j is None else 1)
-                sampled = _weighted_rows(
+                sampled = F.embedding_bag(
                     index.reshape(bags, -1),
                     group_rows.reshape(n, width),
-                    per_tap.to(group_rows.dtype).reshape(bags, -1),  # bf16 table: one dtype
+                    per_sample_weights=per_tap.to(group_rows.dtype).reshape(bags, -1),  # bf16 table: one dtype
+                    mode="sum",
                 )  # (bags, C/G)
                 parts.append(sampled.view(b, q, -1))  # (B, Q, C/G or k * C/G)
         segment_out = parts[0] if len(parts) == 1 else torch.cat(parts, -1)  # (B, Q, C)
         out = segment_out if out is None else out + segment_out
     return out
-
-
-def _weighted_rows(index: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """sum_k weights[i, k] * rows[index[i, k]] for index / weights (bags, K), rows (N, C) -> (bags, C).
-
-    F.embedding_bag in PyTorch; while torch.onnx exports a graph, the same sum as a Gather and a weighted reduction
-    (ONNX has no EmbeddingBag, and the exporter's loop form of it is slow), equal to float rounding."""
-    if torch.onnx.is_in_onnx_export():
-        return (rows[index.long()] * weights[..., None]).sum(1)  # (bags, K, C) -> (bags, C)
-    return F.embedding_bag(index, rows, per_sample_weights=weights, mode="sum")
 
 
 def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -430,6 +426,25 @@ def sample_per_camera(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights:
             sampled = sampled.view(b, g, c // g, q, p)  # (B, G, C/G, Q, P)
             out = out + torch.einsum("bgcqp,bqpg->bqgc", sampled, weights[:, cam, :, lvl])  # (B, Q, G, C/G)
     return out.flatten(2)  # (B, Q, C)
+
+
+def sample_grid(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The same sum as sample_multiview with one grid_sample per level over every camera at once, weighted by a
+    product and a sum: the form an exported graph takes (ONNX's GridSample is one kernel, while the row gather
+    becomes a Gather and a Mul over every tap, which onnxruntime runs slower than PyTorch's embedding_bag).
+
+    levels: per level (B, V, C, H_l, W_l); uv (B, V, Q, P, 2); weights (B, V, Q, L, P, G) -> (B, Q, C)."""
+    b, v, q, p = uv.shape[:4]
+    c, g = levels[0].shape[2], weights.shape[-1]
+    grid = (2.0 * uv - 1.0).flatten(0, 1)  # (B*V, Q, P, 2)
+    out = None
+    for lvl, feat in enumerate(levels):
+        sampled = F.grid_sample(feat.flatten(0, 1), grid, padding_mode="zeros", align_corners=False)  # (B*V, C, Q, P)
+        sampled = sampled.view(b, v, g, c // g, q, p)  # (B, V, G, C/G, Q, P)
+        w = weights[:, :, :, lvl].permute(0, 1, 4, 2, 3)[:, :, :, None]  # (B, V, G, 1, Q, P)
+        part = (sampled * w).sum((1, 5))  # (B, G, C/G, Q)
+        out = part if out is None else out + part
+    return out.permute(0, 3, 1, 2).flatten(2)  # (B, Q, C)
 
 
 def camera_parameters(lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:

@@ -158,7 +158,7 @@ class RiskConsistentEquilibrium(nn.Module):
         has = usable.any(-1)  # (B, P)
         closest = dist.masked_fill(~usable, torch.inf).amin(-1)  # (B, P), inf where no history
         weights = masked_softmax(-dist / self.cfg.temperature, usable)  # (B, P, H)
-        past = torch.einsum("bph,bhc->bpc", weights, memory.queries.to(plan_query.dtype))  # (B, P, C)
+        past = weights @ memory.queries.to(plan_query.dtype)  # (B, P, H) @ (B, H, C) -> (B, P, C)
         past = self.history_proj(past)
         gate = torch.sigmoid(self.gate(torch.cat([plan_query, past], -1)))  # (B, P, C)
         match = torch.exp(-closest.masked_fill(~has, 0.0) / self.cfg.temperature)  # (B, P)

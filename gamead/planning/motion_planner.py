@@ -118,6 +118,14 @@ def build_plan_attention(cfg: PlannerConfig, mrsa: MRSAConfig | None) -> nn.Modu
 
 def topk_mask(score: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """(B, N) bool: the `k` highest-scoring valid entries of each row (all valid ones when fewer)."""
+    if torch.onnx.is_in_onnx_export():  # one branch for any N (geometry.append_zeros)
+        n = score.shape[1]
+        padded = _topk_mask(geometry.append_zeros(score, k), geometry.append_zeros(mask, k), k)
+        return padded[:, :n]
+    return _topk_mask(score, mask, k)
+
+
+def _topk_mask(score: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     n = score.shape[1]
     if n <= k:
         return mask

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from gamead.config import SPAConfig
-from gamead.geometry import top_k_indices
+from gamead.geometry import append_zeros, top_k_indices
 from gamead.types import EGO_STATUS_DIM
 
 
@@ -40,6 +40,8 @@ def top_k_tokens(
 
     Padded tokens rank below every real one; when fewer than k are real, the extra slots come back masked out.
     """
+    if torch.onnx.is_in_onnx_export():  # always k tokens, whatever N (geometry.append_zeros)
+        feat, score, mask = append_zeros(feat, k), append_zeros(score, k), append_zeros(mask, k)
     k = min(k, feat.shape[1])
     ranked = score.detach().masked_fill(~mask, -torch.inf)  # (B, N)
     idx = top_k_indices(ranked, k)  # (B, K)

@@ -94,8 +94,27 @@ def risk_matrix(
     Returns:
         R: (B, P, N) in [0, 1].
     """
+    if torch.onnx.is_in_onnx_export() and cfg.max_agents > 0:  # one branch for any N (geometry.append_zeros)
+        n, pad = agent_mask.shape[1], cfg.max_agents
+        padded = _risk_matrix_of_most_confident(
+            plan, geometry.append_zeros(motion, pad), geometry.append_zeros(agent_pos, pad),
+            geometry.append_zeros(confidence, pad), geometry.append_zeros(agent_mask, pad), cfg,
+        )  # fmt: skip
+        return padded[..., :n]
     if 0 < cfg.max_agents < agent_mask.shape[1]:
         return _risk_matrix_of_most_confident(plan, motion, agent_pos, confidence, agent_mask, cfg)
+    return _risk_matrix_of_every_agent(plan, motion, agent_pos, confidence, agent_mask, cfg)
+
+
+def _risk_matrix_of_every_agent(
+    plan: torch.Tensor,
+    motion: torch.Tensor,
+    agent_pos: torch.Tensor,
+    confidence: torch.Tensor,
+    agent_mask: torch.Tensor,
+    cfg: RiskConfig,
+) -> torch.Tensor:
+    """risk_matrix evaluated for every agent."""
     if confidence.shape != agent_mask.shape or agent_mask.shape != agent_pos.shape[:2]:
         raise ValueError(
             f"risk_matrix: confidence {tuple(confidence.shape)} and agent_mask {tuple(agent_mask.shape)} must both be "
@@ -127,6 +146,6 @@ def _risk_matrix_of_most_confident(
     sub_motion = motion.gather(1, idx[:, :, None, None, None].expand(-1, -1, a, t, 2))  # (B, K, A, T, 2)
     sub_pos = agent_pos.gather(1, idx[..., None].expand(-1, -1, 2))  # (B, K, 2)
     sub_conf, sub_mask = confidence.gather(1, idx), agent_mask.gather(1, idx)  # (B, K)
-    sub = risk_matrix(plan, sub_motion, sub_pos, sub_conf, sub_mask, cfg)  # (B, P, K)
+    sub = _risk_matrix_of_every_agent(plan, sub_motion, sub_pos, sub_conf, sub_mask, cfg)  # (B, P, K)
     out = sub.new_zeros(b, plan.shape[1], n)  # (B, P, N)
     return out.scatter(-1, idx[:, None, :].expand(-1, plan.shape[1], -1), sub)  # (B, P, N)

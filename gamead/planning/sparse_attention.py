@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from gamead.config import MRSAConfig
-from gamead.geometry import top_k_indices
+from gamead.geometry import append_zeros, top_k_indices
 
 
 def _check_inputs(
@@ -144,9 +144,9 @@ class PlainCrossAttention(_AttentionBlock):
         q = self._heads(self.q_proj(query)).transpose(1, 2)  # (B, G, P, C/G)
         k = self._heads(self.k_proj(key)).transpose(1, 2)  # (B, G, N, C/G)
         v = self._heads(self.v_proj(value)).transpose(1, 2)  # (B, G, N, C/G)
-        logits = torch.einsum("bgpd,bgnd->bgpn", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, N)
+        logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])  # (B, G, P, N)
         weights = masked_softmax(logits, key_mask[:, None, None, :])  # (B, G, P, N)
-        alpha = torch.einsum("bgpn,bgnd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
+        alpha = self.attn_drop(weights) @ v  # (B, G, P, C/G)
         return self._finish(query, alpha), weights.mean(1)
 
 
@@ -187,6 +187,16 @@ class MinimaxRiskSparseAttention(_AttentionBlock):
         attn (B, P, N)): head-averaged weights, rows summing to 1 over the kept agents, exactly 0 elsewhere, all
         zero when a sample has no agents."""
         _check_inputs(query, key, value, risk, key_mask)
+        if torch.onnx.is_in_onnx_export():  # one branch for any N (geometry.append_zeros)
+            n, pad = key.shape[1], self.cfg.top_m
+            key, value, risk = append_zeros(key, pad), append_zeros(value, pad), append_zeros(risk, pad, dim=-1)
+            out, attn = self._attend(query, key, value, risk, append_zeros(key_mask, pad))
+            return out, attn[..., :n]
+        return self._attend(query, key, value, risk, key_mask)
+
+    def _attend(
+        self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, risk: torch.Tensor, key_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         idx, valid = select_top_m(risk, key_mask, self.cfg.top_m)  # (B, P, M)
         kept = risk.gather(-1, idx)  # (B, P, M)
         bias = self.cfg.beta * normalise_risk(kept, valid, self.cfg.normalise, self.cfg.norm_eps)  # (B, P, M)
@@ -216,9 +226,9 @@ class MinimaxRiskSparseAttention(_AttentionBlock):
         """Attention over the gathered kept agents -> (alpha (B, G, P, C/G), weights (B, G, P, M))."""
         k = self._gather_projected(key, idx, self.k_proj)  # (B, G, P, M, C/G)
         v = self._gather_projected(value, idx, self.v_proj)  # (B, G, P, M, C/G)
-        logits = torch.einsum("bgpd,bgpmd->bgpm", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, M)
+        logits = (q[..., None, :] @ k.transpose(-1, -2))[..., 0, :] / math.sqrt(q.shape[-1])  # (B, G, P, M)
         weights = masked_softmax(logits + bias[:, None], valid[:, None])  # (B, G, P, M)
-        alpha = torch.einsum("bgpm,bgpmd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
+        alpha = (self.attn_drop(weights)[..., None, :] @ v)[..., 0, :]  # (B, G, P, C/G)
         return alpha, weights
 
     def _attend_dense(
@@ -239,9 +249,9 @@ class MinimaxRiskSparseAttention(_AttentionBlock):
         bias_full = bias.new_zeros(b, p, n).scatter(-1, idx, bias)  # (B, P, N)
         k = self._heads(self.k_proj(key)).transpose(1, 2)  # (B, G, N, C/G)
         v = self._heads(self.v_proj(value)).transpose(1, 2)  # (B, G, N, C/G)
-        logits = torch.einsum("bgpd,bgnd->bgpn", q, k) / math.sqrt(q.shape[-1])  # (B, G, P, N)
+        logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])  # (B, G, P, N)
         weights = masked_softmax(logits + bias_full[:, None], keep[:, None])  # (B, G, P, N)
-        alpha = torch.einsum("bgpn,bgnd->bgpd", self.attn_drop(weights), v)  # (B, G, P, C/G)
+        alpha = self.attn_drop(weights) @ v  # (B, G, P, C/G)
         return alpha, weights
 
     def _gather_projected(self, x: torch.Tensor, idx: torch.Tensor, proj: nn.Linear) -> torch.Tensor:
