@@ -252,8 +252,21 @@ def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_na
                 output_names=output_names, opset_version=OPSET, dynamo=False, do_constant_folding=True,
                 dynamic_axes=axes,
             )  # fmt: skip
+    except Exception as err:  # torch.onnx raises its own kinds (unsupported operator, tracer errors)
+        raise ValueError(f"export: the model cannot be exported: {_failing_part(err)}") from err
     finally:
         torch.onnx.unregister_custom_op_symbolic("aten::atan2", OPSET)
+
+
+def _failing_part(err: BaseException) -> str:
+    """The error's first line and the gamead source line it came from (the part of the model that failed)."""
+    import traceback
+
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if f"{os.sep}gamead{os.sep}" in f.filename]
+    inside = [f for f in frames if not f.filename.endswith(f"{os.sep}export.py")]
+    where = f" (in {Path(inside[-1].filename).name}:{inside[-1].lineno}, {inside[-1].name})" if inside else ""
+    message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return f"{message}{where}"
 
 
 def _write_with_metadata(model_bytes: bytes, meta: dict[str, Any], out: Path) -> None:

@@ -253,3 +253,15 @@ def test_atan2_exports_with_torchs_values_at_zeros(tmp_path) -> None:
     session = onnxruntime.InferenceSession(buffer.getvalue())
     got = session.run(None, {"a": y.numpy(), "b": x.numpy()})[0]
     np.testing.assert_allclose(got, torch.atan2(y, x).numpy(), atol=1e-6)
+
+
+def test_a_part_that_cannot_be_exported_is_named(monkeypatch, tmp_path) -> None:
+    from gamead.export import export_model
+    from gamead.perception import dense_heads
+
+    monkeypatch.setattr(dense_heads, "inverse_4x4", torch.linalg.inv)  # ONNX has no matrix inverse
+    torch.manual_seed(0)
+    cfg = _camera_cfg(stage=1)
+    with pytest.raises(ValueError, match=r"cannot be exported: .*linalg_inv.* \(in dense_heads\.py:\d+, lift_peaks\)"):
+        export_model(build_model(cfg), cfg, tmp_path / "m.onnx", ExportConfig(check_frames=2))
+    assert not (tmp_path / "m.onnx").exists()
