@@ -253,20 +253,38 @@ def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_na
                 dynamic_axes=axes,
             )  # fmt: skip
     except Exception as err:  # torch.onnx raises its own kinds (unsupported operator, tracer errors)
-        raise ValueError(f"export: the model cannot be exported: {_failing_part(err)}") from err
+        where = _failing_part(err, wrapper, inputs)
+        raise ValueError(f"export: the model cannot be exported: {_first_line(err)}{where}") from err
     finally:
         torch.onnx.unregister_custom_op_symbolic("aten::atan2", OPSET)
 
 
-def _failing_part(err: BaseException) -> str:
-    """The error's first line and the gamead source line it came from (the part of the model that failed)."""
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+
+
+def _failing_part(err: BaseException, wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]]) -> str:
+    """Where in gamead the failure is: the deepest gamead line of the traceback (a tracer error), or, for an operator
+    ONNX lacks, the first line of the traced graph that calls it; "" when neither is found."""
+    import re
     import traceback
 
     frames = [f for f in traceback.extract_tb(err.__traceback__) if f"{os.sep}gamead{os.sep}" in f.filename]
     inside = [f for f in frames if not f.filename.endswith(f"{os.sep}export.py")]
-    where = f" (in {Path(inside[-1].filename).name}:{inside[-1].lineno}, {inside[-1].name})" if inside else ""
-    message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-    return f"{message}{where}"
+    if inside:
+        return f" (in {Path(inside[-1].filename).name}:{inside[-1].lineno}, {inside[-1].name})"
+    operator = re.search(r"operator '([\w:.]+)'", str(err))
+    if operator is None:
+        return ""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(wrapper, tuple(t for _, t in inputs), check_trace=False)
+    for node in traced.inlined_graph.nodes():
+        if node.kind() == operator.group(1):
+            source = re.search(r"([\w/.-]+\.py)\((\d+)\): (\w+)", node.sourceRange())
+            if source:
+                return f" (in {Path(source.group(1)).name}:{source.group(2)}, {source.group(3)})"
+    return ""
 
 
 def _write_with_metadata(model_bytes: bytes, meta: dict[str, Any], out: Path) -> None:
