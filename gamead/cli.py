@@ -422,23 +422,17 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, help="checkpoint.pt written by `gamead train` (object or camera mode)")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--batch-size", type=int, default=1, help="the graph's batch size (closed loop and agent: 1)")
-    p.add_argument(
-        "--max-agents",
-        type=int,
-        default=160,
-        help="object mode: agents per frame the graph takes (the world's city: up to 149)",
-    )
+    p.add_argument("--max-agents", type=int, default=160,
+                   help="object mode: agents per frame the graph takes (the world's city: up to 149)")  # fmt: skip
     p.add_argument("--max-map", type=int, default=48, help="object mode: map elements per frame the graph takes")
     p.add_argument("--no-rescore", dest="rescore", action="store_false",
                    help="the graph chooses the best-scoring mode without collision-aware rescoring")  # fmt: skip
     p.add_argument("--risk-select", type=float, default=None, metavar="W",
                    help="risk-aware mode choice weight in the graph (default: as saved)")  # fmt: skip
-    p.add_argument(
-        "--check-frames",
-        type=int,
-        default=6,
-        help="keyframes of a world episode on which onnxruntime must match PyTorch (memory carried)",
-    )
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="camera mode: the image size the graph takes (default: the checkpoint config's)")  # fmt: skip
+    p.add_argument("--check-frames", type=int, default=6,
+                   help="keyframes of a world episode on which onnxruntime must match PyTorch")  # fmt: skip
     p.set_defaults(func=_run_export)
 
 
@@ -452,6 +446,7 @@ def _run_export(args: argparse.Namespace) -> int:
     export = ExportConfig(
         batch_size=args.batch_size, max_agents=args.max_agents, max_map=args.max_map, rescore=args.rescore,
         risk_select=args.risk_select, check_frames=args.check_frames,
+        image_size=None if args.image_size is None else tuple(args.image_size),
     )  # fmt: skip
     result = export_checkpoint(args.ckpt, args.out, export)
     print(f"wrote {args.out} ({result['bytes'] / 1e6:.1f} MB); onnxruntime against PyTorch over "

@@ -64,6 +64,8 @@ class ExportConfig:
         family, seed: the world episode the trace and the check run on.
         check_frames: keyframes of that episode the check runs with the memory carried.
         tolerance: the largest absolute difference of plans and scores the check accepts.
+        image_size: camera mode: (width, height) the graph takes, replacing the config's (None: the config's; a
+            checkpoint trained before its config recorded the store's image size says another size than it read).
     """
 
     batch_size: int = 1
@@ -75,6 +77,7 @@ class ExportConfig:
     seed: int = 0
     check_frames: int = 6
     tolerance: float = 1e-4
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_agents", "max_map", "check_frames"):
@@ -353,6 +356,8 @@ def export_checkpoint(ckpt: str | os.PathLike, out: str | os.PathLike, export: E
     from gamead.checkpoint import model_from_checkpoint
 
     model, cfg, state = model_from_checkpoint(ckpt)
+    if export.image_size is not None and cfg.mode == "camera":
+        cfg = cfg.replace(camera__image_width=export.image_size[0], camera__image_height=export.image_size[1])
     digest = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest()
     result = export_model(model, cfg, out, export, {"checkpoint_sha256": digest, "step": int(state["step"])})
     return {**result, "bytes": Path(out).stat().st_size}

@@ -46,7 +46,7 @@ from gamead.io import save_torch, write_json
 from gamead.losses import compute_losses
 from gamead.model import GameAD, build_model, place_model
 from gamead.outputs import Memory
-from gamead.types import Batch
+from gamead.types import Batch, Frame
 
 CONFIG_JSON = "config.json"
 LOSS_LOG = "losses.json"
@@ -190,6 +190,8 @@ def train(
     factor = lambda s: lr_factor(s, tc.steps, tc.warmup_steps, tc.warmup_ratio, tc.min_lr_ratio)  # noqa: E731
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     dataset = FrameDataset(data, scenes=scenes, cameras=model.needs_images)
+    if state is None and cfg.mode == "camera":
+        cfg = with_store_image_size(cfg, dataset[0], dist.is_main and progress)
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,
                               world_size=dist.world_size)  # fmt: skip
     step, epoch, position, memory = 0, 0, 0, model.empty_memory(tc.batch_size, dist.device)
@@ -205,6 +207,23 @@ def train(
     losses = _run_steps(net, model, optimizer, scheduler, cfg, dataset, sampler, dist, out,
                         (step, epoch, position, memory), history, progress, stop_after)  # fmt: skip
     return TrainResult(losses=losses, step=losses[-1]["step"] if losses else step, checkpoint=ckpt_path)
+
+
+def with_store_image_size(cfg: ExperimentConfig, frame: Frame, say: bool = False) -> ExperimentConfig:
+    """A camera config with camera.image_width x image_height of the store's images (`frame`'s cameras).
+
+    The model reads images of any size, so nothing else would notice a store at another size than the config's; but
+    the checkpoint's config is what the closed loop, the Bench2Drive agent and `gamead export` render and trace at,
+    so it must say the size the model was trained on."""
+    if frame.cameras is None:
+        return cfg
+    height, width = frame.cameras.images.shape[1:3]
+    if (width, height) == (cfg.camera.image_width, cfg.camera.image_height):
+        return cfg
+    if say:
+        print(f"train: camera.image_width x image_height {cfg.camera.image_width} x {cfg.camera.image_height} -> "
+              f"{width} x {height}, the store's images")  # fmt: skip
+    return cfg.replace(camera__image_width=int(width), camera__image_height=int(height))
 
 
 # --- run identity: what an out directory holds and what a resume may change ---------------------------------------

@@ -113,6 +113,17 @@ def test_variant_configs_are_stage_one_and_differ_only_in_rta() -> None:
         camera_variant_config(CameraStudyConfig(data="x", preset="tiny-object"), "rta", 0)
 
 
+def test_models_are_configured_at_the_stores_image_size(tmp_path) -> None:
+    (tmp_path / "dataset.json").write_text(json.dumps({"cameras": True, "resolution": [176, 64]}))
+    cfg = CameraStudyConfig(data=str(tmp_path), plan_steps=5)
+    stage1 = camera_variant_config(cfg, "rta", 0)
+    stage2 = planner_config(cfg, "cam_gamead", 0)
+    for c in (stage1, stage2):  # what the closed loop renders and `gamead export` traces at
+        assert (c.camera.image_width, c.camera.image_height) == (176, 64)
+    default = camera_variant_config(CameraStudyConfig(data=str(tmp_path / "none")), "rta", 0)
+    assert (default.camera.image_width, default.camera.image_height) == (352, 128)  # no dataset.json: the preset's
+
+
 def test_a_store_without_cameras_is_refused(tmp_path, capsys) -> None:
     (tmp_path / "dataset.json").write_text(json.dumps({"cameras": False}))
     with pytest.raises(ValueError, match="does not say the store has cameras"):

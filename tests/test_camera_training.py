@@ -73,6 +73,11 @@ def test_two_stage_training_through_the_cli(world: str, tmp_path, capsys) -> Non
     assert stage1["config"]["camera"]["stage"] == 1 and stage1["config"]["camera"]["backbone"]["lr_scale"] == 0.5
     assert not any(k.startswith("planner.") for k in stage1["model"])
     assert stage1["memory"]["planner"] is None and stage1["memory"]["detection"] is not None
+    # the config says the size it was trained at (the store's, not tiny-camera's 352 x 128): what closed loop renders
+    assert (_cfg(2).camera.image_width, _cfg(2).camera.image_height) == (352, 128) != RESOLUTION
+    camera = stage1["config"]["camera"]
+    assert (camera["image_width"], camera["image_height"]) == RESOLUTION
+    assert "352 x 128 -> 96 x 32, the store's images" in capsys.readouterr().out
     init = ["--init", str(tmp_path / "s1" / CHECKPOINT)]
     assert cli.main([*base, "--out", str(tmp_path / "s2"), "--stage", "2", *init]) == 0
     stage2 = load_checkpoint(tmp_path / "s2" / CHECKPOINT)

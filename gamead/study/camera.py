@@ -37,7 +37,15 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.study.camera_base import CAMERA_VARIANTS, REFERENCE, camera_run_dir, cell, finite_mean, read_json
+from gamead.study.camera_base import (
+    CAMERA_VARIANTS,
+    REFERENCE,
+    camera_run_dir,
+    cell,
+    finite_mean,
+    read_json,
+    store_resolution,
+)
 from gamead.study.camera_planning import (
     PLANNERS,
     gather_planning,
@@ -182,6 +190,9 @@ def camera_variant_config(cfg: CameraStudyConfig, variant: str, seed: int):
     if base.mode != "camera":
         raise ValueError(f"--preset {cfg.preset}: the camera study trains camera presets, got mode {base.mode!r}")
     base = with_stage(base, 1).replace(train__steps=cfg.steps, train__batch_size=cfg.batch_size, train__seed=seed)
+    size = store_resolution(cfg.data)
+    if size is not None:  # the size the model is trained, and so driven and exported, at (train.with_store_image_size)
+        base = base.replace(camera__image_width=size[0], camera__image_height=size[1])
     return base.replace(**dict(CAMERA_VARIANTS[variant]))
 
 

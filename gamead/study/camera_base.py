@@ -40,3 +40,11 @@ def cell(value: float | None, digits: int = 3, signed: bool = False) -> str:
     if value is None or not math.isfinite(value):
         return "—"
     return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+
+
+def store_resolution(data: str) -> tuple[int, int] | None:
+    """(width, height) of a world camera store's images (dataset.json's `resolution`), None when it says none."""
+    meta_path = Path(data) / "dataset.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    resolution = meta.get("resolution")
+    return (int(resolution[0]), int(resolution[1])) if resolution and meta.get("cameras") else None

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir, cell, finite_mean, read_json
+from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir, cell, finite_mean, read_json, store_resolution
 
 PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
 PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
@@ -54,6 +54,9 @@ def planner_config(cfg: Any, planner: str, seed: int):
         base = base.replace(mode="object")
     else:
         base = with_stage(base, 2).replace(**dict(CAMERA_VARIANTS[stage1]))
+        size = store_resolution(cfg.data)
+        if size is not None:  # trained, and so driven, at the store's image size
+            base = base.replace(camera__image_width=size[0], camera__image_height=size[1])
     base = base.replace(train__steps=cfg.plan_steps, train__batch_size=cfg.batch_size, train__seed=seed)
     return base.replace(**dict(changes))
 
