@@ -247,7 +247,8 @@ class OnnxModel:
 
     Args:
         path: the file.  providers: onnxruntime execution providers (None: CUDA where present, then the CPU).
-        threads: intra-op threads (None: onnxruntime's default).
+        threads: intra-op threads (None: as many as torch uses, torch.get_num_threads(), which follows
+            OMP_NUM_THREADS: onnxruntime's own default takes every core and spins, which a busy machine punishes).
 
     Attributes:
         path: the file.  meta: its gamead record.  config: the ExperimentConfig it was exported from.
@@ -260,7 +261,7 @@ class OnnxModel:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such ONNX file")
-        self.session = _session(self.path, providers, threads)
+        self.session = _session(self.path, providers, torch.get_num_threads() if threads is None else threads)
         self.meta = _metadata_of(self.session, self.path)
         try:
             self.config = ExperimentConfig.from_dict(migrate_config(self.meta["config"]))
