@@ -389,31 +389,64 @@ def _add_closed_loop(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_closed_loop(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from gamead.sim import closed_loop
 
     overrides = {} if args.episode_keyframes is None else {"episode_keyframes": args.episode_keyframes}
     hooks: dict = {}
-    through_config: dict = {}
+    cfg = closed_loop.ClosedLoopConfig(
+        planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
+        ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
+        max_attempts=args.max_attempts, rescore=not args.no_rescore, through=args.through,
+        risk_select=args.risk_select,
+    )  # fmt: skip
     if args.through == "bench2drive":
+        from gamead.bench2drive import results
         from gamead.bench2drive.bridge import closed_loop_hooks
 
         if args.ego != "exact":
             raise ValueError("--through bench2drive: the agent's VehicleControl drives the bridge's bicycle (no --ego)")
         if args.risk_select is not None:
             raise ValueError("--through bench2drive: the agent drives the checkpoint as saved (no --risk-select)")
-        through_config, hooks["world_factory"], hooks["factory"] = closed_loop_hooks(args.planner)
-    cfg = closed_loop.ClosedLoopConfig(
-        planner=args.planner, family=args.family, out=args.out, episodes=args.episodes, seed=args.seed,
-        ego=args.ego, shard=closed_loop.parse_shard(args.shard), world_overrides=overrides,
-        max_attempts=args.max_attempts, rescore=not args.no_rescore, through=args.through,
-        through_config=through_config, risk_select=args.risk_select,
-    )  # fmt: skip
+        folder = str(results.run_folder(cfg.episode_file))
+        through_config, hooks["world_factory"], hooks["factory"] = closed_loop_hooks(args.planner, save_path=folder)
+        cfg = dataclasses.replace(cfg, through_config=through_config)
     summary = closed_loop.run_closed_loop(cfg, restart=args.restart, **hooks)
     print(closed_loop.summaries_table([summary]))
     print(f"wrote {cfg.episode_file} and {cfg.summary_file}")
+    if args.through == "bench2drive":  # the leaderboard's own files beside ours (docs/bench2drive.md)
+        written = results.run_folder(cfg.episode_file) / results.RESULTS_JSON
+        results.write_results(closed_loop.read_episodes(cfg.episode_file), written)
+        print(f"wrote {written} (the leaderboard's results) and metric_info.json per route beside it")
     failed = closed_loop.failure_message(summary)
     if failed:
         raise EpisodesFailed(failed)
+    return 0
+
+
+def _add_bench2drive_scores(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench2drive-scores",
+        help="Bench2Drive's DS, SR, efficiency, smoothness and abilities of leaderboard results files",
+    )
+    p.add_argument("folder", help="a folder of leaderboard results JSON files (a bridge run's OUT/b2d_<run>/)")
+    p.add_argument("--metric-dir", default=None, help="where <save_name>/metric_info.json are (default: FOLDER)")
+    p.add_argument("--json", dest="json_out", default=None, help="also write the scores here")
+    p.set_defaults(func=_run_bench2drive_scores)  # fmt: skip
+
+
+def _run_bench2drive_scores(args: argparse.Namespace) -> int:
+    from gamead.bench2drive import results
+    from gamead.io import write_json
+
+    scores = results.scores(args.folder, args.metric_dir)
+    print(results.format_scores(scores))
+    if scores["smoothness"] is None:
+        print("smoothness: no metric_info.json found for these routes")
+    if args.json_out:
+        write_json(scores, args.json_out)
+        print(f"wrote {args.json_out}")
     return 0
 
 
@@ -630,6 +663,7 @@ _VERBS = [
     _add_record,
     _add_demo,
     _add_closed_loop,
+    _add_bench2drive_scores,
     _add_export,
     _add_replay,
     _add_study,
@@ -656,7 +690,8 @@ _OUTPUT_DIRS = {
     "convert-bench2drive": ("out", "--out"), "make-bench2drive-fixture": ("out", "--out"),
     "study": ("out", "--out"), "camera-study": ("out", "--out"),
 }  # fmt: skip
-_OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out"), "export": ("out", "--out")}
+_OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out"), "export": ("out", "--out"),
+                 "bench2drive-scores": ("json_out", "--json")}  # fmt: skip
 
 # What an interrupted verb leaves behind, and how to go on (Ctrl-C or SIGTERM).
 _KEPT = {

@@ -37,6 +37,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -74,6 +75,9 @@ class AgentConfig:
         creep_seconds: how long the creep guard drives.
         creep_throttle: throttle while creeping (brake released).
         rescore: the checkpoint planner's collision-aware rescoring (PlannerConfig.rescore).
+        save_path: the folder of each route's metric_info.json (SAVE_PATH/<save name>/, as Bench2DriveZoo's agents
+            write it; the save name is the "+<save name>" suffix of the agent config path); empty: the SAVE_PATH
+            environment variable, and no file without it.
     """
 
     checkpoint: str = ""
@@ -86,11 +90,27 @@ class AgentConfig:
     creep_seconds: float = 1.5
     creep_throttle: float = 0.4
     rescore: bool = True
+    save_path: str = ""
 
     def __post_init__(self) -> None:
         if self.model_every < 1 or self.sensor_hz < 1:
             raise ValueError(f"AgentConfig: model_every and sensor_hz must be >= 1, got {self.model_every}, "
                              f"{self.sensor_hz}")  # fmt: skip
+
+
+METRIC_FLUSH = 20
+"""Ticks between rewrites of metric_info.json (Bench2DriveZoo rewrites it every tick; the file is complete at the
+end of a route either way, written atomically)."""
+
+
+def _metric_file(path_to_conf_file: str, save_path: str) -> Path | None:
+    """SAVE_PATH/<save name>/metric_info.json, the save name being the config path's "+<save name>" suffix (the
+    leaderboard evaluator's); None without a save path or a save name."""
+    folder = save_path or os.environ.get("SAVE_PATH", "")
+    path = str(path_to_conf_file)
+    if not folder or Path(path).is_file() or "+" not in path:
+        return None
+    return Path(folder) / path.rsplit("+", 1)[1] / "metric_info.json"
 
 
 def read_config(path_to_conf_file: str) -> AgentConfig:
@@ -145,6 +165,9 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
     """The current observation Frame (only a simulator that has one can drive an object-mode checkpoint)."""
     config_overrides: Mapping[str, Any] = {}
     """AgentConfig fields that replace those setup() reads (the bridge passes --no-rescore this way)."""
+    metric_info: Callable[[], dict[str, Any]] | None = None
+    """The hero's metric info at the current tick (results.metric_info_step's fields); None: the leaderboard's own
+    `get_metric_info` where the base class has it (Bench2Drive's leaderboard), else nothing is logged."""
 
     def __init__(self, carla_host: str | None = None, carla_port: int | None = None, debug: bool = False) -> None:
         if AutonomousAgent is not object and carla_host is not None:
@@ -157,6 +180,8 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
         self.needs_images = True
         self._route: rt.Route | None = None
         self._reference: tuple[float, float] | None = None
+        self._metric_file: Path | None = None
+        self._metrics: dict[str, Any] = {}
 
     # --- the leaderboard contract -------------------------------------------------------------------------------
 
@@ -180,6 +205,8 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
             )
         self.image_size = (cfg.camera.image_width, cfg.camera.image_height)
         self.planner = CheckpointPlanner(model)
+        self._metric_file = _metric_file(path_to_conf_file, self.config.save_path)
+        self._metrics = {}
         self._reset_drive()
 
     def sensors(self) -> list[dict[str, Any]]:
@@ -214,13 +241,32 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
             self._plan, self._plan_pose, self._plan_tick = self.planner.plan(frame), pose.copy(), self._tick
             self._keyframe_poses.append(pose.copy())
         control = self._control(pose, speed)
+        self._log_metrics()
         self._tick += 1
         return vehicle_control(control.throttle, -control.steer, control.brake)
 
     def destroy(self) -> None:
-        """Drop the model and the route (the leaderboard calls this after each route)."""
+        """Write the route's metric_info.json, drop the model and the route (the leaderboard calls this after each
+        route)."""
+        self._write_metrics()
         self.planner = None
         self._route = None
+
+    def _log_metrics(self) -> None:
+        """This tick's metric info under its step number; the file is rewritten every METRIC_FLUSH ticks."""
+        source = self.metric_info if self.metric_info is not None else getattr(self, "get_metric_info", None)
+        if self._metric_file is None or source is None:
+            return
+        self._metrics[str(self._tick)] = source()
+        if (self._tick + 1) % METRIC_FLUSH == 0:
+            self._write_metrics()
+
+    def _write_metrics(self) -> None:
+        if self._metric_file is not None and self._metrics:
+            from gamead.io import write_json
+
+            self._metric_file.parent.mkdir(parents=True, exist_ok=True)
+            write_json(self._metrics, self._metric_file)
 
     # --- internals ------------------------------------------------------------------------------------------------
 

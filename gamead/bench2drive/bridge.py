@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from gamead import geometry
-from gamead.bench2drive import rig
+from gamead.bench2drive import results, rig
 from gamead.bench2drive import route as rt
 from gamead.bench2drive.agent import AgentConfig, GameADAgent
 from gamead.bench2drive.carla_api import transform
@@ -74,6 +74,8 @@ class BridgeConfig:
         vehicle: the kinematic bicycle that carries out the VehicleControl (gamead.sim.controller).
         route_spacing: metres between the points of the route given to set_global_plan.
         turn_angle: radians of heading change within +-10 m of a route point that make it LEFT / RIGHT.
+        save_path: the folder the agent writes each route's metric_info.json under (SAVE_PATH/<save name>/, the
+            save name handed over as the leaderboard does, a "+<save name>" suffix of the agent config); None: none.
     """
 
     agent_config: str
@@ -85,6 +87,7 @@ class BridgeConfig:
     vehicle: ctl.ControllerConfig = dataclasses.field(default_factory=ctl.ControllerConfig)
     route_spacing: float = 1.0
     turn_angle: float = 0.35
+    save_path: str | None = None
 
 
 def level_camera(spec: Mapping[str, Any], width: int, height: int) -> CameraSpec:
@@ -139,6 +142,7 @@ class Bridge:
         self.tick = 0
         self.rng = np.random.default_rng(0)
         self.tick_seconds: list[float] = []
+        self.metric: dict[str, list[float]] = {}
 
     # --- the closed loop's planner --------------------------------------------------------------------------------
 
@@ -150,9 +154,14 @@ class Bridge:
         self.tick = 0
         agent = self.agent_factory()
         agent.privileged = lambda: self.frame
+        agent.metric_info = lambda: self.metric
         agent.config_overrides = dict(self.overrides)
         agent.set_global_plan(*self.global_plan())
-        agent.setup(self.config.agent_config)
+        if self.config.save_path:  # the leaderboard evaluator's "+<save name>" and Bench2DriveZoo's SAVE_PATH
+            agent.config_overrides = {**agent.config_overrides, "save_path": self.config.save_path}
+            agent.setup(f"{self.config.agent_config}+{results.save_name(seed, self.world.config.family)}")
+        else:
+            agent.setup(self.config.agent_config)
         width = self.config.image_width or agent.image_size[0]
         height = round(width * rig.CAMERA_HEIGHT_PX / rig.CAMERA_WIDTH)
         self.cameras = [level_camera(s, width, height) for s in rig.camera_specs(agent.sensors()).values()]
@@ -182,6 +191,7 @@ class Bridge:
         for j in range(ticks):
             start = time.perf_counter()
             data = self.input_data(current, previous, j / hz)
+            self.metric = results.metric_info_step(current, previous, 1.0 / hz)
             control = self.agent.run_step(data, self.world.time + j / hz)
             self.tick_seconds.append(time.perf_counter() - start)
             applied = ctl.Control(throttle=float(control.throttle), brake=float(control.brake),
@@ -253,15 +263,16 @@ def bridge_world(cfg: cl.ClosedLoopConfig, bridge_cfg: BridgeConfig) -> World:
 
 
 def closed_loop_hooks(
-    planner: str, image_width: int | None = None
+    planner: str, image_width: int | None = None, save_path: str | None = None
 ) -> tuple[dict[str, Any], Callable[[cl.ClosedLoopConfig], World], Callable[[World], Bridge]]:
     """(through_config, world_factory, planner factory) for run_closed_loop with ClosedLoopConfig.through =
-    "bench2drive": the checkpoint `planner` drives as the leaderboard agent through the bridge."""
+    "bench2drive": the checkpoint `planner` drives as the leaderboard agent through the bridge, its metric_info.json
+    files under `save_path` (None: none; not part of the run's identity)."""
     if planner in cl.BUILTIN_PLANNERS:
         raise ValueError(f"--through {THROUGH}: --planner must be a checkpoint (the agent loads it), got {planner!r}")
-    bridge_cfg = BridgeConfig(agent_config=planner, image_width=image_width)
-    through = {k: v for k, v in dataclasses.asdict(bridge_cfg).items() if k != "agent_config"}
+    bridge_cfg = BridgeConfig(agent_config=planner, image_width=image_width, save_path=save_path)
+    through = {k: v for k, v in dataclasses.asdict(bridge_cfg).items() if k not in ("agent_config", "save_path")}
     through["agent"] = {
-        k: v for k, v in dataclasses.asdict(AgentConfig()).items() if k not in ("checkpoint", "rescore")
+        k: v for k, v in dataclasses.asdict(AgentConfig()).items() if k not in ("checkpoint", "rescore", "save_path")
     }
     return through, lambda cfg: bridge_world(cfg, bridge_cfg), lambda world: world.ego_follower

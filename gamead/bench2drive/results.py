@@ -15,14 +15,14 @@ Bench2Drive's tools and `gamead bench2drive-scores` read it as they read a leade
 Our episode records map onto the leaderboard's as follows (the world has no red lights, stop signs, emergency
 vehicles or scenarios with their own time-outs):
 
-| our record | leaderboard |
-| --- | --- |
-| collided_with pedestrian / vehicle / static | collisions_pedestrian x0.5 / collisions_vehicle x0.6 / collisions_layout x0.65 |
-| timeout (route not done in the episode's keyframes) | route_timeout and scenario_timeouts x0.7, status "Failed - Agent timed out" |
-| off_road_pct > 0 | outside_route_lanes: penalty x (1 - off-road % / 100), the leaderboard's 'increases' factor |
-| efficiency | one min_speed_infractions entry ("Average speed is {v}% of the surrounding traffic's one"; no penalty) |
-| route_completion | score_route (ours: a route counts as completed within ScoreConfig.completion_tolerance of 100 %) |
-| a failed episode (an exception) | status "Failed - Agent crashed", score 0 |
+- collided_with pedestrian / vehicle / static: collisions_pedestrian x0.5 / collisions_vehicle x0.6 /
+  collisions_layout x0.65;
+- timeout (the route not done in the episode's keyframes): route_timeout and scenario_timeouts x0.7, status
+  "Failed - Agent timed out";
+- off_road_pct > 0: outside_route_lanes, penalty x (1 - off-road % / 100), the leaderboard's 'increases' factor;
+- efficiency: one min_speed_infractions entry ("Average speed is {v}% of the surrounding traffic's one"; no penalty);
+- route_completion: score_route (a route counts as completed within ScoreConfig.completion_tolerance of 100 %);
+- a failed episode (an exception): status "Failed - Agent crashed", score 0.
 
 So score_composed is our driving score exactly, and DS / SR below are the closed-loop summary's DS and success rate.
 Where the leaderboard differs: its route time-out carries no multiplier of its own (our time-out takes the scenario
@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import write_json
+from gamead.metrics.closed_loop import ScoreConfig
 
 RESULTS_JSON = "results.json"
 """The results file of a bridge run, under OUT/bench2drive/."""
@@ -105,6 +106,13 @@ _PERCENT = re.compile(r"\b\d+\.?\d*%")
 # --- the results JSON -----------------------------------------------------------------------------------------------
 
 
+def run_folder(episode_file: str | os.PathLike) -> Path:
+    """Where a bridge run's leaderboard files go: OUT/b2d_<run>/ beside OUT/episodes_<run>.jsonl (results.json and
+    one <save_name>/metric_info.json per route), so that runs sharing an --out keep their own."""
+    path = Path(episode_file)
+    return path.with_name("b2d_" + path.stem.removeprefix("episodes_"))
+
+
 def route_id(seed: int) -> str:
     return f"RouteScenario_{int(seed)}_rep0"
 
@@ -124,12 +132,12 @@ def route_record(episode: Mapping[str, Any], index: int) -> dict[str, Any]:
     if not failed:
         _add_infractions(infractions, episode, rc)
     penalty = 1.0 if failed else _penalty(infractions, float(episode.get("off_road_pct", 0.0)))
-    completed = not failed and bool(episode.get("completed", rc >= 100.0 - 1e-6)) and not episode.get("timeout")
+    completed = not failed and rc >= 100.0 - ScoreConfig().completion_tolerance
     if failed:
         status = "Failed - Agent crashed"
     elif episode.get("timeout"):
         status = "Failed - Agent timed out"
-    elif not completed and episode.get("collision"):
+    elif not completed:  # the world ends an episode at its first collision: the route stops there
         status = "Failed"
     else:
         status = "Perfect" if not sum(len(v) for v in infractions.values()) else "Completed"
@@ -143,11 +151,16 @@ def route_record(episode: Mapping[str, Any], index: int) -> dict[str, Any]:
         "status": status,
         "num_infractions": sum(len(v) for v in infractions.values()),
         "infractions": infractions,
-        "scores": {"score_route": round(rc, 6), "score_penalty": round(penalty, 6),
-                   "score_composed": round(max(rc * penalty, 0.0), 6)},  # fmt: skip
-        "meta": {"route_length": None if math.isnan(length) else round(length, 3),
-                 "duration_game": round(float(episode.get("sim_seconds", 0.0)), 3),
-                 "duration_system": round(float(episode.get("seconds", 0.0)), 3)},  # fmt: skip
+        "scores": {
+            "score_route": round(rc, 6),
+            "score_penalty": round(penalty, 6),
+            "score_composed": round(max(rc * penalty, 0.0), 6),
+        },
+        "meta": {
+            "route_length": None if math.isnan(length) else round(length, 3),
+            "duration_game": round(float(episode.get("sim_seconds", 0.0)), 3),
+            "duration_system": round(float(episode.get("seconds", 0.0)), 3),
+        },
         "town_name": TOWN,
     }
 
