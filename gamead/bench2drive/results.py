@@ -231,7 +231,7 @@ def results_json(records: Sequence[Mapping[str, Any]], total_routes: int | None 
 
 def _off_lane_metres(record: Mapping[str, Any]) -> float:
     entries = record["infractions"]["outside_route_lanes"]
-    return float(entries[0].split()[7]) if entries else 0.0
+    return float(entries[0].split()[8]) if entries else 0.0  # "... lanes for about {metres} meters ..."
 
 
 def write_results(episodes: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> dict[str, Any]:

@@ -115,6 +115,8 @@ def test_a_route_record_scores_like_our_driving_score(episode: dict) -> None:
             f"about {metres:.3f} meters ({episode['off_road_pct']:.2f}% of the completed route)"
             in (record["infractions"]["outside_route_lanes"][0])
         )
+        total = results.results_json([record])["_checkpoint"]["global_record"]["infractions"]["outside_route_lanes"]
+        assert total == pytest.approx(round(metres / 1000, 3))  # the leaderboard's total km off the route lanes
     failed = results.route_record({**episode, "status": "failed"}, 1)
     assert failed["status"] == "Failed - Agent crashed" and failed["scores"]["score_composed"] == 0.0
 
