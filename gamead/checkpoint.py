@@ -66,11 +66,21 @@ def load_checkpoint(path: str | os.PathLike, keys: Sequence[str] = REQUIRED_KEYS
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise ValueError(f"{path}: not a readable gamead checkpoint ({err})") from err
+        raise ValueError(f"{path}: not a readable gamead checkpoint ({_load_failure(err)})") from err
     missing = [key for key in keys if key not in state] if isinstance(state, dict) else list(keys)
     if missing:
         raise ValueError(f"{path}: not a gamead checkpoint (missing keys {missing})")
     return state
+
+
+def _load_failure(err: BaseException) -> str:
+    """One line for why torch.load refused a file, without torch's advice to load it with weights_only=False (which
+    would run whatever code a pickle carries)."""
+    text = str(err)
+    if "Weights only load failed" in text or "weights_only" in text:
+        return "it holds pickled Python objects; a gamead checkpoint holds only tensors and plain values"
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(err).__name__
 
 
 def checkpoint_config(state: dict[str, Any], path: str | os.PathLike) -> ExperimentConfig:

@@ -1,7 +1,9 @@
 """Atomic file writes: results and checkpoints are never left half-written.
 
 Each writer writes to a temporary file in the destination's directory, flushes it to disk and renames it over the
-destination (an atomic replace on POSIX), so a crash leaves either the old file or the new one.
+destination (an atomic replace on POSIX), so a crash leaves either the old file or the new one. The file gets the
+permissions the umask gives a new file (0644 under umask 022), as open() would, so a shared results folder stays
+readable by the group.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; a written file gets the mode open() would give it
         with os.fdopen(fd, mode) as handle:
             yield handle
             handle.flush()
@@ -33,6 +36,13 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_json(obj: Any, path: str | os.PathLike) -> None:

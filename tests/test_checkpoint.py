@@ -175,3 +175,18 @@ def test_initialise_weights_needs_the_encoder_tensors(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="--init: no such checkpoint"):
         initialise_weights(camera, tmp_path / "nope.pt")
     assert initialise_weights(camera, None) == []
+
+
+def test_a_pickled_checkpoint_is_refused_in_one_line(tmp_path) -> None:
+    import collections
+
+    path = tmp_path / "pickled.pt"
+    torch.save({"model": {}, "config": {}, "step": 1, "extra": collections.deque([1])}, path)
+    with pytest.raises(ValueError) as info:
+        load_checkpoint(path)
+    message = str(info.value)
+    assert "\n" not in message and "weights_only=False" not in message
+    assert (
+        message == f"{path}: not a readable gamead checkpoint (it holds pickled Python objects; a gamead "
+        "checkpoint holds only tensors and plain values)"
+    )

@@ -6,8 +6,10 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from gamead import io
+from gamead.io import write_json
 
 
 def test_finite_makes_values_strict_json():
@@ -21,3 +23,23 @@ def test_finite_makes_values_strict_json():
 def test_write_json_writes_nan_as_null(tmp_path):
     io.write_json({"x": float("nan"), "y": (1, 2)}, tmp_path / "out.json")
     assert json.loads((tmp_path / "out.json").read_text()) == {"x": None, "y": [1, 2]}
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_atomic_writes_get_the_mode_open_would_give(tmp_path, umask: int, mode: int) -> None:
+    import os
+    import stat
+
+    from gamead.io import save_torch, write_npz
+
+    old = os.umask(umask)
+    try:
+        write_json({"a": 1}, tmp_path / "a.json")
+        write_npz(tmp_path / "b.npz", x=np.zeros(2))
+        save_torch({"w": 1}, tmp_path / "c.pt")
+        with open(tmp_path / "plain", "w"):
+            pass
+    finally:
+        os.umask(old)
+    for name in ("a.json", "b.npz", "c.pt", "plain"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
