@@ -201,7 +201,24 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
     ("record --out is a file",
      lambda t: ["record", "--family", "merge", "--scenes", "1", "--out", _file(t, "f")], 2,
      r"--out .*/f: expected a directory"),
+    # --- record: bad numbers are refused before anything is written (the test below checks nothing is) ---
+    ("record --workers 0", lambda t: ["record", "--family", "merge", "--scenes", "1", "--workers", "0",
+                                      "--out", str(t / "new")], 2, r"--workers: expected >= 1, got 0"),
+    ("record --seed -1", lambda t: ["record", "--family", "merge", "--scenes", "1", "--seed", "-1",
+                                    "--out", str(t / "new")], 2, r"--seed: expected >= 0"),
+    ("record --keyframes 0", lambda t: ["record", "--family", "merge", "--scenes", "1", "--keyframes", "0",
+                                        "--out", str(t / "new")], 2, r"episode_keyframes: expected >= 1, got 0"),
+    # --- a pickled checkpoint: one line, no advice to load it unsafely ---
+    ("closed-loop pickled checkpoint", lambda t: [*CL, "--planner", _pickled(t), "--out", str(t / "o")], 2,
+     r"pickled\.pt: not a readable gamead checkpoint \(it holds pickled Python objects; [^\n]*\)$"),
 ]  # fmt: skip
+
+
+def _pickled(tmp: Path) -> str:
+    import collections
+
+    torch.save({"model": {}, "config": {}, "step": 1, "extra": collections.deque([1])}, tmp / "pickled.pt")
+    return str(tmp / "pickled.pt")
 
 
 @pytest.mark.parametrize(("setup", "code", "fragment"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
@@ -216,6 +233,8 @@ def test_cli_error_catalogue(tmp_path, capsys, setup, code, fragment) -> None:
     assert "Traceback" not in err
     if argv[0] == "demo":
         assert not (tmp_path / "demo" / "data").exists()  # refused before recording
+    assert not (tmp_path / "new").exists()  # refused before writing anything
+    assert "weights_only=False" not in err
 
 
 def test_ctrl_c_says_what_was_kept_and_exits_130(tmp_path, capsys, monkeypatch) -> None:

@@ -278,8 +278,14 @@ def record_dataset(
 
     if num_scenes < 0:
         raise ValueError(f"num_scenes: expected >= 0, got {num_scenes}")
+    if workers < 1:
+        raise ValueError(f"--workers: expected >= 1, got {workers}")
+    if seed < 0:
+        raise ValueError(f"--seed: expected >= 0 (highway-env seeds numpy), got {seed}")
     overrides = dict(sorted((world_overrides or {}).items()))
     check_overrides(overrides)
+    for name in families_of(family):  # every override checked before anything is written (WorldConfig validates)
+        family_config(name, **overrides)
     resolution = tuple(resolution)
     first = SceneJob(families_of(family)[0], 0, seed, str(out), cameras, resolution, tuple(overrides.items()), depth)
     jobs = [dataclasses.replace(first, family=f, index=i) for f in families_of(family) for i in range(num_scenes)]
