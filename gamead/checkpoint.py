@@ -80,7 +80,9 @@ def _load_failure(err: BaseException) -> str:
     if "Weights only load failed" in text or "weights_only" in text:
         return "it holds pickled Python objects; a gamead checkpoint holds only tensors and plain values"
     lines = [line.strip() for line in text.splitlines() if line.strip()]
-    return lines[0] if lines else type(err).__name__
+    if not lines or not any(c.isalpha() for c in lines[0]):  # an unpickler's bare byte code says nothing
+        return f"not a torch file: {type(err).__name__}"
+    return lines[0]
 
 
 def checkpoint_config(state: dict[str, Any], path: str | os.PathLike) -> ExperimentConfig:

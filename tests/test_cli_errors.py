@@ -208,6 +208,10 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
                                     "--out", str(t / "new")], 2, r"--seed: expected >= 0"),
     ("record --keyframes 0", lambda t: ["record", "--family", "merge", "--scenes", "1", "--keyframes", "0",
                                         "--out", str(t / "new")], 2, r"episode_keyframes: expected >= 1, got 0"),
+    # --- the bridge refuses a file the native closed loop refuses, before any episode ---
+    ("closed-loop through bench2drive junk checkpoint",
+     lambda t: [*CL, "--planner", _file(t, "junk.pt", "junk"), "--out", str(t / "new"), "--through", "bench2drive"],
+     2, r"junk\.pt: not a readable gamead checkpoint \("),
     # --- a pickled checkpoint: one line, no advice to load it unsafely ---
     ("closed-loop pickled checkpoint", lambda t: [*CL, "--planner", _pickled(t), "--out", str(t / "o")], 2,
      r"pickled\.pt: not a readable gamead checkpoint \(it holds pickled Python objects; [^\n]*\)$"),

@@ -137,6 +137,11 @@ def read_config(path_to_conf_file: str) -> AgentConfig:
     return AgentConfig(**fields)
 
 
+def load_agent_model(path: Path) -> tuple[Any, Any]:
+    """(model, ExperimentConfig) of the agent's checkpoint or .onnx file, loaded once per file version."""
+    return _load(str(path.resolve()), path.stat().st_mtime)
+
+
 @functools.lru_cache(maxsize=2)
 def _load(checkpoint: str, mtime: float) -> tuple[Any, Any]:
     """(model, ExperimentConfig) of a checkpoint or an exported .onnx file, loaded once per file version (routes
@@ -195,7 +200,7 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
         path = Path(self.config.checkpoint)
         if not path.is_file():
             raise FileNotFoundError(f"{path_to_conf_file}: checkpoint {path} does not exist")
-        model, cfg = _load(str(path.resolve()), path.stat().st_mtime)
+        model, cfg = load_agent_model(path)
         set_postprocessing(model, self.config.rescore, None, str(path))
         self.needs_images = bool(model.needs_images)
         if not self.needs_images and self.privileged is None:

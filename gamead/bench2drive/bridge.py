@@ -262,6 +262,19 @@ def bridge_world(cfg: cl.ClosedLoopConfig, bridge_cfg: BridgeConfig) -> World:
     return world
 
 
+def check_loadable(planner: str) -> None:
+    """Load the agent's model once before any episode (cached for the agent's setup), so that a file that is no
+    stage-2 gamead model is refused as the native closed loop refuses it (exit 2), not recorded as failed episodes."""
+    from pathlib import Path
+
+    from gamead.bench2drive.agent import load_agent_model, read_config
+
+    path = Path(read_config(planner).checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"--planner {planner}: no such checkpoint {path}")
+    load_agent_model(path)
+
+
 def closed_loop_hooks(
     planner: str, image_width: int | None = None, save_path: str | None = None
 ) -> tuple[dict[str, Any], Callable[[cl.ClosedLoopConfig], World], Callable[[World], Bridge]]:
@@ -270,6 +283,7 @@ def closed_loop_hooks(
     files under `save_path` (None: none; not part of the run's identity)."""
     if planner in cl.BUILTIN_PLANNERS:
         raise ValueError(f"--through {THROUGH}: --planner must be a checkpoint (the agent loads it), got {planner!r}")
+    check_loadable(planner)
     bridge_cfg = BridgeConfig(agent_config=planner, image_width=image_width, save_path=save_path)
     through = {k: v for k, v in dataclasses.asdict(bridge_cfg).items() if k not in ("agent_config", "save_path")}
     through["agent"] = {
