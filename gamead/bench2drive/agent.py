@@ -125,16 +125,50 @@ def read_config(path_to_conf_file: str) -> AgentConfig:
         )
     if not path.endswith(".json"):
         return AgentConfig(checkpoint=path)
-    fields = json.loads(Path(path).read_text())
-    known = {f.name for f in dataclasses.fields(AgentConfig)} - {"controller", "route"}
-    unknown = set(fields) - known
+    try:
+        fields = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    known = {f.name: f for f in dataclasses.fields(AgentConfig) if f.name not in ("controller", "route")}
+    if not isinstance(fields, dict):
+        raise ValueError(f"{path}: expected a JSON object with 'checkpoint' and fields of {sorted(known)}, got a "
+                         f"{type(fields).__name__}")  # fmt: skip
+    unknown = set(fields) - set(known)
     if unknown or "checkpoint" not in fields:
         raise ValueError(f"{path}: expected a JSON object with 'checkpoint' and fields of {sorted(known)}, got "
                          f"{sorted(fields)}")  # fmt: skip
+    for name, value in fields.items():
+        _check_field(path, name, value, known[name].type)
     checkpoint = Path(fields["checkpoint"])
     if not checkpoint.is_absolute():
         fields["checkpoint"] = str(Path(path).parent / checkpoint)
-    return AgentConfig(**fields)
+    try:
+        return AgentConfig(**fields)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from err
+
+
+_JSON_TYPES: dict[str, tuple[type, ...]] = {"str": (str,), "int": (int,), "float": (int, float), "bool": (bool,)}
+"""The JSON values an AgentConfig field of each annotated type accepts (an int is a float; a bool is no number)."""
+
+
+def _check_field(path: str, name: str, value: Any, annotation: Any) -> None:
+    """A ValueError naming the file, the key and the expected type when a JSON value has another."""
+    expected = _JSON_TYPES[str(annotation)]
+    wrong_bool = isinstance(value, bool) and bool not in expected
+    if wrong_bool or not isinstance(value, expected):
+        raise ValueError(f"{path}: {name!r} must be a JSON {annotation}, got {json.dumps(value)}")
+
+
+def _speed(reading: Any) -> float:
+    """The speedometer's m/s; None (which the leaderboard's speedometer gives before its first measurement) is 0."""
+    value = reading.get("speed") if isinstance(reading, Mapping) else None
+    if value is None:
+        return 0.0
+    speed = float(value)
+    if not math.isfinite(speed):
+        raise ValueError(f"input_data[{rig.SPEED_ID!r}]: expected a finite speed, got {value}")
+    return speed
 
 
 def load_agent_model(path: Path) -> tuple[Any, Any]:
@@ -301,10 +335,12 @@ class GameADAgent(AutonomousAgent):  # type: ignore[misc, valid-type]
 
     def _localise(self, data: Mapping[str, tuple[int, Any]], time: float) -> tuple[float, np.ndarray, np.ndarray]:
         """(speed m/s, IMU in the canonical ego frame (4,) = acc x, acc y, yaw rate, valid, dead-reckoned pose (3,))."""
-        speed = float(data[rig.SPEED_ID][1]["speed"])
+        speed = _speed(data[rig.SPEED_ID][1])
         imu = np.asarray(data[rig.IMU_ID][1], dtype=np.float64)
         yaw = self._heading(float(imu[6]))
         gnss = np.asarray(data[rig.GNSS_ID][1], dtype=np.float64)
+        if gnss.shape[0] < 2 or not np.isfinite(gnss[:2]).all():
+            raise ValueError(f"input_data[{rig.GNSS_ID!r}]: expected a finite [lat, lon, alt], got {gnss.tolist()}")
         carla_xy = rt.gps_to_carla(gnss[:2], *self._reference)
         mount = -rig.NAV_X * np.array([math.cos(yaw), math.sin(yaw)])  # GNSS sits 1.4 m behind the centre
         self._gnss_xy = rt.carla_to_canonical(carla_xy) + mount

@@ -155,7 +155,8 @@ def fit_images(
             raise ValueError(f"input_data: no image from camera {name!r} (sensors() asks for {list(cams)})")
         image = np.asarray(images[name])
         if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
-            raise ValueError(f"input_data[{name!r}]: expected an (H, W, 4) uint8 BGRA image, got {image.shape}")
+            raise ValueError(f"input_data[{name!r}]: expected an (H, W, 4) uint8 BGRA image, got {image.dtype} "
+                             f"{image.shape}")  # fmt: skip
         h0, w0 = image.shape[:2]
         scale = max(width / w0, height / h0)
         w1, h1 = max(width, round(w0 * scale)), max(height, round(h0 * scale))

@@ -91,3 +91,36 @@ def test_entry_point_config_and_refusals(tmp_path) -> None:
         br.closed_loop_hooks("idm")
     with pytest.raises(ValueError, match="call set_global_plan and setup first"):
         GameADAgent().run_step({}, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ('{"checkpoint": "c.pt", "model_every": "10"}', r"'model_every' must be a JSON int, got \"10\""),
+        ('{"checkpoint": "c.pt", "model_every": [10]}', r"'model_every' must be a JSON int, got \[10\]"),
+        ('{"checkpoint": null}', r"'checkpoint' must be a JSON str, got null"),
+        ('{"checkpoint": "c.pt", "rescore": 1}', r"'rescore' must be a JSON bool, got 1"),
+        ('{"checkpoint": "c.pt", "stuck_seconds": true}', r"'stuck_seconds' must be a JSON float, got true"),
+        ('{"checkpoint": "c.pt", "model_every": 0}', r"agent\.json: AgentConfig: model_every"),
+        ("[1, 2]", r"expected a JSON object .* got a list"),
+        ("7", r"expected a JSON object .* got a int"),
+        ("{not json", r"agent\.json: not valid JSON"),
+    ],
+)
+def test_the_agent_config_names_the_file_the_key_and_the_type(tmp_path, text: str, fragment: str) -> None:
+    conf = tmp_path / "agent.json"
+    conf.write_text(text)
+    with pytest.raises(ValueError, match=fragment):
+        read_config(str(conf))
+
+
+def test_run_step_names_the_sensor_and_takes_the_speedometers_none(tmp_path) -> None:
+    from gamead.bench2drive import agent as agent_lib
+    from gamead.bench2drive import rig
+
+    assert agent_lib._speed({"speed": None}) == 0.0 and agent_lib._speed({"speed": 3}) == 3.0
+    with pytest.raises(ValueError, match=r"input_data\['SPEED'\]: expected a finite speed, got nan"):
+        agent_lib._speed({"speed": float("nan")})
+    image = np.zeros((36, 64, 4), dtype=np.float32)
+    with pytest.raises(ValueError, match=r"uint8 BGRA image, got float32 \(36, 64, 4\)"):
+        rig.fit_images({name: image for name in CAMERA_NAMES}, 64, 36)
