@@ -47,6 +47,7 @@ from gamead.losses import compute_losses
 from gamead.model import GameAD, build_model, place_model
 from gamead.outputs import Memory
 from gamead.types import Batch, Frame
+from gamead.workers import holds_lock
 
 CONFIG_JSON = "config.json"
 LOSS_LOG = "losses.json"
@@ -146,6 +147,7 @@ def stream_batches(
 # --- the loop -----------------------------------------------------------------------------------------------------
 
 
+@holds_lock(lambda a: a["out"], "train")
 def train(
     cfg: ExperimentConfig,
     data: str | os.PathLike,

@@ -21,10 +21,13 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, TypeVar
 
 from gamead.errors import Terminated
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 WATCH_EVERY = 0.5
 """Seconds between a worker's checks that its parent is still alive."""
@@ -80,3 +83,67 @@ def _watch_parent(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(WATCH_EVERY)
     os._exit(ORPHANED_EXIT)
+
+
+@contextmanager
+def exclusive(path: str | os.PathLike, busy: str) -> Iterator[None]:
+    """Hold an exclusive advisory lock (fcntl.flock) on the file `path` for the block: a second process that asks for
+    it stops at once with RunLocked, `busy` formatted with the holder's pid (`{pid}`). The lock dies with its holder
+    (kill -9 included); the file keeps the last holder's pid and stays behind, harmless."""
+    import fcntl
+    from pathlib import Path
+
+    from gamead.errors import RunLocked
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            raise RunLocked(busy.format(pid=handle.read().strip() or "?")) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+
+
+def holds_lock(folder: Callable[[dict[str, Any]], str | os.PathLike], verb: str) -> Callable[[F], F]:
+    """Run the decorated job under `exclusive(<folder>/.<verb>.lock)`, `folder` computed from the call's bound
+    arguments: a second `gamead <verb>` on the same output folder stops at once, naming the first one's pid. Under
+    torchrun only rank 0 takes it (the ranks of one run share their folder). A job that fails before it wrote
+    anything into a folder it created removes the folder again."""
+    import functools
+    import inspect
+    from pathlib import Path
+
+    def wrap(fn: F) -> F:
+        signature = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def run(*args: Any, **kwargs: Any) -> Any:
+            bound = signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            if int(os.environ.get("RANK", "0")) != 0:
+                return fn(*args, **kwargs)
+            path = Path(folder(bound.arguments))
+            busy = f"{path}: another `gamead {verb}` (pid {{pid}}) is writing this folder; wait for it or use another"
+            lock = path / f".{verb}.lock"
+            created = not path.exists()
+            try:
+                with exclusive(lock, busy):
+                    return fn(*args, **kwargs)
+            except BaseException:
+                if created and path.is_dir() and [p.name for p in path.iterdir()] == [lock.name]:
+                    lock.unlink()  # a job refused before it wrote anything leaves no folder behind
+                    path.rmdir()
+                raise
+
+        return run  # type: ignore[return-value]
+
+    return wrap

@@ -264,3 +264,45 @@ def test_a_real_process_prints_one_line_and_no_traceback(tmp_path) -> None:
     assert run.stderr.strip().splitlines() == [
         "gamead closed-loop: error: --seed: expected a seed >= 0 (episode seeds are seed, seed + 1, ...), got -3"
     ]
+
+
+@pytest.mark.parametrize(
+    ("verb", "argv"),
+    [
+        ("train", lambda t: ["train", "--data", _store(t), "--out", str(t / "out"), "--steps", "1"]),
+        ("record", lambda t: ["record", "--family", "merge", "--scenes", "1", "--keyframes", "2", "--out",
+                              str(t / "out")]),
+    ],
+)  # fmt: skip
+def test_a_second_job_on_one_folder_stops_at_once_naming_the_first(tmp_path, capsys, verb: str, argv) -> None:
+    import os
+
+    from gamead.workers import exclusive
+
+    args = argv(tmp_path)
+    with exclusive(tmp_path / "out" / f".{verb}.lock", "held"):  # the first job, still running
+        assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"another `gamead {verb}` (pid {os.getpid()}) is writing this folder" in err, err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [f".{verb}.lock"]  # nothing else written
+
+
+def test_every_long_job_holds_its_folders_lock(tmp_path) -> None:
+    from gamead.data.bench2drive import convert_bench2drive
+    from gamead.data.nuscenes import convert_nuscenes
+    from gamead.errors import RunLocked
+    from gamead.study.camera import CameraStudyConfig, run_camera_study
+    from gamead.study.plan import StudyConfig
+    from gamead.study.runner import run_study
+    from gamead.workers import exclusive
+
+    out = tmp_path / "out"
+    jobs = {
+        "study": lambda: run_study(StudyConfig(data=str(tmp_path), out=str(out))),
+        "camera-study": lambda: run_camera_study(CameraStudyConfig(data=str(tmp_path), out=str(out))),
+        "convert-bench2drive": lambda: convert_bench2drive(tmp_path, out),
+        "convert-nuscenes": lambda: convert_nuscenes(tmp_path, "v1.0-mini", out),
+    }
+    for verb, job in jobs.items():
+        with exclusive(out / f".{verb}.lock", "held"), pytest.raises(RunLocked, match=f"another `gamead {verb}`"):
+            job()

@@ -54,7 +54,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
-from gamead.workers import worker_pool
+from gamead.workers import holds_lock, worker_pool
 
 SOURCE = "bench2drive"
 FRAME_RATE = 10.0
@@ -636,6 +636,7 @@ def _clip_complete(out: Path, clip_dir: Path, cameras: bool) -> bool:
     return all(scene_complete(out, sid) for sid in scene_ids(clip_dir.name, parts))
 
 
+@holds_lock(lambda a: a["out"], "convert-bench2drive")
 def convert_bench2drive(
     dataroot: str | os.PathLike,
     out: str | os.PathLike,

@@ -60,7 +60,7 @@ from gamead.types import (
     Frame,
     command_from_future,
 )
-from gamead.workers import worker_pool
+from gamead.workers import holds_lock, worker_pool
 
 SOURCE = "nuscenes"
 LIDAR = "LIDAR_TOP"
@@ -620,6 +620,7 @@ def split_scenes(nusc: Any, split: str | None) -> list[str]:
     return [n for n in present if n in wanted]
 
 
+@holds_lock(lambda a: a["out"], "convert-nuscenes")
 def convert_nuscenes(
     dataroot: str | os.PathLike,
     version: str,

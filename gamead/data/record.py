@@ -24,7 +24,7 @@ from pathlib import Path
 
 from gamead import io
 from gamead.data import store
-from gamead.workers import worker_pool
+from gamead.workers import holds_lock, worker_pool
 from gamead.world import expert as expert_lib
 from gamead.world.families import FAMILIES, WorldConfig, family_config
 from gamead.world.world import World
@@ -254,6 +254,7 @@ def _write_meta(out: str | os.PathLike, job: SceneJob, overrides: dict) -> None:
     store.write_dataset_meta(out, meta)
 
 
+@holds_lock(lambda a: a["out"], "record")
 def record_dataset(
     family: str,
     num_scenes: int,

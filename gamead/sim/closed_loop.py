@@ -23,21 +23,20 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import functools
 import hashlib
 import json
 import os
 import time
 import traceback
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from gamead import geometry
-from gamead.errors import RunLocked, RunMismatch
+from gamead.errors import RunMismatch
 from gamead.io import atomic_open, finite, write_json
 from gamead.metrics import closed_loop as scores
 from gamead.metrics.planning import PlanningMetricParams
@@ -50,6 +49,7 @@ from gamead.sim.planners import (
     planner_identity,
     planner_tag,
 )
+from gamead.workers import exclusive
 from gamead.world.ego import EgoFollower, ExactFollower
 from gamead.world.families import FAMILIES, family_config
 from gamead.world.labels import EgoIndex
@@ -366,29 +366,14 @@ def append_episode(path: str | os.PathLike, record: Mapping[str, Any]) -> None:
         os.fsync(handle.fileno())
 
 
-@contextlib.contextmanager
-def run_lock(path: Path) -> Iterator[None]:
-    """Hold an exclusive advisory lock (fcntl.flock) on `path` for the block; RunLocked at once if another process
-    holds it. The lock file keeps the holder's pid for the message and stays behind (harmless) afterwards."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as handle:
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "?"
-            raise RunLocked(
-                f"{path}: another process (pid {holder}) is running these episodes; wait for it, or give this one "
-                "another --out or --shard"
-            ) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+def run_lock(path: Path) -> contextlib.AbstractContextManager[None]:
+    """The run's exclusive lock (workers.exclusive): RunLocked at once, naming the holder's pid, if another process
+    runs these episodes."""
+    busy = (
+        f"{path}: another process (pid {{pid}}) is running these episodes; wait for it, or give this one another "
+        "--out or --shard"
+    )
+    return exclusive(path, busy)
 
 
 def run_files(cfg: ClosedLoopConfig) -> list[Path]:

@@ -56,6 +56,7 @@ from gamead.study.camera_planning import (
 from gamead.study.plan import require_integers, split_scenes, training_view
 from gamead.study.report import chunk_means, code_commit
 from gamead.study.runner import append_start, run_tasks
+from gamead.workers import holds_lock
 
 VAL_CURVE = "val_curve.json"
 TEST_METRICS = "test_metrics.json"
@@ -295,6 +296,7 @@ def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
 # --- the scheduler and the report -----------------------------------------------------------------------------------
 
 
+@holds_lock(lambda a: a["cfg"].root, "camera-study")
 def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool = True,
                      stop_after: float | None = None) -> dict[str, Any]:  # fmt: skip
     """Run every unfinished task; rewrite the report as tasks finish; return the report's data."""

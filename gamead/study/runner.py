@@ -15,11 +15,12 @@ from typing import Any, Protocol
 from gamead.study.plan import StudyConfig, plan, split_scenes, store_families, training_view
 from gamead.study.report import code_commit, write_report
 from gamead.study.tasks import run_task
-from gamead.workers import worker_pool
+from gamead.workers import holds_lock, worker_pool
 
 # --- the scheduler --------------------------------------------------------------------------------------------------
 
 
+@holds_lock(lambda a: a["cfg"].root, "study")
 def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_after: float | None = None) -> dict:
     """Run every unfinished task of the plan in cfg.workers processes, rewriting the report after each; returns the
     report's data. `stop_after` (seconds): start no new task after this much wall time (the running ones finish)."""
