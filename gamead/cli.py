@@ -185,7 +185,11 @@ def _run_make_bench2drive_fixture(args: argparse.Namespace) -> int:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train GameAD (or the baseline), object or camera mode, on a record store")
-    p.add_argument("--config", default="tiny-object", help="preset name or config .json (default tiny-object)")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="preset name or config .json (default tiny-object; with --resume: the checkpoint's)",
+    )
     p.add_argument("--data", required=True, help="record store directory (gamead.data.store)")
     p.add_argument("--out", required=True, help="run directory: checkpoint.pt, config.json, losses.json, tb/")
     p.add_argument("--steps", type=int, default=None, help="override train.steps")
@@ -211,7 +215,7 @@ def _run_train(args: argparse.Namespace) -> int:
     from gamead.config import get_config
     from gamead.train import train
 
-    cfg = get_config(args.config)
+    cfg = get_config(args.config or "tiny-object")
     modules = cfg.modules.baseline() if args.baseline else cfg.modules
     cfg = cfg.replace(modules=modules, **{f"modules__{m}": None for m in args.off})
     if args.stage is not None:
@@ -220,7 +224,8 @@ def _run_train(args: argparse.Namespace) -> int:
         cfg = with_stage(cfg, args.stage)
     scenes = Path(args.scenes).read_text().split() if args.scenes else None
     result = train(cfg, args.data, args.out, resume=args.resume, overwrite=args.overwrite, scenes=scenes,
-                   init=args.init, steps=args.steps, batch_size=args.batch_size, seed=args.seed)  # fmt: skip
+                   init=args.init, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
+                   config_given=bool(args.config or args.baseline or args.off or args.stage))  # fmt: skip
     last = result.losses[-1] if result.losses else {}
     print(f"trained to step {result.step}; last loss {last.get('total', float('nan')):.4f}; {result.checkpoint}")
     return 0

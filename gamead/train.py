@@ -162,6 +162,7 @@ def train(
     steps: int | None = None,
     batch_size: int | None = None,
     seed: int | None = None,
+    config_given: bool = True,
 ) -> TrainResult:
     """Train `cfg` on the store at `data` (its `scenes`, default all), writing checkpoints and logs under `out`.
 
@@ -172,14 +173,15 @@ def train(
     files and starts again. On a fresh run `steps`, `batch_size` and `seed` (when given) replace cfg's. `stop_after`
     ends the call after that many steps with a checkpoint, as an interruption would (the schedule still spans
     cfg.train.steps). `init` (camera mode, fresh runs): a stage-1 checkpoint whose perception weights start a stage-2
-    run.
+    run. A resume refuses other data than the checkpoint's (its `data` record) and, with `config_given`, a `cfg` other
+    than the checkpoint's (a caller that only names the run passes config_given=False).
     """
     from gamead.data.loader import FrameDataset, SequenceSampler
 
     dist = setup_distributed()
     out = Path(out)
     ckpt_path = out / CHECKPOINT
-    cfg, state, change = _start(cfg, out, resume, overwrite, init, (steps, batch_size, seed), dist)
+    cfg, state, change = _start(cfg, out, resume, overwrite, init, (steps, batch_size, seed), dist, config_given)
     tc = cfg.train
     torch.manual_seed(tc.seed)
     if anchors is None and state is None:
@@ -192,6 +194,8 @@ def train(
     factor = lambda s: lr_factor(s, tc.steps, tc.warmup_steps, tc.warmup_ratio, tc.min_lr_ratio)  # noqa: E731
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     dataset = FrameDataset(data, scenes=scenes, cameras=model.needs_images)
+    if state is not None:
+        check_resumed_data(state, dataset, ckpt_path)
     if state is None and cfg.mode == "camera":
         cfg = with_store_image_size(cfg, dataset[0], dist.is_main and progress)
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,
@@ -209,6 +213,52 @@ def train(
     losses = _run_steps(net, model, optimizer, scheduler, cfg, dataset, sampler, dist, out,
                         (step, epoch, position, memory), history, progress, stop_after)  # fmt: skip
     return TrainResult(losses=losses, step=losses[-1]["step"] if losses else step, checkpoint=ckpt_path)
+
+
+def data_record(dataset: Any) -> dict[str, Any]:
+    """What a checkpoint records of the data it was trained on: the store's path, its scenes and a fingerprint (the
+    sha256 of dataset.json, the scene ids and each scene's scene.json and frames file size: cheap for a store of
+    images, and different for another recording), so that a resume on another store is refused."""
+    import hashlib
+
+    root = Path(dataset.root)
+    meta = root / "dataset.json"
+    digest = hashlib.sha256(meta.read_bytes() if meta.is_file() else b"")
+    for scene in dataset.scenes:
+        info, frames = root / scene / "scene.json", root / scene / "frames.npz"
+        digest.update(scene.encode() + b"\0" + (info.read_bytes() if info.is_file() else b""))
+        digest.update(str(frames.stat().st_size if frames.is_file() else -1).encode())
+    return {"path": str(dataset.root), "scenes": len(dataset.scenes), "fingerprint": digest.hexdigest()[:16]}
+
+
+def check_resumed_data(state: dict[str, Any], dataset: Any, path: Path) -> None:
+    """Refuse a resume on other data than the checkpoint's (a checkpoint from before the record passes)."""
+    saved = state.get("data")
+    if not isinstance(saved, dict) or "fingerprint" not in saved:
+        return
+    now = data_record(dataset)
+    if now["fingerprint"] != saved["fingerprint"]:
+        raise ValueError(f"--data {now['path']} ({now['scenes']} scenes): {path} was trained on {saved['path']} "
+                         f"({saved['scenes']} scenes), another store or scene list; resume with that --data, or "
+                         "pass --overwrite to start again")  # fmt: skip
+
+
+def check_resumed_config(given: ExperimentConfig, saved: ExperimentConfig, path: Path) -> None:
+    """Refuse a resume asked with another model config than the checkpoint's (--config, --baseline, --off, --stage):
+    the checkpoint's config wins on a resume, so a different one would be silently ignored. The step count, batch
+    size and seed have their own rule (resumed_config); the image size follows the store (with_store_image_size)."""
+    ignore = {"train.steps", "train.batch_size", "train.seed", "camera.image_width", "camera.image_height"}
+    differs = [k for k in _changed_fields(given.to_dict(), saved.to_dict()) if k not in ignore]
+    if differs:
+        raise ValueError(f"--resume: {path} was trained with another config (differs in: {', '.join(differs[:6])}); "
+                         "resume without --config / --baseline / --off / --stage, or use another --out")  # fmt: skip
+
+
+def _changed_fields(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = list(dict.fromkeys([*a, *b]))
+        return [f for k in keys for f in _changed_fields(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if a == b else [prefix.rstrip(".")]
 
 
 def with_store_image_size(cfg: ExperimentConfig, frame: Frame, say: bool = False) -> ExperimentConfig:
@@ -239,6 +289,7 @@ def _start(
     init: str | os.PathLike | None,
     overrides: tuple[int | None, int | None, int | None],
     dist: Dist,
+    config_given: bool = True,
 ) -> tuple[ExperimentConfig, dict[str, Any] | None, str]:
     """Every check before any work: (the run's config, the checkpoint state to resume or None, what a resume changed).
 
@@ -250,6 +301,8 @@ def _start(
     state = load_checkpoint(ckpt_path, RESUME_KEYS) if resume and ckpt_path.is_file() else None
     change = ""
     if state is not None:
+        if config_given:
+            check_resumed_config(cfg, checkpoint_config(state, ckpt_path), ckpt_path)
         cfg, change = resumed_config(state, ckpt_path, *overrides)
         if change and dist.is_main:
             print(f"resume: {change}", flush=True)
@@ -412,6 +465,7 @@ def _run_steps(
 
     tc = cfg.train
     step, epoch, position, memory = start
+    data = data_record(dataset)
     writer = _writer(out) if dist.is_main else None
     bar = tqdm(total=tc.steps, initial=step, disable=not (progress and dist.is_main), desc="train", unit="step")
     batches = stream_batches(dataset, sampler, epoch, position, tc.num_workers)
@@ -433,8 +487,8 @@ def _run_steps(
                     writer.add_scalar(f"train/{key}", value, step)
         if dist.is_main and (step % tc.checkpoint_every == 0 or step == end):
             write_json(history, out / LOSS_LOG)  # first: a resume cuts the log back to the checkpoint's step
-            save_torch(checkpoint_state(model, optimizer, scheduler, step, epoch, position, memory, cfg),
-                       out / CHECKPOINT)  # fmt: skip
+            state = checkpoint_state(model, optimizer, scheduler, step, epoch, position, memory, cfg)
+            save_torch({**state, "data": data}, out / CHECKPOINT)
     bar.close()
     if writer is not None:
         writer.close()

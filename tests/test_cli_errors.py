@@ -75,6 +75,14 @@ def _trained(tmp: Path, *extra: str) -> list[str]:
     return [*_train_argv(tmp), *extra]
 
 
+def _resumed_elsewhere(tmp: Path) -> list[str]:
+    from gamead.testing.fakes import random_store
+
+    argv = _trained(tmp, "--resume", "--steps", "3")
+    other = random_store(tmp / "other", 3, num_frames=6, max_agents=4, max_map=3, seed=5)
+    return [*argv[:2], other, *argv[3:]]
+
+
 def _results(tmp: Path, name: str = "r.npz", **replace: np.ndarray) -> str:
     """A valid planning results file (2 samples driving straight, one far box) with arrays replaced."""
     pred = np.repeat(np.stack([np.arange(1.0, 7.0), np.zeros(6)], -1)[None], 2, 0)  # (S, T, 2)
@@ -157,6 +165,12 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
      r"--steps 1: .*checkpoint\.pt is already at step 2"),
     ("train resume with another batch size", lambda t: _trained(t, "--resume", "--batch-size", "3"), 2,
      r"--batch-size 3: .*checkpoint\.pt was trained with train\.batch_size 2"),
+    ("train resume with --baseline", lambda t: _trained(t, "--resume", "--steps", "3", "--baseline"), 2,
+     r"--resume: .*checkpoint\.pt was trained with another config \(differs in: modules\.spa"),
+    ("train resume with another --config", lambda t: _trained(t, "--resume", "--steps", "3", "--config",
+                                                              "small-object"), 2, r"differs in: name"),
+    ("train resume on another store", lambda t: _resumed_elsewhere(t), 2,
+     r"--data .*other \(3 scenes\): .*checkpoint\.pt was trained on .*data \(3 scenes\), another store"),
     ("train resume and overwrite", lambda t: _train_argv(t, "--resume", "--overwrite"), 2,
      r"--resume and --overwrite: pick one"),
     ("train zero steps", lambda t: _train_argv(t, "--steps", "0"), 2,
