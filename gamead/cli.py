@@ -646,6 +646,7 @@ def _run_camera_study(args: argparse.Namespace) -> int:
     camera.check_camera_store(cfg.data)
     camera.camera_variant_config(cfg, camera.REFERENCE, cfg.seeds[0])  # a non-camera preset fails before any work
     if args.report_only:
+        camera.check_camera_models(cfg)
         camera.write_camera_report(cfg, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after

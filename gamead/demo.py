@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from gamead.io import write_json
+from gamead.io import tree_differences, write_json
 
 VARIANTS: tuple[str, ...] = ("GameAD", "SparseDrive")
 
@@ -175,23 +175,10 @@ def check_runs(runs: Path, cfg: DemoConfig) -> None:
             raise ValueError(f"--steps {cfg.steps}: {path} is already trained to step {reached}; pass --steps >= "
                              f"{reached} to reuse or extend it, or --retrain to train again")  # fmt: skip
         trained = checkpoint_config(state, path).replace(train__steps=cfg.steps)
-        differs = _differences(trained.to_dict(), variant_config(name, cfg).to_dict())
+        differs = tree_differences(trained.to_dict(), variant_config(name, cfg).to_dict())
         if differs:
             raise ValueError(f"{path}: trained with another config than preset {cfg.preset!r} and seed {cfg.seed} "
                              f"give (differs in {differs}); pass --retrain to train again")  # fmt: skip
-
-
-def _differences(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """Dotted names of the fields whose values differ between two nested config dicts."""
-    keys = sorted(set(a) | set(b))
-    out = []
-    for key in keys:
-        x, y = a.get(key), b.get(key)
-        if isinstance(x, Mapping) and isinstance(y, Mapping):
-            out += _differences(x, y, f"{prefix}{key}.")
-        elif json.dumps(x) != json.dumps(y):
-            out.append(f"{prefix}{key}")
-    return out
 
 
 def trained_runs(checkpoints: Mapping[str, Path]) -> dict[str, dict[str, Any]]:

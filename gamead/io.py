@@ -12,7 +12,7 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -78,3 +78,15 @@ def finite(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return finite(obj.item())
     return obj
+
+
+def tree_differences(old: Any, new: Any, prefix: str = "", root: str = "value") -> list[str]:
+    """Dotted names of the fields where two nested JSON-like trees differ (`planner.sha256`, `modules.spa`), keys in
+    sorted order; leaves compare as strict JSON (a tuple equals its list); `root` names a difference at the top."""
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        out = []
+        for key in sorted(set(old) | set(new)):
+            out += tree_differences(old.get(key), new.get(key), f"{prefix}{key}.", root)
+        return out
+    same = json.dumps(finite(old), sort_keys=True) == json.dumps(finite(new), sort_keys=True)
+    return [] if same else [prefix.rstrip(".") or root]

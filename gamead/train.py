@@ -42,7 +42,7 @@ from gamead.checkpoint import (
 )
 from gamead.config import ExperimentConfig, TrainConfig
 from gamead.device import autocast, compile_model
-from gamead.io import save_torch, write_json
+from gamead.io import save_torch, tree_differences, write_json
 from gamead.losses import compute_losses
 from gamead.model import GameAD, build_model, place_model
 from gamead.outputs import Memory
@@ -248,17 +248,10 @@ def check_resumed_config(given: ExperimentConfig, saved: ExperimentConfig, path:
     the checkpoint's config wins on a resume, so a different one would be silently ignored. The step count, batch
     size and seed have their own rule (resumed_config); the image size follows the store (with_store_image_size)."""
     ignore = {"train.steps", "train.batch_size", "train.seed", "camera.image_width", "camera.image_height"}
-    differs = [k for k in _changed_fields(given.to_dict(), saved.to_dict()) if k not in ignore]
+    differs = [k for k in tree_differences(saved.to_dict(), given.to_dict()) if k not in ignore]
     if differs:
         raise ValueError(f"--resume: {path} was trained with another config (differs in: {', '.join(differs[:6])}); "
                          "resume without --config / --baseline / --off / --stage, or use another --out")  # fmt: skip
-
-
-def _changed_fields(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        keys = list(dict.fromkeys([*a, *b]))
-        return [f for k in keys for f in _changed_fields(a.get(k), b.get(k), f"{prefix}{k}.")]
-    return [] if a == b else [prefix.rstrip(".")]
 
 
 def with_store_image_size(cfg: ExperimentConfig, frame: Frame, say: bool = False) -> ExperimentConfig:

@@ -130,3 +130,24 @@ def test_a_store_without_cameras_is_refused(tmp_path, capsys) -> None:
         check_camera_store(str(tmp_path))
     assert main(["camera-study", "--data", str(tmp_path), "--out", str(tmp_path / "runs")]) == 2
     assert "--cameras --resolution W H" in capsys.readouterr().err
+
+
+def test_a_rerun_with_other_options_over_trained_models_is_refused(tmp_path, capsys) -> None:
+    from gamead.errors import RunMismatch
+    from gamead.study.camera import check_camera_models
+    from gamead.study.camera_base import camera_run_dir
+
+    (tmp_path / "dataset.json").write_text(json.dumps({"cameras": True, "resolution": [176, 64]}))
+    first = CameraStudyConfig(data=str(tmp_path), out=str(tmp_path / "runs"), steps=7, variants=("rta_off",))
+    run = camera_run_dir(first, "rta_off", 0)
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(camera_variant_config(first, "rta_off", 0).to_json())
+    check_camera_models(first)  # the same options: the models are this study's
+    for changes, field in (({"steps": 9}, "train.steps"), ({"batch_size": 4}, "train.batch_size"),
+                           ({"preset": "small-camera"}, "camera.")):  # fmt: skip
+        with pytest.raises(RunMismatch, match=rf"rta_off-seed0 was trained with another config .*{field}"):
+            check_camera_models(dataclasses.replace(first, **changes))
+    args = ["camera-study", "--data", str(tmp_path), "--out", str(tmp_path / "runs"), "--steps", "9",
+            "--variants", "rta_off", "--seeds", "0", "--results", str(tmp_path / "res"), "--report-only"]  # fmt: skip
+    assert main(args) == 2
+    assert "differs in: train.steps" in capsys.readouterr().err and not (tmp_path / "res").exists()

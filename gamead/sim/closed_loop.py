@@ -37,7 +37,7 @@ import numpy as np
 
 from gamead import geometry
 from gamead.errors import RunMismatch
-from gamead.io import atomic_open, finite, write_json
+from gamead.io import atomic_open, finite, tree_differences, write_json
 from gamead.metrics import closed_loop as scores
 from gamead.metrics.planning import PlanningMetricParams
 from gamead.sim import controller as ctl
@@ -326,14 +326,9 @@ def run_key(identity: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def identity_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+def identity_differences(old: Any, new: Any) -> list[str]:
     """Dotted names of the fields where two identities differ (`planner.sha256`, `world.episode_keyframes`)."""
-    if isinstance(old, Mapping) and isinstance(new, Mapping):
-        out = []
-        for key in sorted(set(old) | set(new)):
-            out += identity_differences(old.get(key), new.get(key), f"{prefix}{key}.")
-        return out
-    return [] if old == new else [prefix.rstrip(".") or "identity"]
+    return tree_differences(old, new, root="identity")
 
 
 def read_episodes(path: str | os.PathLike, repair: bool = True) -> list[dict[str, Any]]:

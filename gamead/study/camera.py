@@ -49,6 +49,7 @@ from gamead.study.camera_base import (
 from gamead.study.camera_planning import (
     PLANNERS,
     gather_planning,
+    planner_config,
     planning_markdown,
     run_planning_task,
     stage1_of,
@@ -197,6 +198,28 @@ def camera_variant_config(cfg: CameraStudyConfig, variant: str, seed: int):
     return base.replace(**dict(CAMERA_VARIANTS[variant]))
 
 
+def check_camera_models(cfg: CameraStudyConfig) -> None:
+    """Refuse an --out whose models were trained with another config than this study's options make (another
+    --preset, --steps, --batch-size, --data resolution, variant or stage-2 setting): their numbers would be reported
+    under the new options. RunMismatch names the model and the fields that differ."""
+    from gamead.config import ExperimentConfig, migrate_config
+    from gamead.errors import RunMismatch
+    from gamead.io import tree_differences
+
+    expected = {camera_run_dir(cfg, v, s): camera_variant_config(cfg, v, s) for v in cfg.variants for s in cfg.seeds}
+    if cfg.plan_steps:
+        expected |= {camera_run_dir(cfg, p, s): planner_config(cfg, p, s) for p in PLANNERS for s in cfg.seeds}
+    for run, config in expected.items():
+        saved = read_json(run / "config.json")
+        if saved is None:
+            continue
+        differs = tree_differences(ExperimentConfig.from_dict(migrate_config(saved)).to_dict(), config.to_dict())
+        if differs:
+            raise RunMismatch(f"--out {cfg.root}: {run.name} was trained with another config than these options make "
+                              f"(differs in: {', '.join(differs[:6])}); its numbers would be reported under them. "
+                              "Use another --out, or the options it was run with")  # fmt: skip
+
+
 def check_camera_store(data: str) -> None:
     """The store must hold rendered cameras (dataset.json's `cameras`)."""
     meta_path = Path(data) / "dataset.json"
@@ -301,6 +324,7 @@ def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool =
                      stop_after: float | None = None) -> dict[str, Any]:  # fmt: skip
     """Run every unfinished task; rewrite the report as tasks finish; return the report's data."""
     check_camera_store(cfg.data)
+    check_camera_models(cfg)
     splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     append_start(cfg.root, command)
