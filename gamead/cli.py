@@ -583,6 +583,7 @@ def _run_study(args: argparse.Namespace) -> int:
     splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
     families = list(cfg.families or study.store_families(splits["train"]))
     if args.report_only:
+        study.check_study_models(cfg)
         study.write_report(cfg, families, command)
     else:
         stop = None if args.stop_after is None else 60.0 * args.stop_after

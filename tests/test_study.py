@@ -3,6 +3,7 @@ rerun finds finished."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -253,3 +254,30 @@ def test_discordant_seeds_alternate_families_and_who_collided(tmp_path) -> None:
                       {"family": "intersection", "seed": s0 + 3, "collided": BASELINE}]  # fmt: skip
     assert len(study.discordant_seeds(cfg, ["intersection", "city"], 2)) == 2
     assert study.discordant_seeds(cfg, ["merge"], 3) == []
+
+
+def test_a_rerun_with_other_options_over_trained_models_is_refused(tmp_path) -> None:
+    from gamead.errors import RunMismatch
+    from gamead.study import check_study_models, run_dir, variant_config
+
+    first = StudyConfig(data=str(tmp_path), out=str(tmp_path / "runs"), preset="tiny-object", steps=5, batch_size=2)
+    run = run_dir(first, BASELINE, 0)
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(variant_config("tiny-object", BASELINE, 0, 5, 2).to_json())
+    check_study_models(first)
+    for changes, field in (({"preset": "small-object"}, "name"), ({"steps": 6}, "train.steps"),
+                           ({"batch_size": 4}, "train.batch_size")):  # fmt: skip
+        with pytest.raises(RunMismatch, match=rf"baseline-seed0 was trained with another config .*{field}"):
+            check_study_models(dataclasses.replace(first, **changes))
+
+
+def test_a_training_view_of_another_store_is_refused(tmp_path) -> None:
+    from gamead.study import training_view
+    from gamead.testing.fakes import random_store
+
+    random_store(tmp_path / "a", 2, num_frames=3)
+    random_store(tmp_path / "b", 2, num_frames=3)
+    view = training_view(tmp_path / "a", ["s0", "s1"], tmp_path / "out" / "train_store")
+    assert training_view(tmp_path / "a", ["s0", "s1"], view) == view  # the same store again: reused
+    with pytest.raises(ValueError, match=r"scene s0 links to .*/a/s0, not to --data .*/b"):
+        training_view(tmp_path / "b", ["s0", "s1"], view)

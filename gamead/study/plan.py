@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 from collections.abc import Iterable, Sequence
@@ -216,6 +217,9 @@ def training_view(data: str | os.PathLike, scenes: Sequence[str], view: Path) ->
                              "this run directory belongs to another split (use another --out)")  # fmt: skip
     for scene in scenes:
         link = view / scene
+        if link.is_symlink() and Path(os.readlink(link)).resolve() != (src / scene).resolve():
+            raise ValueError(f"{view}: scene {scene} links to {os.readlink(link)}, not to --data {data}; this run "
+                             "directory was made from another store (use another --out)")  # fmt: skip
         if not link.exists():
             os.symlink(src / scene, link, target_is_directory=True)
     anchors = view / "anchors.npz"
@@ -249,6 +253,27 @@ class Task:
     def needs(self) -> str | None:
         """The train task's name this task waits for."""
         return None if self.kind == "train" else Task("train", self.variant, self.seed).name
+
+
+def check_study_models(cfg: StudyConfig) -> None:
+    """Refuse an --out whose trained models (models/<variant>-seed<s>/config.json) were trained with another config
+    than this study's options make (another --preset, --steps, --batch-size): their numbers would be reported under
+    the new options. RunMismatch names the model and the fields that differ."""
+    from gamead.config import ExperimentConfig, migrate_config
+    from gamead.errors import RunMismatch
+    from gamead.io import tree_differences
+
+    for path in sorted((cfg.root / "models").glob("*-seed*/config.json")):
+        variant, _, seed = path.parent.name.rpartition("-seed")
+        if variant not in VARIANTS or not seed.isdigit():
+            continue
+        saved = ExperimentConfig.from_dict(migrate_config(json.loads(path.read_text())))
+        wanted = variant_config(cfg.preset, variant, int(seed), cfg.steps, cfg.batch_size)
+        differs = tree_differences(saved.to_dict(), wanted.to_dict())
+        if differs:
+            raise RunMismatch(f"--out {cfg.root}: {path.parent.name} was trained with another config than these "
+                              f"options make (differs in: {', '.join(differs[:6])}); its numbers would be reported "
+                              "under them. Use another --out, or the options it was run with")  # fmt: skip
 
 
 def run_dir(cfg: StudyConfig, variant: str, seed: int) -> Path:
