@@ -271,11 +271,31 @@ def read_annotation(path: Path) -> dict:
         raise Bench2DriveError(f"{path}: not a readable gzip JSON annotation ({type(err).__name__}: {err})") from err
     if not isinstance(anno, dict):
         raise Bench2DriveError(f"{path}: expected a JSON object, got {type(anno).__name__}")
+    bad = _non_finite(anno)
+    if bad is not None:  # Python's JSON reads Infinity and NaN; the store would hold 1.8e308 or NaN
+        raise Bench2DriveError(f"{path}: {bad[0]} is {bad[1]}, expected a finite number")
     try:
         _check_annotation(anno)
     except (KeyError, TypeError, IndexError, ValueError) as err:
         raise Bench2DriveError(f"{path}: {err}") from err
     return anno
+
+
+def _non_finite(node: Any, where: str = "") -> tuple[str, float] | None:
+    """(field path, value) of the first infinite or NaN number in a parsed annotation, None when every one is finite."""
+    if isinstance(node, float) and not math.isfinite(node):
+        return where or "the annotation", node
+    if isinstance(node, dict):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in node.items())
+    elif isinstance(node, list):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(node))
+    else:
+        return None
+    for name, value in items:
+        found = _non_finite(value, name)
+        if found is not None:
+            return found
+    return None
 
 
 def _check_annotation(anno: dict) -> None:

@@ -181,3 +181,15 @@ def test_cli_exit_codes(converted, tmp_path, capsys):
 def test_make_fixture_cli(tmp_path):
     assert cli.main(["make-bench2drive-fixture", "--out", str(tmp_path / "d"), "--no-faults"]) == 0
     assert sorted(b2d.find_clips(tmp_path / "d")) == sorted([fx.STRAIGHT_CLIP, fx.TURN_CLIP])
+
+
+@pytest.mark.parametrize("token", ["Infinity", "-Infinity", "NaN"])
+def test_a_non_finite_number_is_refused_naming_file_and_field(tmp_path, token: str) -> None:
+    anno = {"speed": 1.0, "bounding_boxes": [{"class": "ego_vehicle", "id": 0, "location": [0, 0, 0],
+                                              "rotation": [0, 0, 0], "speed": "SPEED"}],
+            "sensors": {"LIDAR_TOP": {"location": [0, 0, 1.8]}}, "command_near": 4}  # fmt: skip
+    path = tmp_path / "00000.json.gz"
+    with gzip.open(path, "wt", encoding="utf-8") as handle:
+        handle.write(json.dumps(anno).replace('"SPEED"', token))
+    with pytest.raises(b2d.Bench2DriveError, match=r"00000\.json\.gz: bounding_boxes\[0\]\.speed is .*expected a finite"):
+        b2d.read_annotation(path)
