@@ -690,15 +690,17 @@ def build_parser() -> argparse.ArgumentParser:
 # --- the error boundary -------------------------------------------------------------------------------------------
 
 # Output arguments per verb: (attribute, flag as the user typed it). Directories must not be files, files not folders.
-_OUTPUT_DIRS = {
-    "train": ("out", "--out"), "eval": ("out", "--out"), "record": ("out", "--out"), "demo": ("out", "--out"),
-    "closed-loop": ("out", "--out"), "convert-nuscenes": ("out", "--out"),
-    "eval-nuscenes-detection": ("out", "--out"), "make-nuscenes-fixture": ("out", "OUT"),
-    "convert-bench2drive": ("out", "--out"), "make-bench2drive-fixture": ("out", "--out"),
-    "study": ("out", "--out"), "camera-study": ("out", "--out"),
+_OUTPUT_DIRS: dict[str, tuple[tuple[str, str], ...]] = {
+    "train": (("out", "--out"),), "eval": (("out", "--out"),), "record": (("out", "--out"),),
+    "demo": (("out", "--out"),), "closed-loop": (("out", "--out"),), "convert-nuscenes": (("out", "--out"),),
+    "eval-nuscenes-detection": (("out", "--out"),), "make-nuscenes-fixture": (("out", "OUT"),),
+    "convert-bench2drive": (("out", "--out"),), "make-bench2drive-fixture": (("out", "--out"),),
+    "study": (("out", "--out"), ("results", "--results")), "camera-study": (("out", "--out"), ("results", "--results")),
 }  # fmt: skip
-_OUTPUT_FILES = {"eval-planning": ("json_out", "--json"), "anchors": ("out", "--out"), "export": ("out", "--out"),
-                 "bench2drive-scores": ("json_out", "--json")}  # fmt: skip
+_OUTPUT_FILES: dict[str, tuple[tuple[str, str], ...]] = {
+    "eval-planning": (("json_out", "--json"),), "anchors": (("out", "--out"),), "export": (("out", "--out"),),
+    "bench2drive-scores": (("json_out", "--json"),), "replay": (("out", "--out"),),
+}  # fmt: skip
 
 # What an interrupted verb leaves behind, and how to go on (Ctrl-C or SIGTERM).
 _KEPT = {
@@ -715,16 +717,24 @@ _NOTHING_KEPT = "no output was written (outputs are written atomically, at the e
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
-    """An output directory that is a file, or an output file that is a directory, is an error before any work."""
+    """An output directory that is a file, an output file that is a directory, or an output whose folder is a file,
+    is an error before any work, naming the flag."""
     from pathlib import Path
 
-    attr, flag = _OUTPUT_DIRS.get(args.verb, (None, None))
-    if attr and getattr(args, attr, None) and Path(getattr(args, attr)).exists():
-        if not Path(getattr(args, attr)).is_dir():
-            raise ValueError(f"{flag} {getattr(args, attr)}: expected a directory (or a new path), found a file")
-    attr, flag = _OUTPUT_FILES.get(args.verb, (None, None))
-    if attr and getattr(args, attr, None) and Path(getattr(args, attr)).is_dir():
-        raise ValueError(f"{flag} {getattr(args, attr)}: expected a file path, found a directory")
+    wanted = [(a, f, "dir") for a, f in _OUTPUT_DIRS.get(args.verb, ())]
+    wanted += [(a, f, "file") for a, f in _OUTPUT_FILES.get(args.verb, ())]
+    for attr, flag, kind in wanted:
+        value = getattr(args, attr, None)
+        if not value:
+            continue
+        path = Path(value)
+        if kind == "dir" and path.exists() and not path.is_dir():
+            raise ValueError(f"{flag} {value}: expected a directory (or a new path), found a file")
+        if kind == "file" and path.is_dir():
+            raise ValueError(f"{flag} {value}: expected a file path, found a directory")
+        blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+        if blocking is not None:
+            raise ValueError(f"{flag} {value}: its folder {blocking} is a file")
 
 
 def _describe(err: BaseException) -> str:
