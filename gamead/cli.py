@@ -530,6 +530,17 @@ def _add_study_common(p: argparse.ArgumentParser, d: Any, data: str, out: str, r
     p.add_argument("--val-per-family", type=int, default=d.val_per_family)
 
 
+def _stop_after(minutes: float | None) -> float | None:
+    """--stop-after in seconds; a negative or non-finite value is refused (it would start nothing and say nothing)."""
+    import math
+
+    if minutes is None:
+        return None
+    if not math.isfinite(minutes) or minutes < 0:
+        raise ValueError(f"--stop-after {minutes}: expected minutes >= 0 (0 starts no task)")
+    return 60.0 * minutes
+
+
 def _raise_failed(verb: str, report: dict) -> None:
     """A study that finished with failed tasks exits 3, naming the first three."""
     if report.get("failed"):
@@ -570,6 +581,7 @@ def _run_study(args: argparse.Namespace) -> int:
 
     from gamead import study
 
+    stop = _stop_after(args.stop_after)
     cfg = study.StudyConfig(
         data=args.data, out=args.out, results=args.results, preset=args.preset, steps=args.steps, chunk=args.chunk,
         batch_size=args.batch_size, train_per_family=args.train_per_family, val_per_family=args.val_per_family,
@@ -586,7 +598,6 @@ def _run_study(args: argparse.Namespace) -> int:
         study.check_study_models(cfg)
         study.write_report(cfg, families, command)
     else:
-        stop = None if args.stop_after is None else 60.0 * args.stop_after
         _raise_failed("study", study.run_study(cfg, command, stop_after=stop))
     if args.replays > 0:
         study.make_replays(cfg, families, args.replays)
@@ -635,6 +646,7 @@ def _run_camera_study(args: argparse.Namespace) -> int:
 
     from gamead.study import camera
 
+    stop = _stop_after(args.stop_after)
     cfg = camera.CameraStudyConfig(
         data=args.data, out=args.out, results=args.results, preset=args.preset, steps=args.steps, chunk=args.chunk,
         batch_size=args.batch_size, train_per_family=args.train_per_family, val_per_family=args.val_per_family,
@@ -650,7 +662,6 @@ def _run_camera_study(args: argparse.Namespace) -> int:
         camera.check_camera_models(cfg)
         camera.write_camera_report(cfg, command)
     else:
-        stop = None if args.stop_after is None else 60.0 * args.stop_after
         _raise_failed("camera-study", camera.run_camera_study(cfg, command, stop_after=stop))
     print(f"wrote {cfg.results}/camera_study.md and camera_study.json")
     return 0

@@ -236,6 +236,14 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
     ("replay --out in an unwritable place", lambda t: ["replay", "--planner", "cv", "--planner", "idm", "--family",
                                                        "merge", "--episode-keyframes", "2", "--out", "/proc/r.gif"],
      2, r"^gamead replay: error: /proc/r\.gif: cannot write it there"),
+    # --- study settings refused before any training ---
+    ("study --episode-keyframes 0", lambda t: ["study", "--data", str(t), "--out", str(t / "o"),
+                                               "--episode-keyframes", "0"], 2,
+     r"study\.episode_keyframes \(--episode-keyframes\): expected an integer >= 1, got 0"),
+    ("study --stop-after -1", lambda t: ["study", "--data", str(t), "--out", str(t / "o"), "--stop-after", "-1"], 2,
+     r"--stop-after -1\.0: expected minutes >= 0"),
+    ("camera-study --stop-after nan", lambda t: ["camera-study", "--data", str(t), "--out", str(t / "o"),
+                                                 "--stop-after", "nan"], 2, r"--stop-after nan: expected minutes"),
     # --- a pickled checkpoint: one line, no advice to load it unsafely ---
     ("closed-loop pickled checkpoint", lambda t: [*CL, "--planner", _pickled(t), "--out", str(t / "o")], 2,
      r"pickled\.pt: not a readable gamead checkpoint \(it holds pickled Python objects; [^\n]*\)$"),

@@ -129,6 +129,8 @@ class StudyConfig:
                                          "workers"), minimum=1)  # fmt: skip
         require_integers(self, "study", ("main_episodes", "other_episodes", "norescore_episodes", "val_episodes",
                                          "test_seed", "val_seed"), minimum=0)  # fmt: skip
+        if self.episode_keyframes is not None:  # refused here, not after both models have trained
+            require_integers(self, "study", ("episode_keyframes",), minimum=1)
         unknown = [v for v in self.variants if v not in VARIANTS]
         if unknown:
             raise ValueError(f"--variants: unknown {unknown}; expected some of {sorted(VARIANTS)}")
