@@ -196,6 +196,10 @@ def train(
     dataset = FrameDataset(data, scenes=scenes, cameras=model.needs_images)
     if state is not None:
         check_resumed_data(state, dataset, ckpt_path)
+    if cfg.mode == "camera" and len(dataset) and dataset[0].cameras is None:
+        raise ValueError(f"--data {data}: its frames have no camera images, which the camera config {cfg.name!r} "
+                         "reads; record the store with `gamead record --cameras` (or convert it with cameras), or "
+                         "train an object-mode config")  # fmt: skip
     if state is None and cfg.mode == "camera":
         cfg = with_store_image_size(cfg, dataset[0], dist.is_main and progress)
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,

@@ -236,6 +236,10 @@ CASES: list[tuple[str, Callable[[Path], list[str]], int, str]] = [
     ("replay --out in an unwritable place", lambda t: ["replay", "--planner", "cv", "--planner", "idm", "--family",
                                                        "merge", "--episode-keyframes", "2", "--out", "/proc/r.gif"],
      2, r"^gamead replay: error: /proc/r\.gif: cannot write it there"),
+    # --- camera training on a store without images: one line, nothing left behind (the test checks "new") ---
+    ("train camera config on an object store",
+     lambda t: ["train", "--config", "tiny-camera", "--data", _store(t), "--out", str(t / "new"), "--steps", "1"], 2,
+     r"--data .*: its frames have no camera images, which the camera config 'tiny-camera' reads; record"),
     # --- study settings refused before any training ---
     ("study --episode-keyframes 0", lambda t: ["study", "--data", str(t), "--out", str(t / "o"),
                                                "--episode-keyframes", "0"], 2,
