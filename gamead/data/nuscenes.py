@@ -331,7 +331,9 @@ def resize_crop(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int])
     scale = out_w / w
     resized_h = round(h * scale)
     if resized_h < out_h:
-        raise ValueError(f"image_size: {size} needs images at least {out_h / scale:.0f} px high, got {w} x {h}")
+        raise ValueError(f"--image-size {out_w} {out_h} (width height): a {w} x {h} (width x height) camera image "
+                         f"resized to width {out_w} has {resized_h} rows, fewer than the {out_h} asked for; ask for at "
+                         f"most {resized_h} rows at this width")  # fmt: skip
     resized = cv2.resize(image, (out_w, resized_h), interpolation=cv2.INTER_AREA)
     top = resized_h - out_h
     k = np.asarray(intrinsic, dtype=np.float64).copy()

@@ -328,7 +328,7 @@ def test_resize_crop_intrinsics_hand_computed():
     np.testing.assert_allclose(k2, [[1266 * 0.44, 0, 816 * 0.44], [0, 1266 * 0.44, 491 * 0.44 - 140], [0, 0, 1]])
     ys, xs = np.nonzero(out[..., 0] > 128)
     assert xs.mean() == pytest.approx(1005 * 0.44, abs=1.0) and ys.mean() == pytest.approx(605 * 0.44 - 140, abs=1.0)
-    with pytest.raises(ValueError, match="image_size"):
+    with pytest.raises(ValueError, match="--image-size 704 500"):
         nu.resize_crop(image, k, (704, 500))
 
 
@@ -443,3 +443,17 @@ def test_fixture_scene_table_builds_the_scripted_scenes():
     truck = next(a for a in straight.agents if a.name == "truck")
     assert truck.pose(3.0) == pytest.approx((130.0, 159.5, math.pi))
     assert straight.ego(0.0) == pytest.approx((110.0, fx.lane_y(1, 0), 0.0))
+
+
+def test_an_image_too_short_for_the_size_says_what_it_has_and_what_fits() -> None:
+    import numpy as np
+
+    from gamead.data.nuscenes import resize_crop
+
+    image, k = np.zeros((90, 160, 3), dtype=np.uint8), np.eye(3)
+    with pytest.raises(ValueError, match=r"--image-size 160 160 \(width height\): a 160 x 90 \(width x height\) camera "
+                                         r"image resized to width 160 has 90 rows, fewer than the 160 asked for; ask "
+                                         r"for at most 90 rows"):
+        resize_crop(image, k, (160, 160))
+    out, _ = resize_crop(image, k, (160, 90))
+    assert out.shape == (90, 160, 3)
