@@ -20,6 +20,7 @@ naming the file; the other clips convert.
 from __future__ import annotations
 
 import dataclasses
+import glob
 import gzip
 import json
 import math
@@ -239,6 +240,10 @@ def clip_parts(clip_dir: Path, cameras: bool = True) -> list[list[int]]:
     ticks = sorted(int(m.group(1)) for p in (clip_dir / "anno").iterdir() if (m := ANNO_NAME.match(p.name)))
     if not ticks:
         raise Bench2DriveError(f"{clip_dir / 'anno'}: no annotation files (<tick:05d>.json.gz)")
+    missing = [f for f in CAMERA_FOLDERS.values() if cameras and not (clip_dir / "camera" / f).is_dir()]
+    if missing:  # not "every keyframe absent", which would convert nothing and say nothing
+        raise Bench2DriveError(f"{clip_dir / 'camera'}: camera folders {missing} missing (expected one per camera: "
+                               f"{list(CAMERA_FOLDERS.values())})")  # fmt: skip
     parts: list[list[int]] = []
     current: list[int] = []
     for tick in range(ticks[0], ticks[-1] + 1, KEYFRAME_STRIDE):
@@ -641,9 +646,27 @@ def _convert_clip(clip: str) -> tuple[str, list[str], str | None]:
         for sid, ticks, frames in zip(ids, parts, converted, strict=True):
             generation = {"clip": clip, "ticks": list(ticks), "town": town}
             write_scene(job.out, sid, frames, generation=generation)
+        _remove_other_parts(job.out, clip, ids)
     except (ValueError, OSError, EOFError) as err:
         return clip, [], str(err).replace("\n", " ")
     return clip, ids, None
+
+
+def _remove_other_parts(out: Path, clip: str, ids: Sequence[str]) -> None:
+    """Remove the scenes an earlier conversion made of `clip` that this one did not (a clip split into .p0 / .p1 at a
+    missing frame, converted whole once the frame is back, or the other way round): a clip's scenes are replaced as
+    one, so the store never holds the same keyframes twice."""
+    import shutil
+
+    for path in [out / clip, *out.glob(f"{glob.escape(clip)}.p*")]:
+        if path.name in ids or not path.is_dir():
+            continue
+        try:
+            made_of = json.loads((path / "scene.json").read_text()).get("generation", {}).get("clip")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            continue
+        if made_of == clip:
+            shutil.rmtree(path)
 
 
 def _clip_complete(out: Path, clip_dir: Path, cameras: bool) -> bool:

@@ -193,3 +193,36 @@ def test_a_non_finite_number_is_refused_naming_file_and_field(tmp_path, token: s
         handle.write(json.dumps(anno).replace('"SPEED"', token))
     with pytest.raises(b2d.Bench2DriveError, match=r"00000\.json\.gz: bounding_boxes\[0\]\.speed is .*expected a finite"):
         b2d.read_annotation(path)
+
+
+def test_a_clip_whose_frame_comes_back_replaces_its_parts(tmp_path):
+    import shutil
+
+    info = fx.make_bench2drive_fixture(tmp_path / "data")
+    out = tmp_path / "store"
+    cfg = b2d.ConvertConfig(image_size=SIZE)
+    b2d.convert_bench2drive(info.root, out, cfg, clips=[fx.MISSING_CLIP], progress=False)
+    assert [s for s in list_scenes(out)] == [f"{fx.MISSING_CLIP}.p0", f"{fx.MISSING_CLIP}.p1"]
+    clip = info.root / fx.MISSING_CLIP  # the frame comes back: copied from its neighbour
+    shutil.copy(clip / "anno" / f"{fx.MISSING_TICK - 5:05d}.json.gz", clip / "anno" / f"{fx.MISSING_TICK:05d}.json.gz")
+    for folder in b2d.CAMERA_FOLDERS.values():
+        shutil.copy(clip / "camera" / folder / f"{fx.MISSING_TICK - 5:05d}.jpg",
+                    clip / "camera" / folder / f"{fx.MISSING_TICK:05d}.jpg")  # fmt: skip
+    again = b2d.convert_bench2drive(info.root, out, cfg, clips=[fx.MISSING_CLIP], progress=False)
+    assert again.converted == {fx.MISSING_CLIP: [fx.MISSING_CLIP]}
+    assert list_scenes(out) == [fx.MISSING_CLIP]  # the parts are gone: no keyframe is stored twice
+
+
+def test_a_clip_without_a_camera_folder_fails_alone(tmp_path, capsys):
+    import shutil
+
+    info = fx.make_bench2drive_fixture(tmp_path / "data")
+    folder = next(iter(b2d.CAMERA_FOLDERS.values()))
+    shutil.rmtree(info.root / fx.TURN_CLIP / "camera" / folder)
+    out = tmp_path / "store"
+    result = b2d.convert_bench2drive(info.root, out, b2d.ConvertConfig(image_size=SIZE), progress=False)
+    assert fx.TURN_CLIP in result.failed and f"camera folders ['{folder}'] missing" in result.failed[fx.TURN_CLIP]
+    assert fx.STRAIGHT_CLIP in result.converted  # the rest converts
+    code = cli.main(["convert-bench2drive", "--dataroot", str(info.root), "--out", str(out), "--image-size",
+                     str(SIZE[0]), str(SIZE[1])])  # fmt: skip
+    assert code == 3 and f"camera folders ['{folder}'] missing" in capsys.readouterr().err
