@@ -457,8 +457,30 @@ def write_map(root: Path, town: str = TOWN) -> Path:
 
 
 def make_bench2drive_fixture(root: str | Path, config: FixtureConfig = FixtureConfig()) -> FixtureInfo:
-    """Write the generated dataset under `root` (module docstring) and describe it."""
+    """Write the generated dataset under `root` (module docstring) and describe it. `root` must be new or empty: the
+    dataset is built in a temporary folder beside it and renamed into place, so a killed run leaves no half dataset
+    that would convert as if complete."""
+    import os
+    import shutil
+
     root = Path(root)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise ValueError(f"--out {root}: expected a new or empty folder (the fixture is written whole, or not at all)")
+    tmp = root.parent / f".{root.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        info = _write_fixture(tmp, config)
+        if root.exists():
+            root.rmdir()
+        os.replace(tmp, root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    moved = lambda p: None if p is None else root / Path(p).relative_to(tmp)  # noqa: E731
+    return FixtureInfo(root, info.clips, info.missing_clip, info.corrupt_clip, moved(info.corrupt_file),
+                       moved(info.map_file))  # fmt: skip
+
+
+def _write_fixture(root: Path, config: FixtureConfig) -> FixtureInfo:
     root.mkdir(parents=True, exist_ok=True)
     lane, left = ROAD_OPTION["LANEFOLLOW"], ROAD_OPTION["LEFT"]
     write_clip(root, STRAIGHT_CLIP, straight_ego, lane, config)

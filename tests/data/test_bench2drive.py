@@ -226,3 +226,17 @@ def test_a_clip_without_a_camera_folder_fails_alone(tmp_path, capsys):
     code = cli.main(["convert-bench2drive", "--dataroot", str(info.root), "--out", str(out), "--image-size",
                      str(SIZE[0]), str(SIZE[1])])  # fmt: skip
     assert code == 3 and f"camera folders ['{folder}'] missing" in capsys.readouterr().err
+
+
+def test_the_fixture_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    def killed(root, *args, **kwargs):
+        raise KeyboardInterrupt  # as a Ctrl-C in the middle of writing would
+
+    monkeypatch.setattr(fx, "write_map", killed)
+    with pytest.raises(KeyboardInterrupt):
+        fx.make_bench2drive_fixture(tmp_path / "data")
+    assert list(tmp_path.iterdir()) == []  # no half dataset, no temporary folder
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(ValueError, match="expected a new or empty folder"):
+        fx.make_bench2drive_fixture(tmp_path / "full")
