@@ -1,4 +1,4 @@
-"""`gamead <verb>`: thin argument parsing that calls library functions.
+"""`gamead <verb>`: the command line. Each verb parses its arguments and calls library functions.
 
 Each verb is a pair: `_add_<verb>(subparsers)` builds its parser and sets `func` to a `_run_<verb>(args) -> int`.
 Heavy imports happen inside the run functions so that `gamead --help` stays fast.
@@ -668,30 +668,38 @@ def _run_camera_study(args: argparse.Namespace) -> int:
 
 
 # Verbs, in the order `gamead --help` lists them. New verbs: add `_add_<verb>` above and list it here.
-_VERBS = [
-    _add_eval_planning,
-    _add_anchors,
-    _add_convert_nuscenes,
-    _add_make_nuscenes_fixture,
-    _add_convert_bench2drive,
-    _add_make_bench2drive_fixture,
-    _add_eval_nuscenes_detection,
+_VERBS = [  # the order a newcomer uses them: the demo, the world's data, training, evaluation, studies, the rest
+    _add_demo,
+    _add_record,
     _add_train,
     _add_eval,
-    _add_record,
-    _add_demo,
     _add_closed_loop,
-    _add_bench2drive_scores,
-    _add_export,
     _add_replay,
     _add_study,
     _add_camera_study,
+    _add_export,
+    _add_anchors,
+    _add_eval_planning,
+    _add_convert_nuscenes,
+    _add_make_nuscenes_fixture,
+    _add_eval_nuscenes_detection,
+    _add_convert_bench2drive,
+    _add_make_bench2drive_fixture,
+    _add_bench2drive_scores,
     # -- verbs end --
 ]
 
+DESCRIPTION = (
+    "gamead: GameAD end-to-end autonomous driving (sparse camera perception, motion prediction and risk-prioritized "
+    "game planning) in pure PyTorch. Start with `gamead demo`; every verb has --help."
+)
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gamead", description=__doc__.splitlines()[0])
+    from gamead import __version__
+
+    parser = argparse.ArgumentParser(prog="gamead", description=DESCRIPTION)
+    parser.add_argument("--version", action="version", version=f"gamead {__version__}")
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     for add in _VERBS:
         add(sub)

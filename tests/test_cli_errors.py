@@ -342,3 +342,17 @@ def test_every_long_job_holds_its_folders_lock(tmp_path) -> None:
     for verb, job in jobs.items():
         with exclusive(out / f".{verb}.lock", "held"), pytest.raises(RunLocked, match=f"another `gamead {verb}`"):
             job()
+
+
+def test_version_and_help_say_what_gamead_is_demo_first(capsys) -> None:
+    from gamead import __version__
+
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.strip() == f"gamead {__version__}"
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    text = capsys.readouterr().out
+    assert "GameAD end-to-end autonomous driving" in text and "thin argument parsing" not in text
+    verbs = [line.split()[0] for line in text.splitlines() if line.startswith("    ") and not line.startswith("     ")]
+    assert verbs[0] == "demo" and {"record", "train", "export", "bench2drive-scores"} <= set(verbs)
