@@ -5,7 +5,7 @@ frame (x forward, y left), the positions at +0.5 s ... +3 s. Privileged planners
 World they are bound to; `planner_factory(spec)` returns a function World -> Planner, so that a checkpoint is loaded
 once and bound to each episode's world.
 
-- `ExpertPlanner`: the privileged look-ahead expert of gamead.data.expert (the demonstrations' author).
+- `ExpertPlanner`: the privileged look-ahead expert of gamead.world.expert (the demonstrations' author).
 - `ConstantVelocityPlanner` ("cv"): keeps the current velocity (ego frame) for 3 s. Reads only the frame.
 - `IDMPlanner` ("idm"): follows the route's centreline with the Intelligent Driver Model behind the nearest agent on
   the route ahead (highway-env's IDM constants), speed capped in curves; blind to crossing traffic until it is on the
@@ -76,7 +76,7 @@ class ConstantVelocityPlanner:
 
 
 class ExpertPlanner:
-    """The privileged look-ahead expert (gamead.data.expert.Expert) driving the world it is bound to."""
+    """The privileged look-ahead expert (gamead.world.expert.Expert) driving the world it is bound to."""
 
     def __init__(self, world: world_lib.World, config: Any | None = None) -> None:
         from gamead.world.expert import Expert
