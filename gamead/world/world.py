@@ -3,10 +3,9 @@
 Five scenario families (families.py: intersection, roundabout, merge, highway, and the crowded city of crowd.py)
 are built from highway-env's road networks and its IDM/MOBIL traffic. The ego is a `ScriptedVehicle`: its state is
 set at every simulation step along the plan it was given, so any planner (the expert, a learned model) drives it
-through the same
-`World.step(plan)` call; the traffic reacts to it through the simulator's own models. How the ego turns a plan into
-simulation-rate states is the World's `ego_follower` (ego.py: exact by default; the PID controller and bicycle of
-gamead.sim.controller in closed loop).
+through the same `World.step(plan)` call; the traffic reacts to it through the simulator's own models. How the ego
+turns a plan into simulation-rate states is the World's `ego_follower` (ego.py: exact by default; the PID controller
+and bicycle of gamead.sim.controller in closed loop).
 
 Frames: highway-env's screen frame and the canonical frames are converted in highway.py; everything stored is in the
 canonical ego frame of its keyframe (labels.py). Timing: the simulation runs at `sim_hz` (10 Hz default); a keyframe
