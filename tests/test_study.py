@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,14 +163,23 @@ def test_every_variant_sets_what_it_names(name):
 
 
 def _episodes(cfg: StudyConfig, variant: str, seed: int, family: str, collisions: list[int], rc: list[float]) -> None:
+    from gamead.io import save_torch
+    from gamead.model import build_model
+    from gamead.sim import closed_loop as cl
+
     task = Task("closed_loop", variant, seed, "test", family, len(collisions), cfg.test_seed)
     run = study.closed_loop_config(cfg, task)
+    if not Path(run.planner).is_file():  # the model whose episodes these are (the report checks their run key)
+        model_cfg = get_config("tiny-object")
+        save_torch({"model": build_model(model_cfg).state_dict(), "config": model_cfg.to_dict(), "step": 1},
+                   run.planner)  # fmt: skip
+    key = cl.run_key(cl.run_identity(run))
     run.identity_file.parent.mkdir(parents=True, exist_ok=True)
-    run.identity_file.write_text("{}")
+    run.identity_file.write_text(json.dumps({"key": key}))
     for j, (col, r) in enumerate(zip(collisions, rc, strict=True)):
         append_episode(run.episode_file, {"seed": cfg.test_seed + j, "status": "ok", "collision": float(col),
                                           "route_completion": r, "driving_score": r, "success": 0.0, "pre": 1.0,
-                                          "collided_with": "vehicle" if col else None})  # fmt: skip
+                                          "collided_with": "vehicle" if col else None, "run_key": key})  # fmt: skip
 
 
 def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
@@ -281,3 +291,30 @@ def test_a_training_view_of_another_store_is_refused(tmp_path) -> None:
     assert training_view(tmp_path / "a", ["s0", "s1"], view) == view  # the same store again: reused
     with pytest.raises(ValueError, match=r"scene s0 links to .*/a/s0, not to --data .*/b"):
         training_view(tmp_path / "b", ["s0", "s1"], view)
+
+
+def test_the_report_reads_only_episodes_of_the_model_as_it_is_now(tmp_path) -> None:
+    import torch
+
+    from gamead.io import save_torch, write_json
+    from gamead.model import build_model
+    from gamead.sim import closed_loop as cl
+    from gamead.study import closed_loop_config, episodes_of, run_dir
+
+    cfg = StudyConfig(data=str(tmp_path), out=str(tmp_path / "runs"), preset="tiny-object", steps=5, batch_size=2)
+    task = Task("closed_loop", BASELINE, 0, "test", "merge", 2, 1000, True)
+    run = closed_loop_config(cfg, task)
+
+    def save_model(seed: int) -> None:
+        torch.manual_seed(seed)
+        model_cfg = get_config("tiny-object")
+        save_torch({"model": build_model(model_cfg).state_dict(), "config": model_cfg.to_dict(), "step": 5},
+                   run_dir(cfg, BASELINE, 0) / CHECKPOINT)  # fmt: skip
+
+    save_model(0)
+    key = cl.run_key(cl.run_identity(run))
+    write_json({"key": key, "identity": cl.run_identity(run)}, run.identity_file)
+    append_episode(run.episode_file, {"seed": 1000, "status": "ok", "run_key": key, "collision": 0.0})
+    assert list(episodes_of(cfg, task)) == [("merge", 1000)]
+    save_model(1)  # retrained in place: its episodes are not this model's
+    assert episodes_of(cfg, task) == {}

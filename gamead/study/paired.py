@@ -31,14 +31,17 @@ episode_score = paired_score
 
 
 def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str, Any]]:
-    """{(family, episode seed): last record} of a closed-loop task's episodes that are in its seed range."""
-    from gamead.sim.closed_loop import finished_episodes
+    """{(family, episode seed): last record} of a closed-loop task's episodes that are in its seed range and were
+    driven by this very run (their run key is the one the model's checkpoint, the world and the code make now): the
+    episodes of a model retrained in place, or of other code, are not reported as this model's."""
+    from gamead.sim.closed_loop import finished_episodes, run_identity, run_key
 
     run = closed_loop_config(cfg, task)
-    if not Path(run.identity_file).is_file():
+    if not Path(run.identity_file).is_file() or not Path(run.planner).is_file():
         return {}
+    key = run_key(run_identity(run))
     wanted = range(task.first_seed, task.first_seed + task.episodes)
-    return {(task.family, s): r for s, r in finished_episodes(run).items() if s in wanted}
+    return {(task.family, s): r for s, r in finished_episodes(run).items() if s in wanted and r.get("run_key") == key}
 
 
 def compare(
