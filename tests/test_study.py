@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import binomtest
@@ -248,6 +249,22 @@ def test_tiny_study_runs_reports_and_resumes(tmp_path, monkeypatch) -> None:
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
     assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == timings
     assert main([*argv[:-2], "--workers", "0"]) == 2  # refused before any work, no traceback
+    # a model retrained in place (same config and step, other weights): its open-loop results are made again
+    from gamead.io import save_torch
+    from gamead.study import StudyConfig, Task, open_loop_dir, run_task
+
+    cfg = StudyConfig(data=str(data), out=str(tmp_path / "runs"), results=str(tmp_path / "results"),
+                      preset="tiny-object", steps=4, chunk=2, batch_size=2, train_per_family=1, val_per_family=1,
+                      variants=("gamead", "baseline"), main_seeds=(0,), main_episodes=2, norescore_episodes=0,
+                      val_episodes=0, episode_keyframes=3)  # fmt: skip
+    task = Task("open_loop", "gamead", 0, "test")
+    assert run_task(cfg, task)["worked"] is False  # cached on the checkpoint's bytes
+    ckpt = tmp_path / "runs" / "models" / "gamead-seed0" / CHECKPOINT
+    state = torch.load(ckpt, weights_only=True)
+    state["model"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in state["model"].items()}
+    save_torch(state, ckpt)
+    assert run_task(cfg, task)["worked"] is True
+    assert json.loads((open_loop_dir(cfg, task) / "metrics.json").read_text())["checkpoint_sha256"]
 
 
 def test_discordant_seeds_alternate_families_and_who_collided(tmp_path) -> None:

@@ -61,18 +61,22 @@ def _train(cfg: StudyConfig, task: Task) -> bool:
 
 
 def _open_loop(cfg: StudyConfig, task: Task) -> bool:
-    """Open-loop results of one model on one split (rescoring on or off), cached on the step and the scene list."""
+    """Open-loop results of one model on one split (rescoring on or off), cached on the checkpoint's bytes (its
+    sha256: a model retrained in place is evaluated again), the step and the scene list."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.evaluate import METRICS_JSON, evaluate
+    from gamead.sim.planners import file_sha256
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)[task.split]
     ckpt = run_dir(cfg, task.variant, task.seed) / CHECKPOINT
     out = open_loop_dir(cfg, task)
     cached = json.loads((out / METRICS_JSON).read_text()) if (out / METRICS_JSON).is_file() else {}
-    if cached.get("step") == cfg.steps and cached.get("study_scenes") == scenes:
+    digest = file_sha256(ckpt)
+    fresh = cached.get("checkpoint_sha256") == digest and cached.get("study_scenes") == scenes
+    if fresh and cached.get("step") == cfg.steps:
         return False
     metrics = evaluate(ckpt, cfg.data, out, scenes=scenes, progress=False, rescore=task.rescore)
-    write_json({**metrics, "study_scenes": scenes}, out / METRICS_JSON)
+    write_json({**metrics, "study_scenes": scenes, "checkpoint_sha256": digest}, out / METRICS_JSON)
     return True
 
 
