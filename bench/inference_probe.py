@@ -70,7 +70,7 @@ def parse_override(text: str) -> tuple[str, dict]:
 def derive(checkpoint: Path, name: str, changes: dict, out: Path) -> Path:
     """A copy of the checkpoint whose module configs have the changes (weights untouched). An existing copy is reused
     only when its `derived.json` names the same source bytes (sha256) and changes; otherwise it is written again."""
-    from gamead.sim.planners import file_sha256
+    from gamead.io import file_sha256
 
     target = out / "models" / f"{checkpoint.parent.name}__{name}" / "checkpoint.pt"
     made_from = {"source": str(checkpoint), "sha256": file_sha256(checkpoint), "changes": changes}

@@ -14,7 +14,6 @@ with the memory carried, against the model in PyTorch, and the largest differenc
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import os
 import warnings
@@ -28,7 +27,7 @@ from torch import nn
 
 from gamead import __version__
 from gamead.config import ExperimentConfig
-from gamead.io import atomic_open
+from gamead.io import atomic_open, file_sha256
 from gamead.model import GameAD
 from gamead.onnx_runtime import (
     METADATA_KEY,
@@ -358,6 +357,6 @@ def export_checkpoint(ckpt: str | os.PathLike, out: str | os.PathLike, export: E
     model, cfg, state = model_from_checkpoint(ckpt)
     if export.image_size is not None and cfg.mode == "camera":
         cfg = cfg.replace(camera__image_width=export.image_size[0], camera__image_height=export.image_size[1])
-    digest = hashlib.sha256(Path(ckpt).read_bytes()).hexdigest()
+    digest = file_sha256(ckpt)
     result = export_model(model, cfg, out, export, {"checkpoint_sha256": digest, "step": int(state["step"])})
     return {**result, "bytes": Path(out).stat().st_size}

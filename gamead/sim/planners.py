@@ -19,9 +19,7 @@ once and bound to each episode's world.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -29,6 +27,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from gamead import geometry
+from gamead.io import file_sha256
 from gamead.types import EGO_LENGTH, KEYFRAME_DT, PLAN_STEPS, CameraSet, EgoStatusIndex, Frame
 from gamead.world import idm
 from gamead.world import world as world_lib
@@ -257,25 +256,6 @@ def planner_identity(spec: str, rescore: bool = True, risk_select: float | None 
     if risk_select is not None:
         identity["risk_select"] = float(risk_select)
     return identity
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """The sha256 hex digest of a file's bytes (read in 1 MiB chunks); a file read before with the same size and
-    modification time is not read again (a report asks for each checkpoint's identity many times)."""
-    stat = os.stat(path)
-    return _sha256(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns, chunk)
-
-
-@functools.lru_cache(maxsize=256)
-def _sha256(path: str, size: int, mtime_ns: int, chunk: int) -> str:
-    import hashlib
-
-    del size, mtime_ns  # part of the cache key only
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while block := handle.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def planner_factory(spec: str, rescore: bool = True, risk_select: float | None = None) -> PlannerFactory:

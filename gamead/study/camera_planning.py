@@ -90,7 +90,7 @@ def started_from(run: Path, init: Path | None) -> tuple[dict[str, str] | None, b
     """(what RUN/init.json should say for the stage-1 checkpoint `init`, whether the run in RUN started from another
     one): a stage 2 whose stage-1 model has since changed (trained further, retrained) must start again, never be
     resumed or reused under the same name. Object twins (init None) have no stage 1."""
-    from gamead.sim.planners import file_sha256
+    from gamead.io import file_sha256
 
     if init is None:
         return None, False
@@ -125,8 +125,7 @@ def _test(cfg: Any, task: Any) -> bool:
     the checkpoint (its sha256) and the scene list are the same."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.evaluate import evaluate
-    from gamead.io import write_json
-    from gamead.sim.planners import file_sha256
+    from gamead.io import file_sha256, write_json
     from gamead.study.plan import split_scenes
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)["test"]

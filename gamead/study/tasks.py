@@ -65,7 +65,7 @@ def _open_loop(cfg: StudyConfig, task: Task) -> bool:
     sha256: a model retrained in place is evaluated again), the step and the scene list."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.evaluate import METRICS_JSON, evaluate
-    from gamead.sim.planners import file_sha256
+    from gamead.io import file_sha256
 
     scenes = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)[task.split]
     ckpt = run_dir(cfg, task.variant, task.seed) / CHECKPOINT
