@@ -194,14 +194,17 @@ def train(
     factor = lambda s: lr_factor(s, tc.steps, tc.warmup_steps, tc.warmup_ratio, tc.min_lr_ratio)  # noqa: E731
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     dataset = FrameDataset(data, scenes=scenes, cameras=model.needs_images)
+    trained_on = data_record(dataset)
     if state is not None:
-        check_resumed_data(state, dataset, ckpt_path)
-    if cfg.mode == "camera" and len(dataset) and dataset[0].cameras is None:
-        raise ValueError(f"--data {data}: its frames have no camera images, which the camera config {cfg.name!r} "
-                         "reads; record the store with `gamead record --cameras` (or convert it with cameras), or "
-                         "train an object-mode config")  # fmt: skip
-    if state is None and cfg.mode == "camera":
-        cfg = with_store_image_size(cfg, dataset[0], dist.is_main and progress)
+        check_resumed_data(state, trained_on, ckpt_path)
+    if cfg.mode == "camera" and len(dataset):
+        first = dataset[0]
+        if first.cameras is None:
+            raise ValueError(f"--data {data}: its frames have no camera images, which the camera config "
+                             f"{cfg.name!r} reads; record the store with `gamead record --cameras` (or convert it "
+                             "with cameras), or train an object-mode config")  # fmt: skip
+        if state is None:
+            cfg = with_store_image_size(cfg, first, dist.is_main and progress)
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,
                               world_size=dist.world_size)  # fmt: skip
     step, epoch, position, memory = 0, 0, 0, model.empty_memory(tc.batch_size, dist.device)
@@ -215,7 +218,7 @@ def train(
         write_json(cfg.to_dict(), out / CONFIG_JSON)
     history = _read_history(out, step) if state is not None else []
     losses = _run_steps(net, model, optimizer, scheduler, cfg, dataset, sampler, dist, out,
-                        (step, epoch, position, memory), history, progress, stop_after)  # fmt: skip
+                        (step, epoch, position, memory), history, progress, stop_after, trained_on)  # fmt: skip
     return TrainResult(losses=losses, step=losses[-1]["step"] if losses else step, checkpoint=ckpt_path)
 
 
@@ -225,22 +228,24 @@ def data_record(dataset: Any) -> dict[str, Any]:
     images, and different for another recording), so that a resume on another store is refused."""
     import hashlib
 
+    from gamead.data.store import DATASET_META, FRAMES_FILE, SCENE_META
+
     root = Path(dataset.root)
-    meta = root / "dataset.json"
+    meta = root / DATASET_META
     digest = hashlib.sha256(meta.read_bytes() if meta.is_file() else b"")
     for scene in dataset.scenes:
-        info, frames = root / scene / "scene.json", root / scene / "frames.npz"
+        info, frames = root / scene / SCENE_META, root / scene / FRAMES_FILE
         digest.update(scene.encode() + b"\0" + (info.read_bytes() if info.is_file() else b""))
         digest.update(str(frames.stat().st_size if frames.is_file() else -1).encode())
     return {"path": str(dataset.root), "scenes": len(dataset.scenes), "fingerprint": digest.hexdigest()[:16]}
 
 
-def check_resumed_data(state: dict[str, Any], dataset: Any, path: Path) -> None:
-    """Refuse a resume on other data than the checkpoint's (a checkpoint from before the record passes)."""
+def check_resumed_data(state: dict[str, Any], now: dict[str, Any], path: Path) -> None:
+    """Refuse a resume on other data (`now`, data_record's) than the checkpoint's (a checkpoint from before the
+    record passes)."""
     saved = state.get("data")
     if not isinstance(saved, dict) or "fingerprint" not in saved:
         return
-    now = data_record(dataset)
     if now["fingerprint"] != saved["fingerprint"]:
         raise ValueError(f"--data {now['path']} ({now['scenes']} scenes): {path} was trained on {saved['path']} "
                          f"({saved['scenes']} scenes), another store or scene list; resume with that --data, or "
@@ -456,13 +461,14 @@ def _run_steps(
     history: list[dict[str, float]],
     progress: bool,
     stop_after: int | None = None,
+    trained_on: dict[str, Any] | None = None,
 ) -> list[dict[str, float]]:
-    """The optimisation loop from `start` = (step, epoch, batch position, memory) to cfg.train.steps."""
+    """The optimisation loop from `start` = (step, epoch, batch position, memory) to cfg.train.steps; each checkpoint
+    records `trained_on` (data_record) as its `data`."""
     from tqdm import tqdm
 
     tc = cfg.train
     step, epoch, position, memory = start
-    data = data_record(dataset)
     writer = _writer(out) if dist.is_main else None
     bar = tqdm(total=tc.steps, initial=step, disable=not (progress and dist.is_main), desc="train", unit="step")
     batches = stream_batches(dataset, sampler, epoch, position, tc.num_workers)
@@ -485,7 +491,7 @@ def _run_steps(
         if dist.is_main and (step % tc.checkpoint_every == 0 or step == end):
             write_json(history, out / LOSS_LOG)  # first: a resume cuts the log back to the checkpoint's step
             state = checkpoint_state(model, optimizer, scheduler, step, epoch, position, memory, cfg)
-            save_torch({**state, "data": data}, out / CHECKPOINT)
+            save_torch({**state, "data": trained_on}, out / CHECKPOINT)
     bar.close()
     if writer is not None:
         writer.close()
