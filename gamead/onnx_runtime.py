@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -381,7 +381,3 @@ def set_postprocessing(model: Any, rescore: bool, risk_select: float | None, whe
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
     if risk_select is not None:
         model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
-
-
-ModelCall = Callable[[Batch, Memory | None], tuple[Outputs, Memory]]
-"""What every driving consumer calls: a GameAD or an OnnxModel."""

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import write_json
-from gamead.metrics.closed_loop import ScoreConfig
+from gamead.metrics.closed_loop import PENALTIES, ScoreConfig
 
 RESULTS_JSON = "results.json"
 """The results file of a bridge run, under OUT/bench2drive/."""
@@ -67,10 +67,12 @@ INFRACTION_KEYS: tuple[str, ...] = (
 )  # fmt: skip
 """The leaderboard's infraction lists, in its order."""
 PENALTY: dict[str, float] = {
-    "collisions_pedestrian": 0.5, "collisions_vehicle": 0.6, "collisions_layout": 0.65, "red_light": 0.7,
-    "stop_infraction": 0.8, "scenario_timeouts": 0.7, "yield_emergency_vehicle_infractions": 0.7,
+    "collisions_pedestrian": PENALTIES["pedestrian"], "collisions_vehicle": PENALTIES["vehicle"],
+    "collisions_layout": PENALTIES["static"], "scenario_timeouts": PENALTIES["timeout"],
+    "red_light": 0.7, "stop_infraction": 0.8, "yield_emergency_vehicle_infractions": 0.7,
 }  # fmt: skip
-"""The leaderboard's multiplicative penalty per entry (outside_route_lanes: x (1 - % / 100); the rest: none)."""
+"""The leaderboard's multiplicative penalty per entry (outside_route_lanes: x (1 - % / 100); the rest: none); the
+classes the world has take the closed-loop DS's own factors (metrics.closed_loop.PENALTIES), so the two cannot part."""
 LABELS: tuple[str, ...] = (
     "Avg. driving score", "Avg. route completion", "Avg. infraction penalty", "Collisions with pedestrians",
     "Collisions with vehicles", "Collisions with layout", "Red lights infractions", "Stop sign infractions",
