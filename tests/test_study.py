@@ -335,3 +335,28 @@ def test_the_report_reads_only_episodes_of_the_model_as_it_is_now(tmp_path) -> N
     assert list(episodes_of(cfg, task)) == [("merge", 1000)]
     save_model(1)  # retrained in place: its episodes are not this model's
     assert episodes_of(cfg, task) == {}
+
+
+def test_a_rerun_with_another_split_over_the_same_out_is_refused(tmp_path) -> None:
+    from gamead.data.store import SCENE_META
+    from gamead.errors import RunMismatch
+    from gamead.study import check_split
+
+    data = tmp_path / "world"
+    for index in range(6):
+        (data / f"merge-{index:06d}").mkdir(parents=True)
+        (data / f"merge-{index:06d}" / SCENE_META).write_text("{}")
+    out = tmp_path / "runs"
+    check_split(out, data, 3, 1)  # --report-only before any run: nothing recorded, nothing refused
+    assert not (out / "split.json").exists()
+    splits = check_split(out, data, 3, 1, record=True)
+    assert splits["test"] == ["merge-000004", "merge-000005"]
+    assert check_split(out, data, 3, 1) == splits  # the same options again
+    with pytest.raises(RunMismatch, match=r"--train-per-family 3, not 4"):
+        check_split(out, data, 4, 1)
+    with pytest.raises(RunMismatch, match=r"--val-per-family 1, not 2"):
+        check_split(out, data, 3, 2)
+    (data / "merge-000006").mkdir()
+    (data / "merge-000006" / SCENE_META).write_text("{}")  # the store grew: the test split is another one
+    with pytest.raises(RunMismatch, match=r"the test scenes of --data .* lists 2, the store gives 3"):
+        check_split(out, data, 3, 1)

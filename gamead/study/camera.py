@@ -54,7 +54,7 @@ from gamead.study.camera_planning import (
     run_planning_task,
     stage1_of,
 )
-from gamead.study.plan import require_integers, split_scenes, training_view
+from gamead.study.plan import check_split, require_integers, split_scenes, training_view
 from gamead.study.report import chunk_means, code_commit
 from gamead.study.runner import append_start, run_tasks
 from gamead.workers import holds_lock
@@ -325,7 +325,7 @@ def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool =
     """Run every unfinished task; rewrite the report as tasks finish; return the report's data."""
     check_camera_store(cfg.data)
     check_camera_models(cfg)
-    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    splits = check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family, record=True)
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     append_start(cfg.root, command)
     rewrite = functools.partial(write_camera_report, cfg, command)

@@ -198,6 +198,35 @@ def split_scenes(data: str | os.PathLike, train_per_family: int, val_per_family:
     return splits
 
 
+def check_split(root: Path, data: str | os.PathLike, train_per_family: int, val_per_family: int,
+                record: bool = False) -> dict[str, list[str]]:
+    """The split of this --out, refused where ROOT/split.json says its models and results came from another one
+    (another --train-per-family / --val-per-family, or a store whose scenes changed): every number would be read
+    under the new split's labels. `record`: write split.json when absent (a run; --report-only only checks)."""
+    from gamead.errors import RunMismatch
+    from gamead.io import write_json
+
+    splits = split_scenes(data, train_per_family, val_per_family)
+    now = {"train_per_family": train_per_family, "val_per_family": val_per_family, "scenes": splits}
+    path = Path(root) / "split.json"
+    saved = json.loads(path.read_text()) if path.is_file() else None
+    if saved is None:
+        if record:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(now, path)
+        return splits
+    for flag, key in (("--train-per-family", "train_per_family"), ("--val-per-family", "val_per_family")):
+        if saved.get(key) != now[key]:
+            raise RunMismatch(f"--out {root}: its models and results were made with {flag} {saved.get(key)}, not "
+                              f"{now[key]} ({path}); use another --out, or {flag} {saved.get(key)}")  # fmt: skip
+    for name, ids in splits.items():
+        if saved.get("scenes", {}).get(name) != ids:
+            raise RunMismatch(f"--out {root}: the {name} scenes of --data {data} are not those its models and results "
+                              f"were made with ({path} lists {len(saved.get('scenes', {}).get(name) or [])}, the store "
+                              f"gives {len(ids)}); use another --out")  # fmt: skip
+    return splits
+
+
 def store_families(scenes: Iterable[str]) -> list[str]:
     """The families of scene ids, in first-seen order."""
     return list(dict.fromkeys(_SCENE_ID.match(s)["family"] for s in scenes))  # type: ignore[index]

@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
-from gamead.study.plan import StudyConfig, check_study_models, plan, split_scenes, store_families, training_view
+from gamead.study.plan import StudyConfig, check_split, check_study_models, plan, store_families, training_view
 from gamead.study.report import code_commit, write_report
 from gamead.study.tasks import run_task
 from gamead.workers import holds_lock, worker_pool
@@ -25,7 +25,7 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     """Run every unfinished task of the plan in cfg.workers processes, rewriting the report after each; returns the
     report's data. `stop_after` (seconds): start no new task after this much wall time (the running ones finish)."""
     check_study_models(cfg)
-    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    splits = check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family, record=True)
     families = list(cfg.families or store_families(splits["train"]))
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     tasks = plan(cfg, families)
