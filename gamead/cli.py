@@ -596,7 +596,7 @@ def _run_study(args: argparse.Namespace) -> int:
     families = list(cfg.families or study.store_families(splits["train"]))
     if args.report_only:
         study.check_study_models(cfg)
-        study.check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family)
+        study.check_split(cfg)
         study.write_report(cfg, families, command)
     else:
         _raise_failed("study", study.run_study(cfg, command, stop_after=stop))
@@ -661,7 +661,7 @@ def _run_camera_study(args: argparse.Namespace) -> int:
     camera.camera_variant_config(cfg, camera.REFERENCE, cfg.seeds[0])  # a non-camera preset fails before any work
     if args.report_only:
         camera.check_camera_models(cfg)
-        camera.check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family)
+        camera.check_split(cfg)
         camera.write_camera_report(cfg, command)
     else:
         _raise_failed("camera-study", camera.run_camera_study(cfg, command, stop_after=stop))

@@ -346,17 +346,18 @@ def test_a_rerun_with_another_split_over_the_same_out_is_refused(tmp_path) -> No
     for index in range(6):
         (data / f"merge-{index:06d}").mkdir(parents=True)
         (data / f"merge-{index:06d}" / SCENE_META).write_text("{}")
-    out = tmp_path / "runs"
-    check_split(out, data, 3, 1)  # --report-only before any run: nothing recorded, nothing refused
-    assert not (out / "split.json").exists()
-    splits = check_split(out, data, 3, 1, record=True)
+    cfg = StudyConfig(data=str(data), out=str(tmp_path / "runs"), train_per_family=3, val_per_family=1)
+    check_split(cfg)  # --report-only before any run: nothing recorded, nothing refused
+    assert not (cfg.root / "split.json").exists()
+    splits = check_split(cfg, record=True)
     assert splits["test"] == ["merge-000004", "merge-000005"]
-    assert check_split(out, data, 3, 1) == splits  # the same options again
-    with pytest.raises(RunMismatch, match=r"--train-per-family 3, not 4"):
-        check_split(out, data, 4, 1)
-    with pytest.raises(RunMismatch, match=r"--val-per-family 1, not 2"):
-        check_split(out, data, 3, 2)
+    assert check_split(cfg) == splits  # the same options again
+    for changes, message in (({"train_per_family": 4}, "--train-per-family 3, not 4"),
+                             ({"val_per_family": 2}, "--val-per-family 1, not 2"),
+                             ({"episode_keyframes": 12}, "--episode-keyframes None, not 12")):  # fmt: skip
+        with pytest.raises(RunMismatch, match=message):
+            check_split(dataclasses.replace(cfg, **changes))
     (data / "merge-000006").mkdir()
     (data / "merge-000006" / SCENE_META).write_text("{}")  # the store grew: the test split is another one
     with pytest.raises(RunMismatch, match=r"the test scenes of --data .* lists 2, the store gives 3"):
-        check_split(out, data, 3, 1)
+        check_split(cfg)

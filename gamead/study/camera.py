@@ -325,7 +325,7 @@ def run_camera_study(cfg: CameraStudyConfig, command: str = "", progress: bool =
     """Run every unfinished task; rewrite the report as tasks finish; return the report's data."""
     check_camera_store(cfg.data)
     check_camera_models(cfg)
-    splits = check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family, record=True)
+    splits = check_split(cfg, record=True)
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     append_start(cfg.root, command)
     rewrite = functools.partial(write_camera_report, cfg, command)

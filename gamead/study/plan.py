@@ -198,32 +198,34 @@ def split_scenes(data: str | os.PathLike, train_per_family: int, val_per_family:
     return splits
 
 
-def check_split(root: Path, data: str | os.PathLike, train_per_family: int, val_per_family: int,
-                record: bool = False) -> dict[str, list[str]]:
-    """The split of this --out, refused where ROOT/split.json says its models and results came from another one
-    (another --train-per-family / --val-per-family, or a store whose scenes changed): every number would be read
-    under the new split's labels. `record`: write split.json when absent (a run; --report-only only checks)."""
+def check_split(cfg: Any, record: bool = False) -> dict[str, list[str]]:
+    """The split of a study's --out (a StudyConfig or CameraStudyConfig `cfg`), refused where OUT/split.json says
+    its models and results came from another one: another --train-per-family / --val-per-family /
+    --episode-keyframes, or a store whose scenes changed; every number would be read under the new labels.
+    `record`: write split.json when absent (a run; --report-only only checks)."""
     from gamead.errors import RunMismatch
     from gamead.io import write_json
 
-    splits = split_scenes(data, train_per_family, val_per_family)
-    now = {"train_per_family": train_per_family, "val_per_family": val_per_family, "scenes": splits}
-    path = Path(root) / "split.json"
+    splits = split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    flags = {"train_per_family": cfg.train_per_family, "val_per_family": cfg.val_per_family,
+             "episode_keyframes": cfg.episode_keyframes}  # fmt: skip
+    path = cfg.root / "split.json"
     saved = json.loads(path.read_text()) if path.is_file() else None
     if saved is None:
         if record:
             path.parent.mkdir(parents=True, exist_ok=True)
-            write_json(now, path)
+            write_json({**flags, "scenes": splits}, path)
         return splits
-    for flag, key in (("--train-per-family", "train_per_family"), ("--val-per-family", "val_per_family")):
-        if saved.get(key) != now[key]:
-            raise RunMismatch(f"--out {root}: its models and results were made with {flag} {saved.get(key)}, not "
-                              f"{now[key]} ({path}); use another --out, or {flag} {saved.get(key)}")  # fmt: skip
+    for key, value in flags.items():
+        if saved.get(key) != value:
+            flag = "--" + key.replace("_", "-")
+            raise RunMismatch(f"--out {cfg.root}: its models and results were made with {flag} {saved.get(key)}, "
+                              f"not {value} ({path}); use another --out, or {flag} {saved.get(key)}")  # fmt: skip
     for name, ids in splits.items():
         if saved.get("scenes", {}).get(name) != ids:
-            raise RunMismatch(f"--out {root}: the {name} scenes of --data {data} are not those its models and results "
-                              f"were made with ({path} lists {len(saved.get('scenes', {}).get(name) or [])}, the store "
-                              f"gives {len(ids)}); use another --out")  # fmt: skip
+            raise RunMismatch(f"--out {cfg.root}: the {name} scenes of --data {cfg.data} are not those its models and "
+                              f"results were made with ({path} lists {len(saved.get('scenes', {}).get(name) or [])}, "
+                              f"the store gives {len(ids)}); use another --out")  # fmt: skip
     return splits
 
 

@@ -25,7 +25,7 @@ def run_study(cfg: StudyConfig, command: str = "", progress: bool = True, stop_a
     """Run every unfinished task of the plan in cfg.workers processes, rewriting the report after each; returns the
     report's data. `stop_after` (seconds): start no new task after this much wall time (the running ones finish)."""
     check_study_models(cfg)
-    splits = check_split(cfg.root, cfg.data, cfg.train_per_family, cfg.val_per_family, record=True)
+    splits = check_split(cfg, record=True)
     families = list(cfg.families or store_families(splits["train"]))
     training_view(cfg.data, splits["train"], cfg.root / "train_store")  # once, before the workers race to it
     tasks = plan(cfg, families)
