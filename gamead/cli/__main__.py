@@ -1,0 +1,3 @@
+from gamead.cli import main
+
+raise SystemExit(main())
