@@ -235,17 +235,15 @@ def _closed_loop_run(out: Path, name: str, spec: str, cfg: DemoConfig):
 
 
 def paired_difference(out: Path, checkpoints: Mapping[str, Path], cfg: DemoConfig) -> dict[str, Any]:
-    """GameAD minus SparseDrive on the same closed-loop seeds: per score the mean difference with its bootstrap 95 %
-    CI over the paired episodes, and the exact McNemar test on collisions (b: only GameAD collides, c: only the
-    baseline). A failed episode counts 0 (DS, RC) and as no collision, as in the study."""
-    from gamead.metrics.closed_loop import paired_comparison
+    """GameAD minus SparseDrive on the same closed-loop seeds (gamead.metrics.paired.paired_difference, SparseDrive
+    as A and GameAD as B): per score the mean difference with its bootstrap 95 % CI over the paired episodes, and
+    the exact McNemar test on collisions (only_b: only GameAD collides, only_a: only the baseline). A failed episode
+    counts 0 (DS, RC) and as no collision, as in the study."""
+    from gamead.metrics import paired
     from gamead.sim.closed_loop import finished_episodes
 
     mine, base = (finished_episodes(_closed_loop_run(out, n, str(checkpoints[n]), cfg)) for n in VARIANTS)
-    result = paired_comparison({0: (base, mine)})
-    mc = result["mcnemar"]
-    result["mcnemar"] = {"only_gamead": mc["only_b"], "only_baseline": mc["only_a"], "p": mc["p"]}
-    return result
+    return paired.paired_difference({0: (base, mine)})
 
 
 def paired_table(paired: Mapping[str, Any]) -> str:
@@ -255,7 +253,7 @@ def paired_table(paired: Mapping[str, Any]) -> str:
     cells = ["GameAD − SparseDrive", str(paired["pairs"])]
     cells += [_ci(dict(row, n=paired["pairs"])) for row in paired["scores"].values()]
     mc = paired["mcnemar"]
-    cells.append(f"{mc['only_gamead']} / {mc['only_baseline']}, {mc['p']:.3g}")
+    cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
     return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head), "| " + " | ".join(cells) + " |"])
 
 

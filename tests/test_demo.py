@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from gamead import demo
 from gamead.demo import DemoConfig, run_demo
 
 TOY = DemoConfig(train_scenes=2, val_scenes=1, steps=4, closed_loop_episodes=1, workers=1, pictures=1,
@@ -37,3 +38,22 @@ def test_demo_runs_end_to_end_and_resumes(tmp_path, capsys):
     again = run_demo(tmp_path, TOY, progress=False)
     assert "reused 3" in capsys.readouterr().out
     assert again["open_loop"]["GameAD"]["L2_avg"] == pytest.approx(results["open_loop"]["GameAD"]["L2_avg"])
+
+
+def test_paired_table_reads_the_paired_difference():
+    """The demo's paired row: B (GameAD) minus A (SparseDrive), McNemar as only GameAD / only SparseDrive collides."""
+    from gamead.metrics.paired import paired_difference
+
+    base = {0: {"status": "ok", "collision": 0.0, "driving_score": 100.0, "route_completion": 100.0},
+            1: {"status": "ok", "collision": 0.0, "driving_score": 100.0, "route_completion": 100.0}}  # fmt: skip
+    mine = {0: {"status": "ok", "collision": 1.0, "driving_score": 30.0, "route_completion": 50.0},
+            1: {"status": "ok", "collision": 0.0, "driving_score": 100.0, "route_completion": 100.0}}  # fmt: skip
+    table = demo.paired_table(paired_difference({0: (base, mine)})).splitlines()
+    assert (
+        table[0]
+        == "| paired (same seeds) | episodes | Δcol % [95 % CI] | ΔDS [95 % CI] | ΔRC % [95 % CI] | McNemar b / c, p |"
+    )
+    assert table[2].startswith(
+        "| GameAD − SparseDrive | 2 | 50.0 [0.0, 100.0] | -35.0 [-70.0, 0.0] | -25.0 [-50.0, 0.0]"
+    )
+    assert table[2].endswith("| 1 / 0, 1 |")

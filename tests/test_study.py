@@ -11,9 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from scipy.stats import binomtest
 
 from gamead import study
 from gamead.checkpoint import CHECKPOINT
@@ -21,7 +18,7 @@ from gamead.cli import main
 from gamead.config import get_config
 from gamead.data import store
 from gamead.evaluate import heldout_loss
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap
+from gamead.metrics.paired import paired_score
 from gamead.sim.closed_loop import append_episode
 from gamead.study import BASELINE, StudyConfig, Task
 from gamead.testing.fakes import random_scene, random_store
@@ -35,53 +32,6 @@ def _named_store(root, families=("intersection", "highway"), per_family=5, frame
             sid = f"{family}-{i:06d}"
             store.write_scene(root, sid, random_scene(rng, sid, frames, 6, 4))
     return str(root)
-
-
-# --- statistics -------------------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("b, c", [(0, 0), (5, 0), (1, 1), (10, 2), (3, 9), (40, 25)])
-def test_mcnemar_exact_matches_the_binomial_test(b: int, c: int) -> None:
-    expected = 1.0 if b + c == 0 else binomtest(min(b, c), b + c, 0.5).pvalue
-    assert mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-9)
-
-
-def test_mcnemar_known_values() -> None:
-    assert mcnemar_exact(5, 0) == pytest.approx(2 / 32)
-    assert mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
-    assert mcnemar_exact(7, 7) == 1.0
-
-
-def test_paired_bootstrap_of_a_constant_difference_is_that_constant() -> None:
-    mean, low, high = paired_bootstrap({0: np.full(30, -5.0), 1: np.full(10, -5.0)})
-    assert mean == low == high == -5.0
-
-
-def test_paired_bootstrap_empty_is_nan() -> None:
-    assert all(math.isnan(v) for v in paired_bootstrap({0: np.array([])}))
-    assert all(math.isnan(v) for v in paired_bootstrap({}))
-
-
-@settings(max_examples=25, deadline=None)
-@given(
-    st.lists(st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=1, max_size=20), min_size=1, max_size=3),
-    st.floats(-50, 50),
-)
-def test_paired_bootstrap_shifts_with_the_differences(groups: list[list[float]], shift: float) -> None:
-    diffs = {i: np.asarray(g) for i, g in enumerate(groups)}
-    mean, low, high = paired_bootstrap(diffs, resamples=200)
-    m2, l2, h2 = paired_bootstrap({i: g + shift for i, g in diffs.items()}, resamples=200)
-    assert (m2, l2, h2) == pytest.approx((mean + shift, low + shift, high + shift), abs=1e-9)
-    assert low <= high
-
-
-def test_seed_spread_widens_the_interval() -> None:
-    """Two training seeds that disagree: the CI over seeds and episodes is wider than the episodes of either."""
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(-10, 1, 200), rng.normal(10, 1, 200)
-    _, low, high = paired_bootstrap({0: a, 1: b})
-    _, la, ha = paired_bootstrap({0: a})
-    assert high - low > 5 * (ha - la) and low < 0 < high
 
 
 # --- split, config, plan ----------------------------------------------------------------------------------------------
@@ -191,11 +141,11 @@ def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
     assert row["episodes"] == 4 and row["scores"]["collision"] == pytest.approx(50.0)
     assert row["diff"]["collision"]["mean"] == pytest.approx(-25.0)  # (0 - 100 - 100 + 100) / 4
     assert row["diff"]["route_completion"]["mean"] == pytest.approx((0 + 40 + 30 - 60) / 4)
-    assert row["mcnemar"] == {"only_variant": 1, "only_baseline": 2, "p": pytest.approx(1.0)}
+    assert row["mcnemar"] == {"only_b": 1, "only_a": 2, "p": pytest.approx(1.0)}  # B: the variant
     assert row["collided_with"] == {"vehicle": 2}
     reverse = study.compare(cfg, BASELINE, ["intersection"], "test", 4, cfg.test_seed, reference="gamead")
     assert reverse["diff"]["collision"]["mean"] == pytest.approx(25.0)  # the baseline minus GameAD
-    assert reverse["mcnemar"] == {"only_variant": 2, "only_baseline": 1, "p": pytest.approx(1.0)}
+    assert reverse["mcnemar"] == {"only_b": 2, "only_a": 1, "p": pytest.approx(1.0)}
     # episodes outside the run's seed range are not counted
     short = study.compare(cfg, "gamead", ["intersection"], "test", 2, cfg.test_seed)
     assert short["episodes"] == 2 and short["diff"]["collision"]["mean"] == pytest.approx(-50.0)
@@ -203,8 +153,8 @@ def test_compare_pairs_episodes_and_counts_discordant_pairs(tmp_path) -> None:
 
 def test_failed_episode_counts_zero_and_no_collision() -> None:
     failed = {"status": "failed", "error": "boom"}
-    assert study.episode_score(failed, "driving_score") == 0.0 and study.episode_score(failed, "collision") == 0.0
-    assert math.isnan(study.episode_score(failed, "pre"))
+    assert paired_score(failed, "driving_score") == 0.0 and paired_score(failed, "collision") == 0.0
+    assert math.isnan(paired_score(failed, "pre"))
 
 
 # --- the held-out loss and a whole tiny study -------------------------------------------------------------------------

@@ -28,7 +28,8 @@ The per-keyframe risk figures come from the world's log (gamead.world.labels.Sna
 `traffic_speed` (the efficiency reference).
 
 Aggregates: mean over episodes with a seeded percentile-bootstrap 95 % confidence interval (episodes resampled with
-replacement); rates (collision, success, ...) are means of 0/1 values in %.
+replacement); rates (collision, success, ...) are means of 0/1 values in %. Paired comparisons of two planners on the
+same episodes are gamead.metrics.paired's.
 """
 
 from __future__ import annotations
@@ -362,11 +363,11 @@ def driven_risk(log: Sequence[Snapshot], rng: float, params: PlanningMetricParam
 
 # --- aggregation --------------------------------------------------------------------------------------------------
 
-SUMMARY_SCORES: tuple[tuple[str, str, float], ...] = (
+SCORES: tuple[tuple[str, str, float], ...] = (
     ("driving_score", "DS", 1.0),
     ("route_completion", "RC %", 1.0),
-    ("success", "success %", 100.0),
-    ("collision", "collision %", 100.0),
+    ("success", "SR %", 100.0),
+    ("collision", "col %", 100.0),
     ("collision_vehicle", "veh. coll. %", 100.0),
     ("collision_static", "static coll. %", 100.0),
     ("collision_pedestrian", "ped. coll. %", 100.0),
@@ -379,7 +380,8 @@ SUMMARY_SCORES: tuple[tuple[str, str, float], ...] = (
     ("min_box_ttc", "min box TTC s", 1.0),
     ("pre", "PRE %", 1.0),
 )
-"""(episode key, table label, scale): the scores `aggregate` summarises; 0/1 keys become rates in %."""
+"""(episode key, table label, scale) of every per-episode score, the one table the summaries (`aggregate`), the paired
+comparisons (gamead.metrics.paired) and the reports read; 0/1 keys become rates in % (scale 100)."""
 
 
 def bootstrap_ci(
@@ -395,69 +397,6 @@ def bootstrap_ci(
     return float(x.mean()), float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
 
 
-def paired_score(record: Mapping[str, Any], key: str) -> float:
-    """An episode record's score for a paired comparison: a failed episode counts 0 in DS, RC and success and as no
-    collision (as the summaries count it), and has no other score (NaN)."""
-    if record.get("status") != "ok":
-        return 0.0 if key in ("driving_score", "route_completion", "success", "collision") else math.nan
-    value = record.get(key)
-    return math.nan if value is None else float(value)
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value from the discordant pair counts b (only the first collides) and c (only the
-    second): 2 x P(X <= min(b, c)) for X ~ Binomial(b + c, 1/2), capped at 1; 1.0 without discordant pairs."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    k = min(b, c)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
-    return min(1.0, 2.0 * tail)
-
-
-def paired_bootstrap(
-    diffs: Mapping[int, np.ndarray], resamples: int = 2000, seed: int = 0, level: float = 0.95
-) -> tuple[float, float, float]:
-    """(mean, low, high) of a paired difference, bootstrapped over training seeds and, within each drawn seed, over
-    its episodes (`diffs` = {training seed: per-episode differences}). One seed: the episode bootstrap alone."""
-    groups = [np.asarray(v, dtype=np.float64) for v in diffs.values() if len(v)]
-    if not groups:
-        return math.nan, math.nan, math.nan
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples)
-    for r in range(resamples):
-        picked = [groups[i] for i in rng.integers(0, len(groups), len(groups))]
-        means[r] = np.mean([g[rng.integers(0, g.size, g.size)].mean() for g in picked])
-    alpha = (1.0 - level) / 2.0
-    point = float(np.mean([g.mean() for g in groups]))
-    return point, float(np.quantile(means, alpha)), float(np.quantile(means, 1.0 - alpha))
-
-
-PAIRED_SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
-"""(episode key, label, scale) of a paired comparison's differences."""
-
-
-def paired_comparison(
-    groups: Mapping[int, tuple[Mapping[int, Mapping[str, Any]], Mapping[int, Mapping[str, Any]]]],
-) -> dict[str, Any]:
-    """B minus A on the same episode seeds. `groups`: {training seed: (A's episodes, B's episodes)}, each {episode
-    seed: record}; only the seeds both have are paired. Per score the mean difference with its bootstrap 95 % CI
-    over training seeds and episodes (paired_bootstrap), and the exact McNemar test on collisions (only_b: only B
-    collides, only_a: only A). A failed episode counts as paired_score says."""
-    seeds = {g: sorted(set(a) & set(b)) for g, (a, b) in groups.items()}
-    result: dict[str, Any] = {"pairs": sum(len(v) for v in seeds.values()), "scores": {}}
-    for key, label, scale in PAIRED_SCORES:
-        diffs = {g: np.asarray([scale * (paired_score(b[s], key) - paired_score(a[s], key)) for s in seeds[g]])
-                 for g, (a, b) in groups.items()}  # fmt: skip
-        mean, low, high = paired_bootstrap(diffs)
-        result["scores"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
-    hits = [(paired_score(a[s], "collision") > 0, paired_score(b[s], "collision") > 0)
-            for g, (a, b) in groups.items() for s in seeds[g]]  # fmt: skip
-    only_b, only_a = sum(hb and not ha for ha, hb in hits), sum(ha and not hb for ha, hb in hits)
-    result["mcnemar"] = {"only_b": only_b, "only_a": only_a, "p": mcnemar_exact(only_b, only_a)}
-    return result
-
-
 FAILED_SCORE_ZERO: tuple[str, ...] = ("driving_score", "success")
 """Scores in which a failed episode (simulator or planner error) counts, as 0: Bench2Drive scores a crashed route as a
 failed route. The other scores average the episodes that ran."""
@@ -469,7 +408,7 @@ def aggregate(episodes: Sequence[Mapping[str, Any]], resamples: int = 1000, seed
     ok = [e for e in episodes if e.get("status") == "ok"]
     out: dict[str, Any] = {"episodes": len(episodes), "failed": len(episodes) - len(ok),
                            "failed_score_zero": list(FAILED_SCORE_ZERO), "scores": {}}  # fmt: skip
-    for key, label, scale in SUMMARY_SCORES:
+    for key, label, scale in SCORES:
         rows = episodes if key in FAILED_SCORE_ZERO else ok
         values = [_value(e, key, scale) for e in rows]
         mean, low, high = bootstrap_ci(values, resamples, seed)

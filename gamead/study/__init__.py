@@ -28,7 +28,7 @@ Modules: `plan` (variants, StudyConfig, the scene split, the tasks and their ord
 `replays` (side-by-side GIFs of discordant episodes).
 """
 
-from gamead.study.paired import CLOSED_SCORES, compare, episode_score, episodes_of
+from gamead.study.paired import CLOSED_KEYS, compare, episodes_of
 from gamead.study.plan import (
     BASELINE,
     STAGES,
@@ -54,7 +54,7 @@ from gamead.study.tasks import run_task
 
 __all__ = [
     "BASELINE",
-    "CLOSED_SCORES",
+    "CLOSED_KEYS",
     "REPLAYS",
     "STAGES",
     "VARIANTS",
@@ -67,7 +67,6 @@ __all__ = [
     "closed_loop_config",
     "compare",
     "discordant_seeds",
-    "episode_score",
     "episodes_of",
     "gather",
     "make_replays",

@@ -155,7 +155,7 @@ def _drive(cfg: Any, task: Any) -> bool:
 
 def gather_planning(cfg: Any) -> dict[str, Any] | None:
     """The planning part of the report, from what is on disk (None when the study has no stage 2)."""
-    from gamead.metrics.closed_loop import paired_comparison, paired_score
+    from gamead.metrics.paired import paired_difference, paired_score
     from gamead.sim.closed_loop import finished_episodes
 
     if not cfg.plan_steps:
@@ -182,7 +182,7 @@ def gather_planning(cfg: Any) -> dict[str, Any] | None:
     for planner, twin in TWIN.items():
         mine, theirs = rows[planner]["L2_avg"], rows[twin]["L2_avg"]
         rows[planner]["L2_over_object"] = mine / theirs if mine is not None and theirs else None
-    pairs = {f"{a} − {b}": paired_comparison({s: (episodes[(b, s)], episodes[(a, s)]) for s in cfg.seeds})
+    pairs = {f"{a} − {b}": paired_difference({s: (episodes[(b, s)], episodes[(a, s)]) for s in cfg.seeds})
              for a, b in PAIRS}  # fmt: skip
     return {"plan_steps": cfg.plan_steps, "family": cfg.family, "episode_seed": cfg.episode_seed,
             "ego": cfg.ego, "rows": rows, "pairs": pairs}  # fmt: skip

@@ -3,31 +3,15 @@ episode seed."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
+from gamead.metrics.paired import mean_scores, paired_difference
 from gamead.study.plan import BASELINE, StudyConfig, Task, closed_loop_config
 
-# --- statistics -----------------------------------------------------------------------------------------------------
-
-
-CLOSED_SCORES: tuple[tuple[str, str, float], ...] = (
-    ("collision", "col %", 100.0),
-    ("driving_score", "DS", 1.0),
-    ("route_completion", "RC %", 1.0),
-    ("success", "SR %", 100.0),
-    ("pre", "PRE %", 1.0),
-)
-"""(episode key, label, scale) of the closed-loop columns."""
-
-
-episode_score = paired_score
-"""The study's name for metrics.closed_loop.paired_score."""
+CLOSED_KEYS: tuple[str, ...] = ("collision", "driving_score", "route_completion", "success", "pre")
+"""The closed-loop scores of the study's report (keys of gamead.metrics.closed_loop.SCORES)."""
 
 
 def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str, Any]]:
@@ -49,7 +33,9 @@ def compare(
     rescore: bool = True, seeds: Sequence[int] | None = None, reference: str = BASELINE,
 ) -> dict[str, Any]:  # fmt: skip
     """Closed-loop scores of `variant` and its paired difference to `reference` (the baseline by default; same
-    training seed, family and episode seed; rescoring as given for both), over the training seeds both have."""
+    training seed, family and episode seed; rescoring as given for both), over the training seeds both have:
+    gamead.metrics.paired.paired_difference with the reference as A and the variant as B (McNemar's `only_b`: only
+    the variant collides)."""
     seeds = list(seeds if seeds is not None else cfg.seeds_of(variant))
     mine: dict[int, dict] = {}
     base: dict[int, dict] = {}
@@ -58,31 +44,15 @@ def compare(
         for f in families:
             mine[s].update(episodes_of(cfg, Task("closed_loop", variant, s, split, f, episodes, first_seed, rescore)))
             base[s].update(episodes_of(cfg, Task("closed_loop", reference, s, split, f, episodes, first_seed, rescore)))
-    row: dict[str, Any] = {"variant": variant, "seeds": [s for s in seeds if mine[s]], "scores": {}, "diff": {}}
+    row: dict[str, Any] = {"variant": variant, "seeds": [s for s in seeds if mine[s]]}
     row["episodes"] = sum(len(m) for m in mine.values())
-    for key, _, scale in CLOSED_SCORES:
-        values = [scale * episode_score(r, key) for m in mine.values() for r in m.values()]
-        finite = [v for v in values if math.isfinite(v)]
-        row["scores"][key] = float(np.mean(finite)) if finite else math.nan
-        if variant == reference:
-            continue
-        diffs = {}
-        for s in seeds:
-            common = sorted(set(mine[s]) & set(base[s]))
-            d = np.asarray([scale * (episode_score(mine[s][k], key) - episode_score(base[s][k], key)) for k in common])
-            diffs[s] = d[np.isfinite(d)]
-        mean, low, high = paired_bootstrap(diffs)
-        row["diff"][key] = {
-            "mean": mean,
-            "ci_low": low,
-            "ci_high": high,
-            "pairs": int(sum(len(d) for d in diffs.values())),
-        }
+    row["scores"] = mean_scores((r for m in mine.values() for r in m.values()), CLOSED_KEYS)
+    row["diff"] = {}
     if variant != reference:
-        pairs = [(mine[s][k], base[s][k]) for s in seeds for k in sorted(set(mine[s]) & set(base[s]))]
-        b = sum(episode_score(m, "collision") == 1.0 and episode_score(o, "collision") == 0.0 for m, o in pairs)
-        c = sum(episode_score(m, "collision") == 0.0 and episode_score(o, "collision") == 1.0 for m, o in pairs)
-        row["mcnemar"] = {"only_variant": int(b), "only_baseline": int(c), "p": mcnemar_exact(b, c)}
+        paired = paired_difference({s: (base[s], mine[s]) for s in seeds}, CLOSED_KEYS)
+        row["diff"] = {key: {k: d[k] for k in ("mean", "ci_low", "ci_high", "pairs")}
+                       for key, d in paired["scores"].items()}  # fmt: skip
+        row["mcnemar"] = paired["mcnemar"]
         row["collided_with"] = _classes(r for m in mine.values() for r in m.values())
     return row
 

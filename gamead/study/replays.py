@@ -7,7 +7,8 @@ from pathlib import Path
 from typing import Any
 
 from gamead.io import write_json
-from gamead.study.paired import episode_score, episodes_of
+from gamead.metrics.paired import paired_score
+from gamead.study.paired import episodes_of
 from gamead.study.plan import BASELINE, StudyConfig, Task, run_dir
 
 
@@ -21,7 +22,7 @@ def discordant_seeds(cfg: StudyConfig, families: Sequence[str], count: int) -> l
                       for v in ("gamead", BASELINE))  # fmt: skip
         common = sorted(set(mine) & set(base))
         collided = {
-            k: (episode_score(mine[k], "collision") == 1.0, episode_score(base[k], "collision") == 1.0) for k in common
+            k: (paired_score(mine[k], "collision") == 1.0, paired_score(base[k], "collision") == 1.0) for k in common
         }
         pools.append([{"family": family, "seed": k[1], "collided": "gamead"} for k in common
                       if collided[k] == (True, False)])  # fmt: skip

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.study.paired import CLOSED_SCORES, compare, episode_score, episodes_of
+from gamead.metrics.paired import mean_scores
+from gamead.study.paired import CLOSED_KEYS, compare, episodes_of
 from gamead.study.plan import BASELINE, VAL_LOSSES, VARIANTS, StudyConfig, Task, open_loop_dir, run_dir, split_scenes
 from gamead.study.replays import REPLAYS
 
@@ -147,12 +148,7 @@ def _val_scores(cfg: StudyConfig, variant: str, families: Sequence[str]) -> dict
     records = {}
     for f in families:
         records.update(episodes_of(cfg, Task("closed_loop", variant, first, "val", f, cfg.val_episodes, cfg.val_seed)))
-    scores = {}
-    for key, _, scale in CLOSED_SCORES:
-        values = [scale * episode_score(r, key) for r in records.values()]
-        finite = [v for v in values if math.isfinite(v)]
-        scores[key] = float(np.mean(finite)) if finite else math.nan
-    return {"episodes": len(records), "scores": scores}
+    return {"episodes": len(records), "scores": mean_scores(records.values(), CLOSED_KEYS)}
 
 
 def write_report(cfg: StudyConfig, families: Sequence[str], command: str) -> dict[str, Any]:
@@ -177,12 +173,32 @@ def _diff_cell(diff: Mapping[str, Any] | None, digits: int = 1) -> str:
 
 
 def _mc_cell(mc: Mapping[str, Any] | None) -> str:
-    return f"{mc['only_variant']} / {mc['only_baseline']}, {mc['p']:.3g}" if mc else "-"
+    return f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}" if mc else "-"
 
 
 def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> str:
-    closed = data["closed_loop"]
+    """results/study.md from `gather`'s data: one section per part of the study, each a function below."""
     lines = [
+        *_header(data, cfg),
+        *_closed_loop_section(data["closed_loop"]),
+        *_per_family_section(data["closed_loop"]),
+        *_ablation_section(data.get("ablations_vs_gamead", {})),
+        *_norescore_section(data["closed_loop_norescore"], cfg),
+        *_open_loop_section(data["open_loop"], cfg),
+        *_choice_section(data),
+        *_replays_section(data["replays"], cfg),
+        *_training_section(data["curves"], curves),
+        *_timings_section(data["timings"]),
+        "",
+        f"Raw data: `study.json`; episodes and models under `{cfg.out}`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _header(data: Mapping[str, Any], cfg: StudyConfig) -> list[str]:
+    """The title, the commit, command and runs, the data and settings, and how differences are read."""
+    return [
         "# GameAD against its SparseDrive baseline: the paired study (issue 12)",
         "",
         f"Report written at commit `{data['commit']}`; command `{data['command'] or '(library call)'}`. The study's "
@@ -201,6 +217,12 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
         "bootstrap 95 % CI over training seeds and, within them, episodes. McNemar: exact two-sided test on the "
         "collision outcome of the paired episodes (b = only the variant collides, c = only the baseline). A failed "
         "episode counts 0 in DS, RC and SR. Lower is better for col and PRE, higher for DS, RC and SR.",
+    ]
+
+
+def _closed_loop_section(closed: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Every variant's test scores and its paired difference to the baseline."""
+    lines = [
         "",
         "## Closed loop, test seeds (rescoring on)",
         "",
@@ -218,76 +240,115 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
             f"| {_diff_cell(d.get('driving_score'))} | {_diff_cell(d.get('route_completion'))} | {mc_cell} | "
             f"{classes} |"
         )
-    lines += ["", "### Per family (GameAD minus baseline, Δcol [95 % CI]; col % of each)", "",
-              "| family | episodes | GameAD col % | baseline col % | Δcol | ΔRC | McNemar b / c, p |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
-    if "gamead" in closed:
-        for fam, row in closed["gamead"]["per_family"].items():
-            base = closed[BASELINE]["per_family"][fam]["scores"]
-            cells = [fam, str(row["episodes"]), _f(row["scores"]["collision"]), _f(base["collision"]),
-                     _diff_cell(row["diff"].get("collision")), _diff_cell(row["diff"].get("route_completion")),
-                     _mc_cell(row.get("mcnemar"))]  # fmt: skip
-            lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "### Each module removed, against GameAD (same seeds: removal minus GameAD)", "",
-              "Positive Δcol: removing the module adds collisions, so the module pays for itself; the goal is no "
-              "module whose removal lowers collisions.", "",
-              "| removed | episodes | Δcol [95 % CI] | ΔDS [95 % CI] | ΔRC [95 % CI] | McNemar b / c, p |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
-    for name, row in data.get("ablations_vs_gamead", {}).items():
+    return lines
+
+
+def _per_family_section(closed: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """GameAD against the baseline family by family (the header only when GameAD is not in the study)."""
+    lines = ["", "### Per family (GameAD minus baseline, Δcol [95 % CI]; col % of each)", "",
+             "| family | episodes | GameAD col % | baseline col % | Δcol | ΔRC | McNemar b / c, p |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    if "gamead" not in closed:
+        return lines
+    for fam, row in closed["gamead"]["per_family"].items():
+        base = closed[BASELINE]["per_family"][fam]["scores"]
+        cells = [fam, str(row["episodes"]), _f(row["scores"]["collision"]), _f(base["collision"]),
+                 _diff_cell(row["diff"].get("collision")), _diff_cell(row["diff"].get("route_completion")),
+                 _mc_cell(row.get("mcnemar"))]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def _ablation_section(ablations: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Each module's removal against GameAD."""
+    lines = ["", "### Each module removed, against GameAD (same seeds: removal minus GameAD)", "",
+             "Positive Δcol: removing the module adds collisions, so the module pays for itself; the goal is no "
+             "module whose removal lowers collisions.", "",
+             "| removed | episodes | Δcol [95 % CI] | ΔDS [95 % CI] | ΔRC [95 % CI] | McNemar b / c, p |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, row in ablations.items():
         d = row["diff"]
         cells = [name.removeprefix("no_").upper(), str(row["episodes"]), _diff_cell(d.get("collision")),
                  _diff_cell(d.get("driving_score")), _diff_cell(d.get("route_completion")),
                  _mc_cell(row.get("mcnemar"))]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", f"## Closed loop with rescoring off (training seed {cfg.main_seeds[0]}, "
-              f"{cfg.norescore_episodes} test episodes per family)", "",
-              "| variant | episodes | col % | DS | RC % | SR % | Δcol [95 % CI] | McNemar b / c, p |",
-              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for name, row in data["closed_loop_norescore"].items():
+    return lines
+
+
+def _norescore_section(norescore: Mapping[str, Mapping[str, Any]], cfg: StudyConfig) -> list[str]:
+    """The main variants with collision-aware rescoring off."""
+    lines = ["", f"## Closed loop with rescoring off (training seed {cfg.main_seeds[0]}, "
+             f"{cfg.norescore_episodes} test episodes per family)", "",
+             "| variant | episodes | col % | DS | RC % | SR % | Δcol [95 % CI] | McNemar b / c, p |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, row in norescore.items():
         s, mc_cell = row["scores"], _mc_cell(row.get("mcnemar"))
         lines.append(f"| {name} | {row['episodes']} | {_f(s['collision'])} | {_f(s['driving_score'])} | "
                      f"{_f(s['route_completion'])} | {_f(s['success'])} | {_diff_cell(row['diff'].get('collision'))} | "
                      f"{mc_cell} |")  # fmt: skip
-    lines += ["", "## Open loop, test scenes", "",
-              "Mean over training seeds (± std over seeds). Cumulative convention (SparseDrive) and at-step; GT "
-              "command.", "", "| variant | rescoring | seeds | "
-              + " | ".join(f"{label} (cum.)" for _, label in OPEN_COLUMNS) + " | "
-              + " | ".join(f"{label} (at-step)" for _, label in OPEN_COLUMNS) + " |",
-              "|---|---|---|" + "---|" * (2 * len(OPEN_COLUMNS))]  # fmt: skip
+    return lines
+
+
+def _open_loop_section(open_loop: Mapping[str, Mapping[str, Any]], cfg: StudyConfig) -> list[str]:
+    """Open-loop test metrics per variant and rescoring flag, both conventions, mean (± std) over training seeds."""
+    lines = ["", "## Open loop, test scenes", "",
+             "Mean over training seeds (± std over seeds). Cumulative convention (SparseDrive) and at-step; GT "
+             "command.", "", "| variant | rescoring | seeds | "
+             + " | ".join(f"{label} (cum.)" for _, label in OPEN_COLUMNS) + " | "
+             + " | ".join(f"{label} (at-step)" for _, label in OPEN_COLUMNS) + " |",
+             "|---|---|---|" + "---|" * (2 * len(OPEN_COLUMNS))]  # fmt: skip
     for name in cfg.variants:
         for flag in ("on", "off"):
-            row = data["open_loop"][f"{name}:test:{flag}"]
-            if not row["seeds"]:
-                continue
-            cells = []
-            for conv in ("cumulative", "at-step"):
-                for key, _ in OPEN_COLUMNS:
-                    k = f"{conv}:{key}"
-                    spread = f" ± {_f(row['std'][k], 2)}" if len(row["seeds"]) > 1 else ""
-                    cells.append(_f(row["mean"][k], 3) + ("" if not math.isfinite(row["mean"][k]) else spread))
-            lines.append(f"| {name} | {flag} | {row['seeds']} | " + " | ".join(cells) + " |")
-    lines += ["", "## Choosing the defaults (validation scenes and seeds only)", "",
-              f"Rule: {data['choice']['rule']}. Chosen: **{data['choice']['chosen'] or 'not yet (no episodes)'}**.", "",
-              "| candidate | what | val episodes | col % | DS | RC % | val L2 m (cum.) | val col % (cum.) |",
-              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+            row = open_loop[f"{name}:test:{flag}"]
+            if row["seeds"]:
+                lines.append(f"| {name} | {flag} | {row['seeds']} | " + " | ".join(_open_loop_cells(row)) + " |")
+    return lines
+
+
+def _open_loop_cells(row: Mapping[str, Any]) -> list[str]:
+    """One open-loop row's cells: each OPEN_COLUMNS metric, cumulative then at-step, with its spread over seeds."""
+    cells = []
+    for conv in ("cumulative", "at-step"):
+        for key, _ in OPEN_COLUMNS:
+            k = f"{conv}:{key}"
+            spread = f" ± {_f(row['std'][k], 2)}" if len(row["seeds"]) > 1 else ""
+            cells.append(_f(row["mean"][k], 3) + ("" if not math.isfinite(row["mean"][k]) else spread))
+    return cells
+
+
+def _choice_section(data: Mapping[str, Any]) -> list[str]:
+    """The candidate defaults on the validation split and the one the rule chose."""
+    lines = ["", "## Choosing the defaults (validation scenes and seeds only)", "",
+             f"Rule: {data['choice']['rule']}. Chosen: **{data['choice']['chosen'] or 'not yet (no episodes)'}**.", "",
+             "| candidate | what | val episodes | col % | DS | RC % | val L2 m (cum.) | val col % (cum.) |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, row in data["validation_closed_loop"].items():
         ol = data["open_loop"].get(f"{name}:val:on", {"mean": {}})["mean"]
         s = row["scores"]
         lines.append(f"| {name} | {VARIANTS[name].about} | {row['episodes']} | {_f(s['collision'])} | "
                      f"{_f(s['driving_score'])} | {_f(s['route_completion'])} | {_f(ol.get('cumulative:L2_avg'), 3)} | "
                      f"{_f(ol.get('cumulative:col_avg'), 3)} |")  # fmt: skip
-    if data["replays"]:
-        lines += [
-            "",
-            "## Replays of discordant episodes",
-            "",
-            f"Test episodes (training seed {cfg.main_seeds[0]}) where exactly one of the two collides; each GIF "
-            "shows both drives side by side (BEV, chosen and other plans, attention on agents, MRSA risk).",
-            "",
-        ]
-        lines += [f"- [{r['family']} seed {r['seed']}: only {r['collided']} collides]({r['file']})"
-                  for r in data["replays"]]  # fmt: skip
-    lines += ["", "## Training", ""]
+    return lines
+
+
+def _replays_section(replays: Sequence[Mapping[str, Any]], cfg: StudyConfig) -> list[str]:
+    """Links to the side-by-side GIFs of discordant episodes (nothing when there are none)."""
+    if not replays:
+        return []
+    lines = [
+        "",
+        "## Replays of discordant episodes",
+        "",
+        f"Test episodes (training seed {cfg.main_seeds[0]}) where exactly one of the two collides; each GIF "
+        "shows both drives side by side (BEV, chosen and other plans, attention on agents, MRSA risk).",
+        "",
+    ]
+    return lines + [f"- [{r['family']} seed {r['seed']}: only {r['collided']} collides]({r['file']})" for r in replays]
+
+
+def _training_section(runs: Mapping[str, Mapping[str, list]], curves: Path | None) -> list[str]:
+    """The loss curves' picture and, per run, its final train loss and its held-out loss and plan L1."""
+    lines = ["", "## Training", ""]
     if curves is not None:
         lines += [f"![train and held-out loss]({curves.name})", ""]
     lines += ["The total loss holds each variant's own terms (GameAD adds SPA's anchor loss), so compare totals "
@@ -295,7 +356,7 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
               "term for all.", "",
               "| run | final train loss (last chunk) | held-out loss: first → last (steps) | held-out plan L1: first "
               "→ last |", "|---|---|---|---|"]  # fmt: skip
-    for run, curve in data["curves"].items():
+    for run, curve in runs.items():
         if not curve["train"] and not curve["val"]:
             continue
         tr = _f(curve["train"][-1][1], 3) if curve["train"] else "-"
@@ -304,14 +365,19 @@ def markdown(data: Mapping[str, Any], cfg: StudyConfig, curves: Path | None) -> 
         pl = curve.get("val_plan_reg") or []
         l1 = f"{pl[0][1]:.3f} → {pl[-1][1]:.3f}" if pl else "-"
         lines.append(f"| {run} | {tr} | {vl} | {l1} |")
-    lines += ["", "## Wall time of each part (2 cores, `workers` processes of one thread each)", ""]
+    return lines
+
+
+def _timings_section(timings: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Worker time per kind of task."""
+    lines = ["", "## Wall time of each part (2 cores, `workers` processes of one thread each)", ""]
     by_kind: dict[str, float] = {}
-    for t in data["timings"]:
+    for t in timings:
         kind = t["task"].split(" ")[0]
         by_kind[kind] = by_kind.get(kind, 0.0) + t["seconds"]
-    lines += [f"- {kind}: {sec / 60:.1f} min of worker time" for kind, sec in by_kind.items()] or ["- nothing yet"]
-    lines += ["", f"Raw data: `study.json`; episodes and models under `{cfg.out}`.", ""]
-    return "\n".join(lines)
+    return lines + (
+        [f"- {kind}: {sec / 60:.1f} min of worker time" for kind, sec in by_kind.items()] or ["- nothing yet"]
+    )
 
 
 def _plot_curves(curves: Mapping[str, Mapping[str, list]], path: Path) -> Path | None:

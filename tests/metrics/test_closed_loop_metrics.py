@@ -156,7 +156,7 @@ def test_aggregate_rates_and_failures():
     assert summary["scores"]["success"]["mean"] == pytest.approx(100 / 3)
     assert summary["scores"]["collision"]["ci_low"] <= 50.0 <= summary["scores"]["collision"]["ci_high"]
     table = cl.format_summary(summary, "t")
-    assert "collision %" in table and "failed 1" in table
+    assert "col %" in table and "SR %" in table and "failed 1" in table
     empty = cl.aggregate([])
     assert empty["episodes"] == 0 and empty["scores"]["driving_score"]["n"] == 0
     assert "-" in cl.format_summary(empty)
@@ -221,36 +221,3 @@ def test_box_ttc_by_constant_velocity_projection():
     touching = _snap([0, 0, 0, 0, 0], [[3.0, 0]], [[0, 0]], [car])
     assert cl.box_ttc(touching, 50.0) == 0.0
     assert cl.box_ttc(_snap([0, 0, 0, 1, 0], np.zeros((0, 2)), np.zeros((0, 2)), []), 50.0) == geometry.TTC_MAX
-
-
-def _episodes(collisions: list[int], rc: list[float], first_seed: int = 0, failed: tuple[int, ...] = ()) -> dict:
-    """{episode seed: record} with these collision outcomes and route completions; `failed` seeds have status error."""
-    return {first_seed + i: ({"status": "error"} if first_seed + i in failed else
-                             {"status": "ok", "collision": c, "route_completion": r, "driving_score": r * (1 - c)})
-            for i, (c, r) in enumerate(zip(collisions, rc))}  # fmt: skip
-
-
-def test_paired_comparison_known_values() -> None:
-    """B − A over the shared seeds: the mean differences, McNemar's discordant counts and p, a failed episode counted
-    as paired_score says (0 RC, no collision), a seed only one side has left out."""
-    a = _episodes([1, 0, 0, 1, 0], [40.0, 100.0, 100.0, 50.0, 100.0])
-    b = _episodes([0, 0, 1, 0, 0, 1], [100.0, 100.0, 60.0, 100.0, 70.0, 10.0], failed=(4,))  # seed 5: only B
-    out = cl.paired_comparison({7: (a, b)})
-    assert out["pairs"] == 5
-    assert out["scores"]["collision"]["mean"] == pytest.approx(100.0 * (-1 + 0 + 1 - 1 + 0) / 5)
-    assert out["scores"]["route_completion"]["mean"] == pytest.approx((60.0 + 0 - 40.0 + 50.0 - 100.0) / 5)
-    assert out["mcnemar"] == {"only_b": 1, "only_a": 2, "p": pytest.approx(cl.mcnemar_exact(1, 2))}
-    for score in out["scores"].values():
-        assert score["ci_low"] <= score["mean"] <= score["ci_high"]
-
-
-def test_paired_comparison_pools_training_seeds_and_handles_no_pairs() -> None:
-    a0, b0 = _episodes([1, 1], [0.0, 0.0]), _episodes([0, 0], [100.0, 100.0])
-    a1, b1 = _episodes([0, 0], [100.0, 100.0], 10), _episodes([0, 0], [100.0, 100.0], 10)
-    out = cl.paired_comparison({0: (a0, b0), 1: (a1, b1)})
-    assert out["pairs"] == 4 and out["mcnemar"]["only_a"] == 2 and out["mcnemar"]["only_b"] == 0
-    assert out["scores"]["collision"]["mean"] == pytest.approx(-50.0)  # the mean of the seeds' means (-100, 0)
-    assert out["scores"]["collision"]["ci_low"] == pytest.approx(-100.0)  # resampling the two seeds
-    empty = cl.paired_comparison({0: (a0, _episodes([0], [1.0], 99))})
-    assert empty["pairs"] == 0 and empty["mcnemar"]["p"] == 1.0
-    assert all(math.isnan(s["mean"]) for s in empty["scores"].values())
