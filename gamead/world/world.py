@@ -22,7 +22,7 @@ from gamead.types import AGENT_CLASSES, KEYFRAME_DT, Command, Frame, command_fro
 from gamead.world.cameras import nuscenes_rig
 from gamead.world.crowd import Crowd
 from gamead.world.ego import EgoAtKeyframe, EgoFollower, ExactFollower
-from gamead.world.families import EgoStart, WorldConfig, definition, make_env
+from gamead.world.families import EgoStart, FamilyContext, WorldConfig, definition, make_env
 from gamead.world.highway import (
     ScriptedVehicle,
     global_to_he,
@@ -54,7 +54,8 @@ class World:
     `reset(seed)` -> Frame; `step(plan)` -> Frame, where plan is (PLAN_STEPS, 2) in the current ego frame; the
     returned observation frames know no future (future masks False). After the episode, `frames(scene_id)` turns the
     recorded keyframes into labelled Frames (futures = what actually happened). The expert (expert.py) reads the
-    privileged simulator state through `road`, `ego`, `paths` and `route`.
+    privileged simulator state through `road`, `ego`, `paths`, `route` and `crowd`. The family sees the episode only
+    through `context` (families.FamilyContext: config, env, road, the random stream), the crowd only its road.
 
     `ego_follower` decides how the ego drives each plan (ego.EgoFollower; default ExactFollower). `sim_states` holds
     the ego's (x, y, yaw, speed) in the canonical global frame at every simulation step of the episode, the start
@@ -75,6 +76,7 @@ class World:
         self.geometry: RoadGeometry | None = None
         self.log: list[Snapshot] = []
         self.rng = np.random.default_rng(0)
+        self.context: FamilyContext | None = None
         self.collided = False
         self.off_road = False
         self.keyframe = 0
@@ -120,8 +122,9 @@ class World:
         install_lane_grid(self.road.network)
         install_fast_road(self.road)
         install_junction_rules(self.road, self.family.inside_junction)
+        self.context = FamilyContext(config=self.config, env=self.env, road=self.road, rng=self.rng)
         self._next_track = 0
-        self._place_ego(self.family.start(self))
+        self._place_ego(self.family.start(self.context))
         self.geometry = road_geometry(self.road.network)
         self._populate(seed)
         self.collided = self.off_road = False
@@ -186,9 +189,9 @@ class World:
     # - internals -
 
     def _place_ego(self, start: EgoStart) -> None:
-        lanes = self.family.route_lanes(self, start)
+        lanes = self.family.route_lanes(self.context, start)
         self.route = build_route(self.road.network, lanes)
-        self.paths = self.family.lane_routes(self, start, lanes)
+        self.paths = self.family.lane_routes(self.context, start, lanes)
         self.ego = ScriptedVehicle(self.road, start.position, start.heading, start.speed, route=lanes)
         self.ego.track_id = -1
         self.road.vehicles.append(self.ego)
@@ -203,8 +206,8 @@ class World:
 
     def _populate(self, seed: int) -> None:
         """The episode's crowd (crowd.py; none at density 0), registered, and its surfaces in the road geometry."""
-        self.crowd = Crowd(self, self.config.density, self.family.crowd, seed)
-        self.crowd.populate()
+        self.crowd = Crowd(self.road, self.config.density, self.family.crowd, seed)
+        self.crowd.populate(self.route.points, self.ego)
         for body in self.crowd.bodies:
             self._register(body)
         self.geometry.crossings = [he_to_global(c.outline) for c in self.crowd.crosswalks]
@@ -233,7 +236,7 @@ class World:
         """The family's entries and exits, then wrecks are cleared: a traffic vehicle that has been crashed for
         `wreck_keyframes` keyframes leaves (highway-env's IDM traffic does crash into itself, e.g. at roundabout
         entries, and wrecks would otherwise block the road for the rest of the episode)."""
-        self.family.update_traffic(self)
+        self.family.update_traffic(self.context, self.ego, self.route)
         self.crowd.keyframe()
         for body in self.crowd.bodies:
             self._register(body)

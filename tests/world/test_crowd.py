@@ -13,6 +13,7 @@ from gamead.data.store import read_scene, write_scene
 from gamead.metrics import closed_loop as scores
 from gamead.types import AGENT_CLASSES, MAP_CLASSES
 from gamead.world import crowd as crowd_lib
+from gamead.world import crowd_behaviour as behaviour
 from gamead.world import expert as E
 from gamead.world.families import family_config
 from gamead.world.highway import TrafficIDM
@@ -27,22 +28,22 @@ def _vehicle(x: float, y: float, vx: float, vy: float) -> SimpleNamespace:
     return SimpleNamespace(position=np.array([x, y]), velocity=np.array([vx, vy]), heading=0.0, LENGTH=4.0, WIDTH=1.8)
 
 
-def _crosser(gap: float) -> tuple[crowd_lib.Crosser, SimpleNamespace, SimpleNamespace]:
+def _crosser(gap: float) -> tuple[behaviour.Crosser, SimpleNamespace, SimpleNamespace]:
     """A crosser at (0, 0) bound for (10, 0) across a road running along y; a body and a crowd stub around it."""
     ends = (np.array([0.0, 0.0]), np.array([10.0, 0.0]))
-    motion = crowd_lib.Crosser(ends, gap=gap, speed=1.2, wait=0.0)
+    motion = behaviour.Crosser(ends, gap=gap, speed=1.2, wait=0.0)
     body = SimpleNamespace(position=ends[0].copy(), heading=0.0, speed=0.0)
-    stub = SimpleNamespace(world=SimpleNamespace(road=SimpleNamespace(vehicles=[])), rng=np.random.default_rng(0))
+    stub = SimpleNamespace(road=SimpleNamespace(vehicles=[]), rng=np.random.default_rng(0))
     return motion, body, stub
 
 
 def test_a_pedestrian_waits_at_the_kerb_while_the_ego_is_close_and_crosses_once_it_is_far():
-    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
-    stub.world.road.vehicles = [_vehicle(5.0, -15.0, 0.0, 8.0)]  # 15 m away at 8 m/s: there in under 2 s
+    motion, body, stub = _crosser(behaviour.CAREFUL_GAP)
+    stub.road.vehicles = [_vehicle(5.0, -15.0, 0.0, 8.0)]  # 15 m away at 8 m/s: there in under 2 s
     for _ in range(20):
         motion.step(body, stub, 0.1)
     assert not motion.crossing and np.allclose(body.position, 0.0)
-    stub.world.road.vehicles = [_vehicle(5.0, -60.0, 0.0, 8.0)]  # 60 m away: 7 s
+    stub.road.vehicles = [_vehicle(5.0, -60.0, 0.0, 8.0)]  # 60 m away: 7 s
     motion.step(body, stub, 0.1)
     assert motion.crossing
     for _ in range(5):
@@ -53,16 +54,16 @@ def test_a_pedestrian_waits_at_the_kerb_while_the_ego_is_close_and_crosses_once_
 def test_a_careful_pedestrian_waits_for_a_car_turning_towards_its_crosswalk():
     # city seeds 20007, 20046: the ego turned into the exit road while a careful crosser stepped out, because the
     # ego's straight-on extrapolation passed beside the crosswalk
-    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion, body, stub = _crosser(behaviour.CAREFUL_GAP)
     turning = _vehicle(-12.0, -8.0, 5.8, 3.9)  # 19 m away, heading for the crosswalk's middle at 7 m/s
-    assert crowd_lib.gap_allows((np.zeros(2), np.array([10.0, 0.0])), [turning], 0.0)  # no gap asked: it may go
-    stub.world.road.vehicles = [turning]
+    assert behaviour.gap_allows((np.zeros(2), np.array([10.0, 0.0])), [turning], 0.0)  # no gap asked: it may go
+    stub.road.vehicles = [turning]
     motion.step(body, stub, 0.1)
     assert not motion.crossing
     away = _vehicle(-12.0, -8.0, -5.8, -3.9)  # the same car driving away
     slow_far = _vehicle(-40.0, -26.0, 5.8, 3.9)  # heading for it, 48 m away: 6 s
     for other in (away, slow_far):
-        stub.world.road.vehicles = [other]
+        stub.road.vehicles = [other]
         motion.step(body, stub, 0.1)
         assert motion.crossing
         motion.crossing = False
@@ -74,13 +75,13 @@ def _across_the_crosswalk(speed: float) -> SimpleNamespace:
 
 
 def test_a_crossing_pedestrian_waits_for_a_moving_vehicle_rather_than_walk_into_it():
-    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion, body, stub = _crosser(behaviour.CAREFUL_GAP)
     motion.crossing = True
-    stub.world.road.vehicles = [_across_the_crosswalk(speed=0.5)]  # creeping: the crosser waits
+    stub.road.vehicles = [_across_the_crosswalk(speed=0.5)]  # creeping: the crosser waits
     for _ in range(40):
         motion.step(body, stub, 0.1)
     assert body.position[0] < 3.0 - 0.9 - 0.8 + 0.2 and body.speed == 0.0 and not motion.detour
-    stub.world.road.vehicles = []
+    stub.road.vehicles = []
     motion.step(body, stub, 0.1)
     assert body.speed == pytest.approx(1.2)
 
@@ -89,10 +90,10 @@ def test_a_crossing_pedestrian_walks_around_a_vehicle_that_stands_in_its_way():
     """A car standing still on the crosswalk (city seeds 20036, 21002: the ego, waiting for the junction, with its
     rear on the crosswalk): the crosser waits DETOUR_AFTER s, then walks round behind it, never closer than
     BLOCK_MARGIN to its box, and reaches the far side."""
-    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion, body, stub = _crosser(behaviour.CAREFUL_GAP)
     motion.crossing = True
     car = _across_the_crosswalk(speed=0.0)
-    stub.world.road.vehicles = [car]
+    stub.road.vehicles = [car]
     path = []
     for _ in range(200):
         motion.step(body, stub, 0.1)
@@ -100,18 +101,18 @@ def test_a_crossing_pedestrian_walks_around_a_vehicle_that_stands_in_its_way():
         if not motion.crossing:
             break
     assert not motion.crossing and np.allclose(body.position, motion.ends[1])  # arrived, waiting to cross back
-    clearance = [crowd_lib._clearance(car, p) for p in path]
-    assert min(clearance) >= crowd_lib.BLOCK_MARGIN - 1e-9
-    along = [crowd_lib._local(car, p)[0] for p in path]
+    clearance = [behaviour._clearance(car, p) for p in path]
+    assert min(clearance) >= behaviour.BLOCK_MARGIN - 1e-9
+    along = [behaviour._local(car, p)[0] for p in path]
     assert min(along) < -car.LENGTH / 2  # behind the car (it may drive off forwards)
     stalled = sum(np.allclose(a, b) for a, b in itertools.pairwise(path))
-    assert crowd_lib.DETOUR_AFTER / 0.1 - 1 <= stalled <= crowd_lib.DETOUR_AFTER / 0.1 + 1
+    assert behaviour.DETOUR_AFTER / 0.1 - 1 <= stalled <= behaviour.DETOUR_AFTER / 0.1 + 1
     # without the detour the crosser would wait as long as the car stands (the deadlock of those seeds)
-    motion, body, stub = _crosser(crowd_lib.CAREFUL_GAP)
+    motion, body, stub = _crosser(behaviour.CAREFUL_GAP)
     motion.crossing = True
-    stub.world.road.vehicles = [car]
+    stub.road.vehicles = [car]
     for _ in range(200):
-        if crowd_lib.blocking(body.position + np.array([0.12, 0.0]), [car]) is not None:
+        if behaviour.blocking(body.position + np.array([0.12, 0.0]), [car]) is not None:
             break
         motion.step(body, stub, 0.1)
     assert body.position[0] < 3.0 - 0.9 - 0.8 + 0.2
@@ -122,9 +123,9 @@ def test_a_crosser_a_vehicle_drove_up_to_steps_out_of_its_box():
     lead out of the box are allowed, steps deeper into it are not."""
     car = _across_the_crosswalk(speed=0.0)
     inside = np.array([3.0 - 0.9 - 0.4, 0.0])  # 0.4 m from the box, inside its 0.8 m margin
-    assert crowd_lib.blocking(inside + np.array([0.1, 0.0]), [car], origin=inside) is car  # deeper
-    assert crowd_lib.blocking(inside - np.array([0.1, 0.0]), [car], origin=inside) is None  # out
-    assert crowd_lib.blocking(inside - np.array([0.1, 0.0]), [car]) is car  # without an origin: blocked
+    assert behaviour.blocking(inside + np.array([0.1, 0.0]), [car], origin=inside) is car  # deeper
+    assert behaviour.blocking(inside - np.array([0.1, 0.0]), [car], origin=inside) is None  # out
+    assert behaviour.blocking(inside - np.array([0.1, 0.0]), [car]) is car  # without an origin: blocked
 
 
 def test_crossers_let_a_vehicle_waiting_for_the_crosswalk_go_first():
@@ -136,19 +137,19 @@ def test_crossers_let_a_vehicle_waiting_for_the_crosswalk_go_first():
         return SimpleNamespace(position=np.array([5.0, y]), velocity=np.array([0.0, speed * math.sin(heading)]),
                                heading=heading, LENGTH=4.0, WIDTH=1.8, speed=speed)  # fmt: skip
 
-    assert not crowd_lib.gap_allows(ends, [car(-7.0, math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # waiting
-    assert not crowd_lib.gap_allows(ends, [car(-7.0, math.pi / 2, 2.0)], crowd_lib.CARELESS_GAP)  # creeping up
-    assert crowd_lib.gap_allows(ends, [car(-7.0, -math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # facing away
-    assert crowd_lib.gap_allows(ends, [car(-13.0, math.pi / 2, 0.0)], crowd_lib.CARELESS_GAP)  # 11 m off
+    assert not behaviour.gap_allows(ends, [car(-7.0, math.pi / 2, 0.0)], behaviour.CARELESS_GAP)  # waiting
+    assert not behaviour.gap_allows(ends, [car(-7.0, math.pi / 2, 2.0)], behaviour.CARELESS_GAP)  # creeping up
+    assert behaviour.gap_allows(ends, [car(-7.0, -math.pi / 2, 0.0)], behaviour.CARELESS_GAP)  # facing away
+    assert behaviour.gap_allows(ends, [car(-13.0, math.pi / 2, 0.0)], behaviour.CARELESS_GAP)  # 11 m off
 
 
 def test_a_careless_pedestrian_accepts_a_gap_a_careful_one_does_not():
     vehicles = [_vehicle(5.0, -25.0, 0.0, 8.0)]  # 25 m at 8 m/s: about 2.9 s
     ends = (np.array([0.0, 0.0]), np.array([10.0, 0.0]))
-    assert not crowd_lib.gap_allows(ends, vehicles, crowd_lib.CAREFUL_GAP)
-    assert crowd_lib.gap_allows(ends, vehicles, crowd_lib.CARELESS_GAP)
-    assert crowd_lib.gap_allows(ends, [_vehicle(5.0, 25.0, 0.0, 8.0)], crowd_lib.CAREFUL_GAP)  # driving away
-    assert not crowd_lib.gap_allows(ends, [_vehicle(5.0, 1.0, 0.0, 0.0)], crowd_lib.CAREFUL_GAP)  # on the crossing
+    assert not behaviour.gap_allows(ends, vehicles, behaviour.CAREFUL_GAP)
+    assert behaviour.gap_allows(ends, vehicles, behaviour.CARELESS_GAP)
+    assert behaviour.gap_allows(ends, [_vehicle(5.0, 25.0, 0.0, 8.0)], behaviour.CAREFUL_GAP)  # driving away
+    assert not behaviour.gap_allows(ends, [_vehicle(5.0, 1.0, 0.0, 0.0)], behaviour.CAREFUL_GAP)  # on the crossing
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +184,7 @@ def test_class_labels_sizes_and_velocities_round_trip_through_the_store(city, tm
     frames = world.frames("city-0")
     frame = frames[0]
     assert len(set(frame.agent_class.tolist())) >= 4
-    walkers = [b for b in world.crowd.bodies if isinstance(b.motion, crowd_lib.Walker)]
+    walkers = [b for b in world.crowd.bodies if isinstance(b.motion, behaviour.Walker)]
     assert walkers and np.abs(frame.agent_velocity[frame.agent_class == PED]).max() > 0.9
     write_scene(tmp_path, "city-0", frames)
     back = read_scene(tmp_path, "city-0")
@@ -261,7 +262,7 @@ def test_collisions_are_scored_by_class():
     assert scores.driving_score(100.0, "static", False, 0.0) == pytest.approx(65.0)
 
 
-def _crossing_world(seed: int = 2) -> tuple[World, crowd_lib.CrowdBody]:
+def _crossing_world(seed: int = 2) -> tuple[World, behaviour.CrowdBody]:
     """An empty city junction (no traffic, no crowd) with one pedestrian stepping into the ego's lane 18 m ahead."""
     world = World(family_config("city", density=0.0, spawn_probability=0.0, episode_keyframes=8))
     world.reset(seed)
@@ -273,8 +274,8 @@ def _crossing_world(seed: int = 2) -> tuple[World, crowd_lib.CrowdBody]:
     tangent = path.tangent(np.array(s0 + 18.0))
     normal = np.array([-tangent[1], tangent[0]])
     ends = (centre + 3.5 * normal, centre - 6.0 * normal)  # from the right kerb across the lane
-    body = crowd_lib.CrowdBody(world.road, ends[0], math.atan2(-normal[1], -normal[0]), PED, (0.73, 0.67, 1.77))
-    body.motion = crowd_lib.Crosser(ends, gap=0.0, speed=1.4, wait=0.0, crossing=True)
+    body = behaviour.CrowdBody(world.road, ends[0], math.atan2(-normal[1], -normal[0]), PED, (0.73, 0.67, 1.77))
+    body.motion = behaviour.Crosser(ends, gap=0.0, speed=1.4, wait=0.0, crossing=True)
     body.speed = 1.4
     world.crowd.bodies.append(body)
     world.road.objects.append(body)
@@ -305,12 +306,12 @@ def test_riders_enter_and_leave_as_road_objects():
     seen = set()
     for _ in range(30):
         world.crowd.keyframe()
-        riders = [b for b in world.crowd.bodies if isinstance(b.motion, crowd_lib.Rider)]
+        riders = [b for b in world.crowd.bodies if isinstance(b.motion, behaviour.Rider)]
         assert all(any(r is o for o in world.road.objects) for r in riders)
         seen |= {id(r) for r in riders}
         for r in riders:  # jump each rider 10 m on
             r.motion.step(r, world.crowd, 10.0 / max(r.motion.speed, 1e-3))
-    assert len(seen) > len([b for b in world.crowd.bodies if isinstance(b.motion, crowd_lib.Rider)])
+    assert len(seen) > len([b for b in world.crowd.bodies if isinstance(b.motion, behaviour.Rider)])
 
 
 def test_the_city_renders_sidewalks_zebra_stripes_and_class_colours(city):
@@ -331,7 +332,7 @@ def test_the_city_renders_sidewalks_zebra_stripes_and_class_colours(city):
     assert not bare.sidewalk_polygons and not bare.paint_polygons
 
 
-def _car_waiting_for_a_crosser(ego_waiting: bool) -> tuple[World, crowd_lib.CrowdBody]:
+def _car_waiting_for_a_crosser(ego_waiting: bool) -> tuple[World, behaviour.CrowdBody]:
     """City seed 20036, built by hand. The ego turns left at the junction; a car inside the junction, bound for the
     ego's arm (across the ego's turn), waits for a crosser on the crosswalk at the end of the ego's approach (it is in
     the car's exit lane). `ego_waiting`: the ego already stands at the junction with its rear on the crosswalk and
@@ -357,9 +358,9 @@ def _car_waiting_for_a_crosser(ego_waiting: bool) -> tuple[World, crowd_lib.Crow
     car.target_speed = 10.0
     road.vehicles.append(car)
     start = np.array([0.3, 13.0]) if ego_waiting else np.array([-2.5, 13.0])
-    body = crowd_lib.CrowdBody(road, start, 0.0, PED, (0.73, 0.67, 1.77), traffic_sees=True)
+    body = behaviour.CrowdBody(road, start, 0.0, PED, (0.73, 0.67, 1.77), traffic_sees=True)
     if ego_waiting:
-        body.motion = crowd_lib.Crosser(ends, gap=0.0, speed=1.3, wait=0.0, crossing=True, at=0)
+        body.motion = behaviour.Crosser(ends, gap=0.0, speed=1.3, wait=0.0, crossing=True, at=0)
     world.crowd.bodies.append(body)
     road.objects.append(body)
     for v in (car, body):
@@ -412,10 +413,10 @@ def test_standing_on_a_crosswalk_is_stalling_in_a_conflict_zone(monkeypatch, ego
 def test_the_three_way_wait_resolves_when_the_crosser_walks_around_the_ego(monkeypatch):
     _no_crosswalk_zones(monkeypatch)  # (zones or not: the ego already stands on the crosswalk)
     world, body = _car_waiting_for_a_crosser(ego_waiting=True)
-    assert crowd_lib.blocking(body.position + np.array([0.1, 0.0]), world.road.vehicles) is world.ego
+    assert behaviour.blocking(body.position + np.array([0.1, 0.0]), world.road.vehicles) is world.ego
     assert _drive_expert(world, 24) is not None  # about 12 s: the crosser's detour, the car, then the ego's turn
     # a crosser that waits as long as the ego stands: nobody moves again
-    monkeypatch.setattr(crowd_lib, "DETOUR_AFTER", math.inf)
+    monkeypatch.setattr(behaviour, "DETOUR_AFTER", math.inf)
     world, body = _car_waiting_for_a_crosser(ego_waiting=True)
     assert _drive_expert(world, 24) is None
     assert body.motion.crossing and body.speed == 0.0 and np.allclose(body.position, [0.3, 13.0])
