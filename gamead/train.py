@@ -149,21 +149,11 @@ def stream_batches(
 
 @holds_lock(lambda a: a["out"], "train")
 def train(
-    cfg: ExperimentConfig,
-    data: str | os.PathLike,
-    out: str | os.PathLike,
-    resume: bool = False,
-    scenes: Sequence[str] | None = None,
-    anchors: Any = None,
-    progress: bool = True,
-    stop_after: int | None = None,
-    init: str | os.PathLike | None = None,
-    overwrite: bool = False,
-    steps: int | None = None,
-    batch_size: int | None = None,
-    seed: int | None = None,
-    config_given: bool = True,
-) -> TrainResult:
+    cfg: ExperimentConfig, data: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+    scenes: Sequence[str] | None = None, anchors: Any = None, progress: bool = True, stop_after: int | None = None,
+    init: str | os.PathLike | None = None, overwrite: bool = False, steps: int | None = None,
+    batch_size: int | None = None, seed: int | None = None, config_given: bool = True,
+) -> TrainResult:  # fmt: skip
     """Train `cfg` on the store at `data` (its `scenes`, default all), writing checkpoints and logs under `out`.
 
     An `out` that already holds a run (checkpoint.pt or losses.json) is refused unless `resume` or `overwrite`.
@@ -197,14 +187,7 @@ def train(
     trained_on = data_record(dataset)
     if state is not None:
         check_resumed_data(state, trained_on, ckpt_path)
-    if cfg.mode == "camera" and len(dataset):
-        first = dataset[0]
-        if first.cameras is None:
-            raise ValueError(f"--data {data}: its frames have no camera images, which the camera config "
-                             f"{cfg.name!r} reads; record the store with `gamead record --cameras` (or convert it "
-                             "with cameras), or train an object-mode config")  # fmt: skip
-        if state is None:
-            cfg = with_store_image_size(cfg, first, dist.is_main and progress)
+    cfg = _camera_store(cfg, dataset, data, fresh=state is None, report=dist.is_main and progress)
     sampler = SequenceSampler(dataset, tc.batch_size, shuffle=True, seed=tc.seed, rank=dist.rank,
                               world_size=dist.world_size)  # fmt: skip
     step, epoch, position, memory = 0, 0, 0, model.empty_memory(tc.batch_size, dist.device)
@@ -220,6 +203,20 @@ def train(
     losses = _run_steps(net, model, optimizer, scheduler, cfg, dataset, sampler, dist, out,
                         (step, epoch, position, memory), history, progress, stop_after, trained_on)  # fmt: skip
     return TrainResult(losses=losses, step=losses[-1]["step"] if losses else step, checkpoint=ckpt_path)
+
+
+def _camera_store(cfg: ExperimentConfig, dataset: Any, data: str | os.PathLike, fresh: bool,
+                  report: bool) -> ExperimentConfig:  # fmt: skip
+    """A camera config needs a store with images, and a fresh run adopts the store's image size (the config then
+    records the size it was trained at); object configs pass unchanged."""
+    if cfg.mode != "camera" or not len(dataset):
+        return cfg
+    first = dataset[0]
+    if first.cameras is None:
+        raise ValueError(f"--data {data}: its frames have no camera images, which the camera config "
+                         f"{cfg.name!r} reads; record the store with `gamead record --cameras` (or convert it "
+                         "with cameras), or train an object-mode config")  # fmt: skip
+    return with_store_image_size(cfg, first, report) if fresh else cfg
 
 
 def data_record(dataset: Any) -> dict[str, Any]:
