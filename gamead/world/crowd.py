@@ -110,7 +110,7 @@ MOTORWAY = CrowdMix(parked=0.15, work_zones=1.0)
 """Motorways: a broken-down vehicle on the shoulder now and then, and a lane closure; nobody on foot."""
 
 
-# --- the crowd ------------------------------------------------------------------------------------------------------
+# --- the crowd ----------------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass

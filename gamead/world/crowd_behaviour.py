@@ -191,7 +191,7 @@ class Rider:
         body.heading = self.kerb.heading
 
 
-# --- the pedestrians' rules -------------------------------------------------------------------------------
+# --- the pedestrians' rules ---------------------------------------------------------------------------------------
 
 
 def blocking(point: np.ndarray, vehicles: Sequence, margin: float = BLOCK_MARGIN, origin: np.ndarray | None = None):

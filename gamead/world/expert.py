@@ -1,4 +1,4 @@
-"""The privileged look-ahead expert that drives the world's ego; its drive is the imitation label (issue 3, item 2).
+"""The privileged look-ahead expert that drives the world's ego; its drive is the imitation label.
 
 At every keyframe the expert builds candidate ego trajectories: for each lane path it may follow (its route, and on
 multi-lane roads the neighbouring lanes, reached by a smooth lane change) and each target speed, a speed profile that
@@ -18,22 +18,21 @@ Candidates are rolled out cheapest-bound first and pruned once their roll-out-fr
 bound, same choice as scoring all). The cheapest candidate's first 3 s become the plan (PLAN_STEPS waypoints in the
 ego frame) that `World.step` executes.
 
-Run `python -m gamead.world.expert --episodes 30` to measure collision and route-completion rates per family.
+`gamead closed-loop --planner expert --family F` drives and scores it like any planner; `run_episode` is the drive of
+`gamead record` (its statistics are each recorded scene's expert log).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
-from gamead.types import EGO_WIDTH, KEYFRAME_DT
+from gamead.types import EGO_WIDTH
+from gamead.world.expert_config import ExpertConfig
 from gamead.world.expert_geometry import (
     body_extents,
     conflict_zones,
@@ -47,76 +46,10 @@ from gamead.world.expert_geometry import (
     release_yielding,
     stall_fraction,
 )
-from gamead.world.families import FAMILIES, family_config
+from gamead.world.families import FAMILIES
 from gamead.world.highway import ScriptedVehicle, deep_copy_road
 from gamead.world.routes import Route
 from gamead.world.world import World
-
-
-@dataclasses.dataclass(frozen=True)
-class ExpertConfig:
-    """The expert's candidates, roll-outs and cost weights.
-
-    Attributes:
-        horizon: roll-out length in seconds (>= 3 s so that the plan is covered).
-        rollout_dt: roll-out integration step in seconds (a divisor of KEYFRAME_DT).
-        speed_fractions: target speeds as fractions of the family's ego speed limit (plus "keep current speed").
-        max_acc: largest acceleration in m/s^2.
-        comfort_dec: deceleration of ordinary speed changes in m/s^2.
-        max_dec: deceleration of the emergency-stop candidate in m/s^2.
-        lateral_acc: largest lateral acceleration in curves in m/s^2 (caps speed by curvature).
-        lane_change_time: seconds over which a lane change blends into the target lane.
-        radius: vehicles within this many metres of the ego are copied into the roll-outs.
-        clearance: wanted gap in metres between the ego's box and every other box (geometry.box_gap).
-        w_collision: cost of a collision (scaled up the earlier it happens).
-        w_clearance: weight of the worst clearance shortfall, ((clearance - gap) / clearance)^2, over the horizon
-            (steps weighted from 1 now down to 0.5 at the horizon).
-        w_risk: weight of the maximum risk kernel over the horizon.
-        w_progress: reward per metre of progress.
-        w_acc: weight of the squared first acceleration.
-        w_jerk: weight of the squared change of acceleration from the previous decision.
-        w_lane_change: cost of switching the target lane.
-        w_conflict: cost per horizon fraction of stalling (slow and not speeding up) with the ego's box on another
-            road's lane (a conflict zone: an intersection box, a roundabout ring at the entry), where traffic arriving
-            after the horizon would hit it, or on a crosswalk (crowd.py), where it blocks the pedestrians.
-        stall_speed: under this speed (m/s), a step whose acceleration is at most 0.5 m/s^2 is a stall.
-        nudges: lateral offsets (m, to the left of the path) of the nudge candidates (at the three fastest target
-            speeds), offered while a crowd body (crowd.py) stands within `nudge_look` m ahead and within reach of the
-            ego's corridor.
-        nudge_look: metres ahead within which a crowd body triggers the nudge candidates.
-        w_nudge: cost per metre of nudge offset.
-    """
-
-    horizon: float = 4.0
-    rollout_dt: float = 0.25
-    speed_fractions: tuple[float, ...] = (0.0, 0.3, 0.55, 0.8, 1.0)
-    max_acc: float = 2.5
-    comfort_dec: float = 3.5
-    max_dec: float = 7.0
-    lateral_acc: float = 3.0
-    lane_change_time: float = 3.0
-    radius: float = 60.0
-    clearance: float = 1.0
-    w_collision: float = 1e4
-    w_clearance: float = 60.0
-    w_risk: float = 40.0
-    w_progress: float = 1.0
-    w_acc: float = 0.5
-    w_jerk: float = 0.3
-    w_lane_change: float = 6.0
-    w_conflict: float = 200.0
-    stall_speed: float = 3.0
-    nudges: tuple[float, ...] = (0.8,)
-    nudge_look: float = 40.0
-    w_nudge: float = 4.0
-
-    @property
-    def steps(self) -> int:
-        return round(self.horizon / self.rollout_dt)
-
-    @property
-    def per_keyframe(self) -> int:
-        return round(KEYFRAME_DT / self.rollout_dt)
 
 
 @dataclasses.dataclass
@@ -384,7 +317,7 @@ class Expert:
         if index not in self._conflicts:
             path = world.paths[index]
             walks = [c.outline for c in world.crowd.crosswalks] if world.crowd is not None else []
-            zones = conflict_zones(world, path) | crosswalk_zones(path, walks)
+            zones = conflict_zones(world.road.network, path) | crosswalk_zones(path, walks)
             self._conflicts[index] = zones.astype(np.float64)
         return self._conflicts[index]
 
@@ -466,7 +399,7 @@ class Expert:
         return cost + cfg.w_clearance * shortfall + cfg.w_risk * risk
 
 
-# --- episodes and statistics ------------------------------------------------------------------------------------
+# --- recorded episodes and their statistics (gamead record) -------------------------------------------------------
 
 
 @dataclasses.dataclass
@@ -495,7 +428,8 @@ class EpisodeResult:
 
 
 def run_episode(world: World, expert: Expert, seed: int) -> EpisodeResult:
-    """Reset the world with `seed` and let the expert drive until the episode is done."""
+    """Reset the world with `seed` and let the expert drive until the episode is done: the drive `gamead record`
+    stores (closed-loop scores of the expert: gamead.sim.closed_loop with the expert planner)."""
     world.reset(seed)
     expert.reset(world)
     decisions, seconds = expert.decisions, expert.seconds
@@ -552,58 +486,3 @@ def episode_seed(seed: int, family: str, index: int) -> int:
     """The world seed of episode `index` of a family (recording and evaluation share it)."""
     family_id = FAMILIES.index(family)
     return int(np.random.SeedSequence([seed, family_id, index]).generate_state(1)[0])
-
-
-def evaluate(families: Sequence[str], episodes: int, seed: int = 1000, progress: bool = True) -> list[EpisodeResult]:
-    """Run `episodes` seeded expert episodes per family (seeds distinct from recording's default seed 0)."""
-    from tqdm import tqdm
-
-    results = []
-    for family in families:
-        world = World(family_config(family))
-        expert = Expert()
-        for i in tqdm(range(episodes), desc=f"expert {family}", disable=not progress):
-            results.append(run_episode(world, expert, episode_seed(seed, family, i)))
-    return results
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="measure the expert: collision and route completion per family")
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=FAMILIES)
-    parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--out", default="results/expert_stats.json")
-    parser.add_argument("--merge", nargs="+", default=None, help="combine earlier --out JSON files instead of running")
-    args = parser.parse_args(argv)
-    if args.merge:
-        rows = [EpisodeResult(**r) for path in args.merge for r in json.loads(Path(path).read_text())["episodes"]]
-        seeds = sorted({json.loads(Path(path).read_text())["seed"] for path in args.merge})
-        write_stats(rows, args.out, seeds[0] if len(seeds) == 1 else seeds)
-        return 0
-    write_stats(evaluate(args.families, args.episodes, args.seed), args.out, args.seed)
-    return 0
-
-
-def write_stats(results: Sequence[EpisodeResult], out: str, seed: int | list[int]) -> None:
-    """Write the per-family statistics and every episode to `out` (JSON) and a markdown table beside it."""
-    from gamead import io
-
-    stats = summarize(results)
-    table = format_stats(stats)
-    print(table)
-    payload = {"seed": seed, "families": stats, "episodes": [dataclasses.asdict(r) for r in results]}
-    io.write_json(payload, out)
-    md = out[: -len(".json")] + ".md" if out.endswith(".json") else out + ".md"
-    counts = sorted({s["episodes"] for s in stats.values()})
-    with io.atomic_open(md, "w") as handle:
-        handle.write(
-            f"# Expert statistics (measured; {'/'.join(map(str, counts))} seeded episodes per family, seed {seed})\n\n"
-            f"{table}\n\nCollision: the ego box touched another road user (highway-env's own test). Route completion:"
-            " mean fraction of the route goal driven. Completed: episodes that drove all of it. Decisions/s: expert"
-            " planning calls per second of its own compute (2 shared CPU cores, other jobs running).\n"
-        )
-    print(f"wrote {out} and {md}")
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

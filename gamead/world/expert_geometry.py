@@ -12,20 +12,17 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from highway_env.road.road import RoadNetwork
 
 from gamead import geometry
 from gamead.types import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, BevBoxIndex
 from gamead.world import idm
+from gamead.world.expert_config import ExpertConfig
 from gamead.world.highway import he_to_global
 from gamead.world.routes import Route
-
-if TYPE_CHECKING:
-    from gamead.world.expert import ExpertConfig
-    from gamead.world.world import World
 
 
 def stall_fraction(conflict: np.ndarray, speed: np.ndarray, cfg: ExpertConfig) -> float:
@@ -38,7 +35,7 @@ def stall_fraction(conflict: np.ndarray, speed: np.ndarray, cfg: ExpertConfig) -
     return float((conflict & (speed < cfg.stall_speed) & (acc <= 0.5)).mean())
 
 
-def conflict_zones(world: World, path: Route, margin: float = 1.5) -> np.ndarray:
+def conflict_zones(net: RoadNetwork, path: Route, margin: float = 1.5) -> np.ndarray:
     """(S,) bool per path point: an ego box there (along the path) comes within `margin` m of a lane that is not on
     the path's roads (so that a stop outside the zone leaves room to the crossing traffic).
 
@@ -49,7 +46,6 @@ def conflict_zones(world: World, path: Route, margin: float = 1.5) -> np.ndarray
     from shapely import STRtree
     from shapely.geometry import Polygon
 
-    net = world.road.network
     own = {lane[:2] for lane in path.lanes}
     starts = {lane[0] for lane in path.lanes}
     polygons, owners = [], []

@@ -190,7 +190,7 @@ def test_box_gap_hand_cases():
 def test_conflict_zones_cover_the_junction_not_the_approach():
     world = _world("intersection")
     path = world.paths[0]
-    zone = expert_geometry.conflict_zones(world, path)
+    zone = expert_geometry.conflict_zones(world.road.network, path)
     s_ego = path.project(world.ego.position)[0]
     assert not zone[path.s <= s_ego].any()  # the ego starts on its own approach, away from crossing lanes
     # the junction (where the route leaves the approach lane) is a conflict zone
