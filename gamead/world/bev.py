@@ -16,10 +16,10 @@ from gamead.world.render import (
     MARKING_COLOR,
     ROAD_COLOR,
     SIDEWALK_COLOR,
-    RenderScene,
     base_colors,
     prepare,
 )
+from gamead.world.render_scene import RenderScene
 
 # --- bird's-eye view ----------------------------------------------------------------------------------------------
 

@@ -1,10 +1,11 @@
-"""Level pinhole cameras on the ego (the nuScenes rig of REFERENCE section 4) and the projection helpers the renderer
-draws with.
+"""Level pinhole cameras on the ego (the nuScenes-like six-camera rig of Bench2Drive's agents) and the projection
+helpers the renderer draws with.
 
 Cameras are level (yaw only), with OpenCV camera axes: x right, y down, z forward (`CameraSpec.sensor2ego`). Pixels:
 pixel (row i, column j) covers [j, j + 1) x [i, i + 1) in image coordinates, so its centre is (j + 0.5, i + 0.5) and the
-principal point of a W x H camera is (W / 2, H / 2). The rig's poses and fields of view, stated by REFERENCE in CARLA's
-frame (y right, yaw clockwise), are converted to the canonical ego frame (x forward, y left, yaw counter-clockwise).
+principal point of a W x H camera is (W / 2, H / 2). The rig's poses and fields of view, as Bench2Drive's agents
+declare them in CARLA's frame (y right, yaw clockwise), are converted to the canonical ego frame (x forward, y left,
+yaw counter-clockwise).
 """
 
 from __future__ import annotations
@@ -80,9 +81,9 @@ class CameraSpec:
 
 
 CAMERA_HEIGHT = 1.6
-"""Metres; every nuScenes-rig camera is mounted at this height (REFERENCE section 4)."""
+"""Metres; every camera of the rig is mounted at this height (as on Bench2Drive's agents)."""
 
-# REFERENCE section 4 gives (x, y_right, yaw_clockwise); canonical is (x, y_left, yaw_ccw): negate y and yaw.
+# Bench2Drive's sensors() give (x, y_right, yaw_clockwise, fov); canonical is (x, y_left, yaw_ccw): negate y and yaw.
 _RIG_CARLA: dict[str, tuple[float, float, float, float]] = {
     "CAM_FRONT": (0.80, 0.0, 0.0, 70.0),
     "CAM_FRONT_RIGHT": (0.27, 0.55, 55.0, 70.0),
@@ -94,7 +95,8 @@ _RIG_CARLA: dict[str, tuple[float, float, float, float]] = {
 
 
 def nuscenes_rig(width: int = 352, height: int = 128) -> tuple[CameraSpec, ...]:
-    """The 6-camera rig of REFERENCE section 4 in the canonical ego frame, in types.CAMERA_NAMES order."""
+    """The 6-camera rig (Bench2Drive's poses and fields of view) in the canonical ego frame, in types.CAMERA_NAMES
+    order."""
     rig = []
     for name in CAMERA_NAMES:
         x, y_right, yaw_cw, fov = _RIG_CARLA[name]

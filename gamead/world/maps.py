@@ -1,4 +1,4 @@
-"""Static road geometry of a highway-env network and the map elements cut from it (REFERENCE section 1).
+"""Static road geometry of a highway-env network and the map elements cut from it (SparseDrive's online-map setup).
 
 Every painted lane line of highway-env becomes a polyline; striped lines are "divider", continuous lines (road edges)
 are "boundary"; crosswalks of the crowd (crowd.py) are "ped_crossing", their closed outline as one polyline. They

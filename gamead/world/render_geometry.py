@@ -6,15 +6,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gamead import geometry
 from gamead.types import BoxIndex
-
-if TYPE_CHECKING:
-    from gamead.world.render import RenderScene
+from gamead.world.render_scene import RenderScene
 
 LIGHT_DIR = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
 """Unit direction towards the light, in the ego frame (high, from the front-left-ish rear)."""

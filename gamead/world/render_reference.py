@@ -17,10 +17,10 @@ from gamead.world.render import (
     SHADOW_COLOR,
     CameraView,
     Prepared,
-    RenderScene,
     render_rig,
 )
 from gamead.world.render_geometry import FACE_VERTICES, SIDE_FACES, BoxFace
+from gamead.world.render_scene import RenderScene
 
 # --- naive reference (benchmark baseline and cross-check) ---------------------------------------------------------
 

@@ -19,6 +19,7 @@ from gamead.world import render
 from gamead.world.cameras import CameraSpec
 from gamead.world.families import WorldConfig
 from gamead.world.maps import RoadGeometry
+from gamead.world.render_scene import RenderScene
 
 _C = {name: i for i, name in enumerate(AGENT_CLASSES)}
 CLASS_COLORS: dict[int, tuple[int, int, int]] = {
@@ -58,8 +59,8 @@ def zebra(outline: np.ndarray, stripe: float = 0.5, period: float = 1.0) -> list
     return out
 
 
-def render_scene(frame: Frame, geom: RoadGeometry, cfg: WorldConfig) -> render.RenderScene:
-    """A render.RenderScene of a frame: lane surfaces and lines within render_radius, agent boxes, in the ego frame."""
+def render_scene(frame: Frame, geom: RoadGeometry, cfg: WorldConfig) -> RenderScene:
+    """A RenderScene of a frame: lane surfaces and lines within render_radius, agent boxes, in the ego frame."""
     pose = frame.ego_pose
     polygons, markings, dashed = [], [], []
     r2 = cfg.render_radius**2
@@ -86,7 +87,7 @@ def render_scene(frame: Frame, geom: RoadGeometry, cfg: WorldConfig) -> render.R
                 offsets.append(float(arc[a]))  # dashes stay put in the world from keyframe to keyframe
     keep = drawn_agents(frame, cfg)
     near = functools.partial(_near_polygons, pose=pose, r2=r2)
-    return render.RenderScene(
+    return RenderScene(
         road_polygons=polygons + near(geom.parking),
         markings=markings,
         marking_dashed=dashed,
