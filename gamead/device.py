@@ -3,8 +3,8 @@
 Each decision is a small function of the device string and a config switch, so that the CUDA-only branches are chosen
 (and tested) on a machine without a GPU:
 
-- `autocast(device, enabled)`: bf16 autocast on CUDA, a disabled context on CPU (REFERENCE section 1: autocast on
-  CUDA, off on CPU), for training (`train.amp`) and inference (evaluate, bench/model_latency.py).
+- `autocast(device, enabled)`: bf16 autocast on CUDA, a disabled context on CPU, for training (`train.amp`) and
+  inference (evaluate, bench/model_latency.py).
 - `wants_channels_last(device, enabled)` / `apply_channels_last(module, device, enabled)`: the camera backbone's conv
   weights in channels_last (NHWC) on CUDA, where cuDNN's tensor-core kernels want it; a no-op on CPU
   (`camera.backbone.channels_last`). `ImageEncoder.forward` follows the layout of its first conv weight, so the

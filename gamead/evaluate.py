@@ -4,7 +4,7 @@
 Each batch slot walks whole scenes in time order (the store's SequenceSampler without shuffling), carrying the
 planner memory as in training, so RCES and the temporal attention see the same history they would online. Every
 frame is recorded once (the sampler's end-of-epoch padding repeats are dropped). The GT command is used at test time
-(as the peers do; REFERENCE section 1).
+(as the peers do).
 """
 
 from __future__ import annotations

@@ -22,9 +22,9 @@ TTC_EPS = 1e-3
 TTC_MAX = 8.0
 """TTC cap in seconds (paper: 8.0)."""
 RISK_TAU = 2.0
-"""TTC decay of the risk kernel in seconds (paper leaves it open; REFERENCE default)."""
+"""TTC decay of the risk kernel in seconds (paper leaves it open; our default)."""
 RISK_SIGMA = 5.0
-"""Distance decay of the risk kernel in metres (paper leaves it open; REFERENCE default)."""
+"""Distance decay of the risk kernel in metres (paper leaves it open; our default)."""
 STATIC_MOTION = 0.5
 """Metres below which a trajectory counts as static and keeps heading straight ahead (see trajectory_headings and
 first_to_last_distance for the two ways of measuring it)."""

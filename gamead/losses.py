@@ -1,4 +1,4 @@
-"""Motion and planning losses (REFERENCE section 1 "Losses"), pure functions of tensors.
+"""Motion and planning losses (SparseDrive's terms), pure functions of tensors.
 
 - Motion: winner-takes-all over the A modes on the cumulative trajectories (the mode with the smallest mean
   displacement over the valid GT steps wins); sigmoid focal loss on the mode scores (target: the winner), weight 0.2;
@@ -223,8 +223,8 @@ def planner_losses(out: PlannerOutput, batch: Batch, plan_modes: int, cfg: LossC
 def matched_motion_targets(
     matching: list[tuple[torch.Tensor, torch.Tensor]], batch: Batch, num_queries: int, agent_query: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """GT futures of the planner's agent tokens through the last detection layer's Hungarian assignment (REFERENCE
-    section 1: "motion targets come from the last detection layer's Hungarian assignment").
+    """GT futures of the planner's agent tokens through the last detection layer's Hungarian assignment, where
+    SparseDrive takes its motion targets from.
 
     matching: per batch element (query idx, GT idx); agent_query (B, N) the query behind each agent token.
     Returns agent_future (B, N, T, 2), agent_future_mask (B, N, T) and agent_mask (B, N) (matched tokens).

@@ -1,7 +1,7 @@
 """GameAD = an input encoder + the motion/planning head, one model for both input modes.
 
 `outputs, memory = model(batch, memory)`: temporal state is passed in and returned, reset per batch slot by
-`batch.is_first` (DESIGN "Conventions"). Both encoders keep one contract,
+`batch.is_first` (docs/architecture.md, "Conventions"). Both encoders keep one contract,
 
     tokens, perception, encoder_memory = encoder(batch, encoder_memory)
 
@@ -12,7 +12,7 @@
 
 and the planner (gamead/planning/motion_planner.py) turns the tokens into plans. The model returns one `Outputs` and
 one `Memory` (gamead/outputs.py) in both modes. Every GameAD module has its config in `config.ModulesConfig`, None
-when it is off; all off gives the SparseDrive baseline (REFERENCE section 6). Camera training stage 1 has no planner
+when it is off; all off gives the SparseDrive baseline. Camera training stage 1 has no planner
 (`planner=None`).
 """
 

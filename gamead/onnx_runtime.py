@@ -1,6 +1,6 @@
 """An exported model file (`gamead export`) run by onnxruntime, called like the model it came from.
 
-`OnnxModel(path)(batch, memory) -> (Outputs, Memory)` is GameAD's own contract (DESIGN "Conventions"), so the
+`OnnxModel(path)(batch, memory) -> (Outputs, Memory)` is GameAD's own contract (docs/architecture.md), so the
 closed loop, `gamead eval` and the Bench2Drive agent drive a .onnx file where they would drive a checkpoint
 (`load_model`). The file holds one graph of fixed shapes (ONNX Runtime needs no Python control flow) and, in its
 metadata under `gamead`, a JSON record (docs/export.md):

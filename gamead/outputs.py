@@ -183,7 +183,7 @@ class PlanMemory:
 class PlannerMemory:
     """Per batch slot, detached: every agent's instance queue, the previous frame's ego feature, RCES's plan history.
 
-    The instance queue (REFERENCE section 1, "Motion and planning head"): for each agent slot n of the frame the
+    The instance queue of SparseDrive's motion and planning head: for each agent slot n of the frame the
     memory was made in, that agent's own final agent queries of the last L frames, newest first (l = 0: that frame
     itself, l = 1: the frame before, ...), keyed by its track id. An entry is valid only where the agent was real,
     tracked (id >= 0) and confident (PlannerConfig.queue_confidence) in that frame. The next frame's agents find

@@ -1,6 +1,6 @@
 """Typed containers shared by every part of gamead.
 
-Canonical ego frame (DESIGN.md): origin at the ego reference point, x forward, y left, z up; metres, radians
+Canonical ego frame (docs/architecture.md): origin at the ego reference point, x forward, y left, z up; metres, radians
 counter-clockwise, seconds. Every source (world, nuScenes, CARLA) converts into it at its boundary.
 
 Shape letter key, used in docstrings and in a comment on every reshape, gather and einsum:
@@ -50,7 +50,7 @@ class Command(enum.IntEnum):
 
 
 COMMAND_LATERAL_THRESHOLD = 2.0
-"""Metres of lateral offset at 3 s that make a turn command (REFERENCE section 1)."""
+"""Metres of lateral offset at 3 s that make a turn command."""
 
 
 def command_from_future(future: np.ndarray, mask: np.ndarray | None = None) -> Command:

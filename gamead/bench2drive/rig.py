@@ -1,6 +1,6 @@
 """Bench2Drive's sensor rig as the leaderboard wants it (`sensors()`), and the camera calibration computed from it.
 
-The rig (Bench2Drive's UniAD / VAD agents, REFERENCE section 4): six 1600 x 900 RGB cameras at z 1.60 m (the poses and
+The rig (Bench2Drive's UniAD / VAD agents): six 1600 x 900 RGB cameras at z 1.60 m (the poses and
 fields of view of gamead.world.cameras, which the world already renders), an IMU and a GNSS at x -1.4 m and the
 speedometer pseudo-sensor, all read at 20 Hz. Poses are stated as the leaderboard states them: CARLA's left-handed
 vehicle frame (x forward, y RIGHT, z up), angles in degrees, yaw clockwise seen from above (positive yaw looks right).
@@ -9,7 +9,7 @@ Calibration is never typed in: intrinsics come from an image's width, height and
 principal point at the image centre, pixel-edge convention as in gamead.world.cameras), extrinsics from the spec's
 x, y, z, roll, pitch, yaw through CARLA's rotation convention (`carla_rotation`, as carla.Transform.get_matrix builds
 it), mirrored into the canonical ego frame (x forward, y LEFT, z up) and composed with the OpenCV camera axes (x right,
-y down, z forward). Peers type these matrices in; Bench2Drive issue 36 is their CAM_BACK lidar2img, which lacks the
+y down, z forward). Peers type these matrices in; a Bench2Drive issue thread shows their CAM_BACK lidar2img without the
 intrinsics. `tests/bench2drive/test_rig.py` projects a point on every optical axis onto its image centre.
 """
 

@@ -1,4 +1,4 @@
-"""Camera mode's settings (REFERENCE sections 1 and 6): ResNet + FPN -> sparse detection + online map -> the planner.
+"""Camera mode's settings: SparseDrive's ResNet + FPN -> sparse detection + online map (+ RTA) -> the planner.
 
 `CameraConfig` nests one config per component: the backbone, the decoder stack both heads share, the detection head
 (with its instance bank and loss), the map head (likewise); RTA between the heads is `ModulesConfig.rta`. C, the FPN
@@ -138,7 +138,7 @@ REFERENCE_MATCH_WEIGHTS = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0
 
 @dataclasses.dataclass(frozen=True)
 class DetectionLossConfig:
-    """Detection losses and matching costs (REFERENCE section 1; perception/detection_loss.py).
+    """Detection losses and matching costs (SparseDrive's; perception/detection_loss.py).
 
     Attributes:
         cls_weight: focal classification weight.

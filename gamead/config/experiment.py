@@ -21,7 +21,7 @@ from gamead.types import MOTION_STEPS, PLAN_STEPS
 
 @dataclasses.dataclass(frozen=True)
 class ObjectEncoderConfig:
-    """Object mode: boxes and polylines from the record -> agent and map tokens (REFERENCE section 1, DESIGN).
+    """Object mode: boxes and polylines from the record -> agent and map tokens (no perception).
 
     Attributes:
         embed_dim: C, token width.
@@ -49,7 +49,7 @@ class ObjectEncoderConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
-    """The SparseDrive-style motion and planning head (REFERENCE section 1 "Motion and planning").
+    """The SparseDrive-style motion and planning head.
 
     Attributes:
         embed_dim: C.
@@ -63,12 +63,12 @@ class PlannerConfig:
         plan_steps: ego plan steps (6 x 0.5 s).
         max_agent_keys: agent-agent attention keys, the most confident agents (SparseDrive: 50).
         max_map_keys: agent-map attention keys, the nearest map elements (SparseDrive: 10).
-        rescore: collision-aware rescoring of the command's modes (off: the best-scoring mode as it is; issue 12
-            asks for every number with it on and off, `gamead eval --no-rescore`).
+        rescore: collision-aware rescoring of the command's modes (off: the best-scoring mode as it is; the study
+            reports every number with it on and off, `gamead eval --no-rescore`).
         rescore_confidence: collision-aware rescoring, agents with confidence >= this count.
         rescore_motion_modes: collision-aware rescoring checks each agent along its this many most likely motion
             modes, a worst case over them (the paper's minimax reading applied to the check); 1 is SparseDrive's
-            rule, the most likely only. Default 3, chosen on validation (issue 12, results/study_crowd/
+            rule, the most likely only. Default 3, chosen on validation (results/study_crowd/
             probe_k_decision.md): in closed loop it cut GameAD's collisions 36.0 -> 21.6 % and left the baseline's at
             25.6 %; 6 (every mode) flags every plan mode in 43-46 % of frames. More than motion_modes checks them all.
             Post-processing only, no weights.
@@ -118,7 +118,7 @@ class PlannerConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Loss weights (REFERENCE section 1 "Losses").
+    """Loss weights (SparseDrive's terms).
 
     Attributes:
         motion_cls: motion mode focal loss weight.
@@ -128,7 +128,7 @@ class LossConfig:
         ego_status: 10-d ego status L1 weight.
         spa_anchor: L1 weight of the winner-takes-all regression of SPA's refined anchors T_bar (the GT command's
             modes, per-step offsets, as plan_reg) to the GT plan; used only when SPA is on. 1.0, plan_reg's weight:
-            T_bar seeds the plan queries and the first risk matrix, so it should be a plan in its own right (issue 12).
+            T_bar seeds the plan queries and the first risk matrix, so it should be a plan in its own right.
         focal_alpha: sigmoid focal loss alpha.
         focal_gamma: sigmoid focal loss gamma.
         aux_layers: also supervise every intermediate layer's refine (deep supervision).
@@ -147,7 +147,7 @@ class LossConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation and bookkeeping (REFERENCE section 1 "Training").
+    """Optimisation and bookkeeping.
 
     Attributes:
         steps: optimiser steps.

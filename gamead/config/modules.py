@@ -1,4 +1,4 @@
-"""The GameAD modules' settings (paper Method; REFERENCE section 6): SPA, MRSA (with its risk kernel), RCES and RTA.
+"""The GameAD modules' settings (paper Method): SPA, MRSA (with its risk kernel), RCES and RTA.
 
 `ModulesConfig` holds one config per module, None where the module is off; every one None is the SparseDrive
 baseline. Each config holds what only its module reads: the widths a module shares with the head it sits in (C,
@@ -36,8 +36,8 @@ class RiskConfig:
     same the PRE metric uses.
 
     Attributes:
-        tau: TTC decay in seconds (the paper leaves it open; REFERENCE default 2.0).
-        sigma: distance decay in metres (the paper leaves it open; REFERENCE default 5.0).
+        tau: TTC decay in seconds (the paper leaves it open; default 2.0).
+        sigma: distance decay in metres (the paper leaves it open; default 5.0).
         eps: added to the closing speed in the TTC denominator (paper: 1e-3).
         ttc_max: TTC cap in seconds (paper: 8.0; the paper's TTC equation calls it sigma).
         dt: seconds between trajectory steps, used for the finite-difference velocities.
@@ -111,7 +111,7 @@ class RCESConfig:
         distance: "hausdorff" (paper, default) or "euclidean" (mean pointwise) over the overlapping steps.
         consistency_weight: weight of the consistency term in the mode choice; 0 (default) = no score term, RCES
             only matches and fuses history (the paper gives no score term; the old default 1.0 x metres swamped the
-            logits and locked the choice onto the previous mode, issue 12).
+            logits and locked the choice onto the previous mode).
         consistency_scale: "metres" (-weight x the distance to the closest usable past plan, in metres; the default,
             so that saved configs with the old weight 1.0 keep their meaning) or "logit_spread" (the distance min-max
             scaled per sample to the logits' spread, so weight 1 means the farthest candidate loses the whole spread
@@ -172,7 +172,7 @@ class RTAConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModulesConfig:
-    """Which GameAD modules are built, and their settings: None = off (paper Method; REFERENCE section 6).
+    """Which GameAD modules are built, and their settings: None = off (paper Method).
 
     Attributes:
         spa: Strategic Payload Adapter refines the k-means plan templates (off: the templates as they are).

@@ -3,7 +3,7 @@
 Presets: `tiny-object` (CPU, trains in minutes), `small-object` (3 planner layers, C = 128: the issue-12 study),
 `paper-object` (SparseDrive-S scale head, object input),
 `tiny-camera` (CPU camera mode, the suite's), `small-camera` (the CPU camera recipe at 352 x 128 that is meant to
-see: issue 30) and `paper-camera` (SparseDrive-S sizes). Others add presets with `PRESETS[name] = factory`.
+see held-out scenes) and `paper-camera` (SparseDrive-S sizes). Others add presets with `PRESETS[name] = factory`.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def paper_object() -> ExperimentConfig:
 
 
 def small_object() -> ExperimentConfig:
-    """The study preset of issue 12: SparseDrive's 3 planner layers (so the risk sees predicted motion after layer
+    """The study's preset: SparseDrive's 3 planner layers (so the risk sees predicted motion after layer
     0) at C = 128, 4 heads, object input; trains on CPU in about an hour."""
     width = 128
     return ExperimentConfig(
@@ -67,7 +67,7 @@ evaluation counts boxes within 30 m). paper-camera keeps SparseDrive's 50 m for 
 
 
 def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -> CameraConfig:
-    """Issue 30's recipe for a from-scratch camera detector (results/camera_levers/levers_300.md): targets within
+    """The recipe for a from-scratch camera detector (results/camera_levers/levers_300.md): targets within
     30 m, the 2D centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit:
     car AP +0.13 to +0.15 at each of 3 seeds), and the details aligned with Sparse4D / SparseDrive, which the fit
     found neutral or slightly negative (depth and the memory gate -0.004 to -0.033): the dense depth branch, a
@@ -87,7 +87,7 @@ def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -
 
 def tiny_camera() -> ExperimentConfig:
     """CPU camera preset (the suite's): ResNet-18, FPN 64, 128x352 input, 100 detection / 20 map queries, 2 decoder
-    layers, with issue 30's recipe (seeing_camera) and the cosine floor at 1e-3 of the peak."""
+    layers, with the from-scratch recipe (seeing_camera) and the cosine floor at 1e-3 of the peak."""
     return ExperimentConfig(
         name="tiny-camera",
         mode="camera",
@@ -97,7 +97,7 @@ def tiny_camera() -> ExperimentConfig:
 
 
 def small_camera() -> ExperimentConfig:
-    """The CPU camera preset at 352 x 128 for held-out training (issue 30): tiny-camera's recipe with 3 decoder
+    """The CPU camera preset at 352 x 128 for held-out training: tiny-camera's recipe with 3 decoder
     layers and 200 detection / 30 map queries."""
     return ExperimentConfig(
         name="small-camera",

@@ -1,4 +1,4 @@
-"""K-means anchors for the detection, map, motion and planning queries (REFERENCE section 1, "K-means anchors").
+"""K-means anchors for the detection, map, motion and planning queries, as SparseDrive seeds them.
 
 Anchors only seed the queries (the heads predict offsets from them). From a store:
 
@@ -35,7 +35,7 @@ DETECTION_RANGE = 55.0
 PP_SAMPLES_PER_CLUSTER = 20
 """k-means++ seeds on at most this many samples per cluster (a random subset); Lloyd's uses all samples."""
 MAP_HALF_X = 30.0
-"""Half the map patch along x (60 m longitudinal, REFERENCE section 1), for the default map anchors."""
+"""Half the map patch along x (SparseDrive's 60 m longitudinal patch), for the default map anchors."""
 MAP_HALF_Y = 15.0
 """Half the map patch along y (30 m lateral)."""
 DUPLICATE_NOISE = 1e-3

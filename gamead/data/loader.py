@@ -1,6 +1,6 @@
 """Reading a record store for training: the frames as a Dataset, the streaming sequence sampler, the loader.
 
-The sampler implements REFERENCE section 1 "Streaming": each of the batch slots walks one scene in time order and
+The sampler streams scenes: each of the batch slots walks one scene in time order and
 `is_first` marks where a slot starts a new scene (its temporal memory must be reset). `IndexedDataset` and
 `collate_indexed` turn the sampler's (index, is_first) items into Batches; `SkipFirst` resumes mid-epoch.
 """
@@ -108,7 +108,7 @@ def _greedy_split(order: Sequence[int], sizes: Sequence[int], bins: int) -> list
 
 
 class SequenceSampler(torch.utils.data.Sampler):
-    """Streaming batches (REFERENCE section 1): each of the `batch_size` slots walks whole scenes in time order.
+    """Streaming batches: each of the `batch_size` slots walks whole scenes in time order.
 
     Per epoch the scene order is shuffled with (seed, epoch) (the same on every rank), scenes are split across ranks
     (disjoint, balanced by frame count) and then across the slots of a rank (balanced likewise). Every rank yields the

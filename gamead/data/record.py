@@ -1,4 +1,4 @@
-"""Record expert-driven world episodes into the on-disk store (issue 3, item 5): `gamead record`.
+"""Record expert-driven world episodes into the on-disk store: `gamead record`.
 
 One scene per episode, id `<family>-<index:06d>`, written atomically by store.write_scene. The expert's statistics of
 each scene go to `<out>/expert_log/<scene id>.json` right after the scene itself, so an interrupted recording resumes

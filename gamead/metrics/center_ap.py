@@ -1,7 +1,7 @@
 """Detection AP by centre distance, the nuScenes way, for any store (the world's included) without the devkit.
 
 nuscenes-devkit's DetectionEval needs the nuScenes tables; the world has none. This module computes the devkit's
-detection AP (REFERENCE section 2, detection_cvpr_2019) from our own boxes, with the devkit's rules:
+detection AP (detection_cvpr_2019) from our own boxes, with the devkit's rules:
 
 - Both GT and predictions are kept only within `max_range` metres (xy) of the ego; the devkit's ranges are per class
   (40-50 m), the camera study uses 30 m for every class. GT with fewer than `min_points` points is dropped, as the

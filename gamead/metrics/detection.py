@@ -1,4 +1,4 @@
-"""Detection and tracking evaluation through nuscenes-devkit (REFERENCE section 2: detection_cvpr_2019 and
+"""Detection and tracking evaluation through nuscenes-devkit (detection_cvpr_2019 and
 tracking_nips_2019).
 
 Our boxes live in each keyframe's canonical ego frame (gamead/data/nuscenes.py); the devkit wants global boxes in its

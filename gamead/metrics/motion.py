@@ -1,4 +1,4 @@
-"""Motion forecasting metrics in the SparseDrive / UniAD style (REFERENCE section 2, "Motion metrics").
+"""Motion forecasting metrics in the SparseDrive / UniAD style.
 
 Classes: "car" (every vehicle and two-wheeler class) and "pedestrian"; barriers and cones are not forecast. Per
 sample, predictions with score >= 0.2 are matched greedily, highest score first, to the nearest unmatched GT of the

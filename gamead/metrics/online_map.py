@@ -1,4 +1,4 @@
-"""Online-map AP with the Chamfer distance (REFERENCE section 2, "Map AP"; the MapTR / SparseDrive protocol).
+"""Online-map AP with the Chamfer distance (the MapTR / SparseDrive protocol).
 
 Polylines are resampled to 200 points by arc length; the Chamfer distance between two polylines is the mean of the two
 directed mean nearest-point distances. Per class and threshold (0.5 / 1.0 / 1.5 m), predictions of all samples are

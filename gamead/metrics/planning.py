@@ -1,6 +1,6 @@
 """Open-loop planning metrics: L2, collision, Planning Risk Exposure (PRE) and temporal consistency (TPC).
 
-Conventions follow REFERENCE section 2 (what papers report) and the GameAD paper's PRE equations:
+Conventions follow what the papers report (docs/metrics.md) and the GameAD paper's PRE equations:
 
 - L2 at step t: distance between predicted and GT waypoint.
 - Collision (SparseDrive): an ego box 4.084 m x 1.85 m whose centre sits 0.5 m ahead of the waypoint along the
@@ -53,8 +53,8 @@ class PlanningMetricParams:
     """Parameters of the planning metrics; printed and stored with every result.
 
     Attributes:
-        tau: PRE TTC decay in seconds (the paper leaves it open; REFERENCE default 2.0).
-        sigma: PRE distance decay in metres (REFERENCE default 5.0).
+        tau: PRE TTC decay in seconds (the paper leaves it open; default 2.0).
+        sigma: PRE distance decay in metres (default 5.0).
         eps: added to the closing speed in the TTC denominator (paper 1e-3).
         ttc_max: TTC cap in seconds (paper 8.0).
         dt: seconds between plan steps.

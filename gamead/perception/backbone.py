@@ -1,4 +1,4 @@
-"""Image backbone: ResNet-18/34/50 and an FPN, written here (REFERENCE section 1, "Image side").
+"""Image backbone: ResNet-18/34/50 and an FPN, written here (SparseDrive's image side).
 
 torchvision cannot be installed beside the CPU torch build, so the ResNet is written here with torchvision's parameter
 names (`conv1`, `bn1`, `layer1.0.conv1`, ..., `layer2.0.downsample.0/1`). A torchvision or timm ImageNet checkpoint

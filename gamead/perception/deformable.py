@@ -1,4 +1,4 @@
-"""Deformable feature aggregation, pure PyTorch (REFERENCE section 1, "Deformable feature aggregation").
+"""Deformable feature aggregation, pure PyTorch (Sparse4D's, without its CUDA op).
 
 Each instance owns a set of 3D key points (boxes: 7 fixed points at the centre and +-0.45 x size along each box axis,
 plus learned offsets, rotated by the yaw and moved to the centre; polylines: learned offsets around every point, lifted

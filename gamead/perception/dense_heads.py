@@ -1,4 +1,4 @@
-"""Dense auxiliary heads on the FPN maps, for a backbone trained from scratch (issue 30; REFERENCE section 1).
+"""Dense auxiliary heads on the FPN maps, for a backbone trained from scratch.
 
 A sparse detector trained only through the few pixels its key points sample learns slowly from a random backbone.
 Two dense heads give every pixel a target:

@@ -1,4 +1,4 @@
-"""Sparse 3D detection head, Sparse4D style (REFERENCE section 1, "Detection head").
+"""Sparse 3D detection head, Sparse4D style.
 
 The head is the shared `SparseDecoder` (sparse_decoder.py) with the detection parts: the 11-number box anchor
 (`AnchorIndex`), the anchor encoder (position 3 -> C/2, size 3 -> C/8, yaw 2 -> C/8, velocity 3 -> C/4), box key points

@@ -1,4 +1,4 @@
-"""The detection head's loss (REFERENCE section 1, "Detection head"): Hungarian matching per decoder layer (focal
+"""The detection head's loss, SparseDrive's: Hungarian matching per decoder layer (focal
 class cost + weighted L1 box cost), then focal classification, L1 box, BCE centerness and focal yawness, each summed
 over the layers and divided by the number of GT boxes. `sigmoid_focal_loss` and `hungarian` are the ones every set
 loss here uses (the online map head's, and the planner's mode scores in gamead/losses.py).

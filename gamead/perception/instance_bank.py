@@ -1,4 +1,4 @@
-"""Box anchors and the temporal instance bank of the Sparse4D-style heads (REFERENCE section 1, "Detection head").
+"""Box anchors and the temporal instance bank of the Sparse4D-style heads.
 
 The bank holds the learned anchors and zero initial features. Its temporal memory (`InstanceMemory`) is explicit:
 `get` turns the previous frame's memory into warped temporal instances, `merge` appends them to the top current
@@ -155,7 +155,7 @@ class BankQueries:
 
 @dataclasses.dataclass
 class MergedInstances:
-    """Instances after the first decoder layer: top current ones plus remembered ones (REFERENCE section 1).
+    """Instances after the first decoder layer: top current ones plus remembered ones, as Sparse4D merges them.
 
     Attributes:
         feature: (B, Q, C).  anchor: (B, Q, D).

@@ -1,4 +1,4 @@
-"""Sparse online vector-map head (REFERENCE section 1, "Online map head").
+"""Sparse online vector-map head.
 
 A second Sparse4D-style head on the shared `SparseDecoder`: each query is a polyline of 20 (x, y) points in metres in
 the ego frame (anchors from k-means of training polylines), 3 classes (MAP_CLASSES: divider, pedestrian crossing,

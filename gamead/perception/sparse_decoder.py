@@ -1,13 +1,12 @@
-"""The Sparse4D-style instance decoder both perception heads share (REFERENCE section 1, "Detection head",
-"Deformable feature aggregation").
+"""The Sparse4D-style instance decoder both perception heads share.
 
 Each layer = temporal attention (to the remembered instances), self-attention, norm, deformable aggregation, FFN on
 concat(aggregated, input), norm, refine; with `first_layer_attention` off layer 0 starts at the aggregation, as in
 Sparse4D. Attention is decoupled: queries and keys are concat(feature, anchor embedding) (2C), values are projected
 to 2C and the output back to C. After the first layer the instance bank merges the top
 current instances with the remembered ones. The decoder is stepped layer by layer (`begin` / `step` / `finish`) so
-that a caller can put RTA between the map head's and the detection head's layers (REFERENCE section 6); `forward` runs
-all layers. What kind of instance it decodes (boxes in detection.py, polylines in online_map.py) comes in as the
+that a caller can put RTA between the map head's and the detection head's layers (where the paper puts it); `forward`
+runs all layers. What kind of instance it decodes (boxes in detection.py, polylines in online_map.py) comes in as the
 anchor encoder, the key-point generator and the refinement module.
 """
 

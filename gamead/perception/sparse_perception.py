@@ -1,20 +1,20 @@
-"""Camera mode: images in, planner tokens out (REFERENCE section 1 "Image side", section 6; paper Method).
+"""Camera mode: images in, planner tokens out (SparseDrive's image side, the paper's RTA).
 
 `SparsePerception` is the camera-mode encoder: ResNet + FPN (backbone.py) -> one FeatureTable per frame -> the sparse
 detection head and the sparse online-map head stepped layer by layer, with RTA after each map layer gating the same
-detection layer (topology_anchoring.run_anchored_heads; REFERENCE section 6) -> the `ObjectTokens` the motion
+detection layer (topology_anchoring.run_anchored_heads) -> the `ObjectTokens` the motion
 planner also gets from the object encoder in object mode:
 
 - agent tokens = Linear(detection instance feature + anchor embedding) of the (top-k most confident) detection
   queries, with their decoded centre, yaw, velocity, size (detached: geometry seeds the planner, gradients reach the
   detection features only), argmax class, track id and confidence = max class probability x centerness;
 - map tokens = Linear(map instance feature + anchor embedding), centred at each polyline's mean point;
-- the ego feature = Linear(mean over the front camera's stride-32 FPN map) (REFERENCE section 1, "Motion and planning":
-  "ego feature pooled from the front camera's stride-32 map"), added to the planner's ego token.
+- the ego feature = Linear(mean over the front camera's stride-32 FPN map), SparseDrive's ego
+  feature, added to the planner's ego token.
 
 The encoder contract of gamead/model.py: `tokens, perception, memory = encoder(batch, memory)`, where the memory holds
-both heads' instance banks (explicit, detached, reset per slot by `batch.is_first`). Two-stage training (REFERENCE
-section 1 "Training"): stage 1 builds the model without a planner and the encoder with `planner_tokens=False`
+both heads' instance banks (explicit, detached, reset per slot by `batch.is_first`). Two-stage training (as
+SparseDrive trains): stage 1 builds the model without a planner and the encoder with `planner_tokens=False`
 (perception losses only); stage 2 builds the whole model and is initialised from a stage-1 checkpoint
 (gamead/checkpoint.py `initialise_weights`), with the backbone on a lower learning rate (`parameter_groups`).
 
@@ -224,7 +224,7 @@ def build_rta(cfg: RTAConfig, embed_dim: int, num_heads: int) -> nn.Module:
 
 
 STAGE_BACKBONE_LR_SCALE = {1: 0.5, 2: 0.1}
-"""SparseDrive's backbone learning-rate factor per training stage (REFERENCE section 1 "Training")."""
+"""SparseDrive's backbone learning-rate factor per training stage."""
 
 
 def with_stage(cfg: ExperimentConfig, stage: int) -> ExperimentConfig:

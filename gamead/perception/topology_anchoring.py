@@ -11,11 +11,11 @@ are E_bar itself and the map tokens E_bar + E_map (the sum in the equation); the
 (g = sigmoid(E_bar + Attention(E_bar)) with E_bar = 0 there). The 1-d convolutions use kernel size 1, because the
 detection instances are an unordered set: a wider kernel would mix whichever queries happen to be neighbours.
 
-Unidirectional by default (map -> detection, REFERENCE section 6): the map embeddings are detached, so the detection
+Unidirectional by default (map -> detection, the paper's): the map embeddings are detached, so the detection
 losses do not train the map branch through RTA; `stop_map_gradient=False` lets the gradient flow. The bidirectional
 variant (the paper's ablation, which it reports as worse) adds the mirror path detection -> map.
 
-`run_anchored_heads` places RTA inside perception (REFERENCE section 6): map layer i runs, then detection layer i,
+`run_anchored_heads` places RTA inside perception where the paper puts it: map layer i runs, then detection layer i,
 whose instance features are gated by map layer i's instances right before its refinement.
 """
 

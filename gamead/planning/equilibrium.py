@@ -1,7 +1,7 @@
 """RCES: Risk-Consistent Equilibrium Stabilization (paper section "Risk-Consistent Equilibrium Stabilization").
 
 The paper states the idea (match the current candidates to historical strategies with the Hausdorff distance; the
-command gates the history) without equations. Our reading, written to avoid each mistake REFERENCE section 3 lists for
+command gates the history) without equations. Our reading, written to avoid each mistake of
 MomAD's released code:
 
 - History: the last `history` chosen plans per batch slot (default 3, not 1), with their plan query, command, ego pose
@@ -18,7 +18,7 @@ MomAD's released code:
   history; h_p = W_h (sum_h w_ph q_h); g_p = sigmoid(W_g [q_p; h_p]);
   q'_p = q_p + exp(-min_h d_ph / temperature) g_p h_p, so the candidates that match a past plan take most of its query.
   W_h starts at zero, so q'_p = q_p at initialisation: RCES on starts as RCES off.
-- Consistency in the final choice (off by default, consistency_weight = 0; the paper gives no score term, issue 12):
+- Consistency in the final choice (off by default, consistency_weight = 0; the paper gives no score term):
   s'_p = s_p + consistency(p), "metres" (- weight * min_h d_ph) or "logit_spread" (the distance min-max scaled to
   the spread of the logits). Which plans: the matching that drives the fusion uses the plans of the queries before
   fusion (what RCES is given), while the consistency term uses the plans re-read from the fused queries, the very

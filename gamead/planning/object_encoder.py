@@ -1,4 +1,4 @@
-"""Object mode: GT boxes and map polylines from the record -> agent and map tokens for the planner (DESIGN).
+"""Object mode: GT boxes and map polylines from the record -> agent and map tokens for the planner.
 
 Each agent's box (x, y, z, log l, log w, log h, sin yaw, cos yaw) and velocity go through an MLP, plus a class
 embedding; each map polyline (20 x 2 points) goes through a small PointNet (shared point MLP, max-pool) plus a class

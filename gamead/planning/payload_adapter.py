@@ -4,10 +4,10 @@
     T_bar = Decoder(CrossAttention(Q = Linear(T_p), K = C)) + T_p
 
 The ego-motion token M_ego encodes the ego status (speed, yaw rate, acceleration ... : whatever vector the planner
-passes, `ego_dim` numbers). Each k-means template T_p (REFERENCE section 6: SPA runs first and refines the 18 plan
+passes, `ego_dim` numbers). Each k-means template T_p (SPA runs first and refines the 18 plan
 templates) is flattened and projected into a query; the queries attend to the scene sequence; the decoder MLP predicts
-per-step displacement offsets, accumulated with a cumulative sum (SparseDrive's per-step offset convention, REFERENCE
-section 1) and added to the template. The decoder's last layer is zero-initialised, so at initialisation
+per-step displacement offsets, accumulated with a cumulative sum (SparseDrive's per-step offset
+convention) and added to the template. The decoder's last layer is zero-initialised, so at initialisation
 T_bar = T_p exactly and training starts from the templates.
 
 The ego token is always present, so the scene sequence is never empty (zero agents and zero map elements are fine).

@@ -7,7 +7,7 @@ For every ego plan mode p, agent k, agent motion mode a and step t:
     r     = exp(-TTC / tau) * exp(-d / sigma)                              (the joint exponential)
     R_pk  = max_a max_t r * clamp(s_k, 0, 1)                               (paper eqs. for R_pk)
 
-The kernel is `geometry.pairwise_risk`, the same one the PRE metric reduces (REFERENCE section 2), so the risk the
+The kernel is `geometry.pairwise_risk`, the same one the PRE metric reduces (docs/metrics.md), so the risk the
 planner attends to and the risk the metric reports can never drift apart. Velocities are finite differences over the
 step time (0.5 s) with the ego origin (plan) or the agent's current position (motion) prepended.
 

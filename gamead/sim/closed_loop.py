@@ -83,7 +83,7 @@ class ClosedLoopConfig:
         bootstrap_seed: seed of the bootstrap.
         max_attempts: attempts per seed; a rerun retries a failed episode until it has this many records.
         rescore: a checkpoint planner's collision-aware rescoring (PlannerConfig.rescore); False drives the
-            best-scoring mode as it is (issue 12: every number with rescoring on and off). Ignored by the builtins.
+            best-scoring mode as it is (the study reports every number both ways). Ignored by the builtins.
         through: who drives the ego: "native" (the planner's plan through the ego model above) or the name of
             another driver whose World the caller builds (run_closed_loop's `world_factory`; "bench2drive":
             gamead.bench2drive.bridge plays CARLA for the leaderboard agent). Part of the file names and the run

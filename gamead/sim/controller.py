@@ -1,4 +1,4 @@
-"""Plan -> control -> ego motion, as Bench2Drive agents turn a plan into vehicle control (REFERENCE section 4).
+"""Plan -> control -> ego motion, as Bench2Drive agents turn a plan into vehicle control.
 
 Two egos drive a plan in the world, selectable by name (`EGO_MODELS`, `--ego pid|exact`):
 
@@ -66,7 +66,7 @@ class PIDGains:
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    """Bench2Drive's plan-to-control loop and the kinematic bicycle that carries it out (REFERENCE section 4).
+    """Bench2Drive's plan-to-control loop and the kinematic bicycle that carries it out.
 
     Attributes:
         turn: lateral PID on the normalised bearing of the aim point (Bench2Drive 0.75 / 0.75 / 0.3, window 40).

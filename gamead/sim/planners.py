@@ -9,7 +9,7 @@ once and bound to each episode's world.
 - `ConstantVelocityPlanner` ("cv"): keeps the current velocity (ego frame) for 3 s. Reads only the frame.
 - `IDMPlanner` ("idm"): follows the route's centreline with the Intelligent Driver Model behind the nearest agent on
   the route ahead (highway-env's IDM constants), speed capped in curves; blind to crossing traffic until it is on the
-  route: the "plain IDM ego" of issue 3.
+  route: a plain IDM ego.
 - `CheckpointPlanner` (a .pt path): a trained model of either input mode (`outputs, memory = model(batch, memory)`),
   its temporal memory carried from keyframe to keyframe and reset at each episode. A camera-mode model sees the six
   nuScenes-rig cameras rendered from the world it is bound to at each keyframe (gamead/world/scene.py), at the

@@ -1,5 +1,5 @@
 """`gamead camera-study`: camera-mode perception trained on the world's rendered cameras, with RTA off, on (the
-paper's unidirectional map -> detection gate) and bidirectional, paired by training seed (issue 14 sections 1-2).
+paper's unidirectional map -> detection gate) and bidirectional, paired by training seed.
 
 1. **Data.** A record store with cameras (`gamead record --family all --scenes N --cameras --resolution W H`; the
    model reads the images at the size they were rendered), split by scene index within each family as `gamead study`

@@ -1,4 +1,4 @@
-"""Planning in the camera study (issue 14 sections 1 and 3): stage 2 of camera GameAD and of its camera baseline,
+"""Planning in the camera study: stage 2 of camera GameAD and of its camera baseline,
 their object-mode twins trained on the same scenes, open loop on the test scenes, and paired closed loop on one family.
 
 - `cam_gamead`: stage 2 from the stage-1 model with the paper's RTA at the same training seed, every planner module

@@ -1,6 +1,6 @@
 """A hand-built scene for the renderer: a four-way intersection with traffic (benchmark, tests, docs).
 
-Used by bench/render_speed.py (the "typical scene" of issue 3: ~30 vehicles, ~20 road polygons, ~40 markings),
+Used by bench/render_speed.py (a typical scene: ~30 vehicles, ~20 road polygons, ~40 markings),
 tests/world/test_render.py and, when the world is unavailable, bench/world_frame.py.
 """
 
