@@ -30,7 +30,7 @@ from gamead.outputs import LayerPrediction, Outputs, PerceptionOutput, PlannerOu
 from gamead.perception.dense_heads import aux2d_loss, centre_targets, depth_loss
 from gamead.perception.detection_loss import DetectionTargets, detection_loss, sigmoid_focal_loss
 from gamead.perception.online_map import MapTargets, map_loss
-from gamead.planning.motion_planner import NUM_COMMANDS
+from gamead.planning.plan_selection import NUM_COMMANDS
 from gamead.types import Batch
 
 PLANNER_TERMS = ("motion_cls", "motion_reg", "plan_cls", "plan_reg", "ego_status", "spa_anchor")

@@ -82,7 +82,7 @@ class PlannerConfig:
         queue_confidence: an agent enters the instance queue only with confidence > this (SparseDrive: 0.2).
         risk_select: weight of the risk-aware mode choice: each of the command's modes loses this many logits per
             unit of its largest minimax risk over the agents (risk.risk_matrix, in [0, 1]) before rescoring
-            (motion_planner.select_plan); 0 (default) = off, SparseDrive's choice. Post-processing only, no weights,
+            (plan_selection.select_plan); 0 (default) = off, SparseDrive's choice. Post-processing only, no weights,
             the same for every variant.
     """
 

@@ -1,9 +1,9 @@
 """The SparseDrive-style motion and planning head that composes SPA, MRSA and RCES.
 
-REFERENCE section 1 ("Motion and planning") and section 6 (where GameAD's modules sit), paper Method:
+SparseDrive's motion and planning head, with GameAD's modules where the paper's Method places them:
 
 1. Queries. One query per agent (its token) and one per plan mode: Q_P (B, P, C) = ego feature + embedding of plan
-   mode p's trajectory (P = 3 commands x 6 modes), from the first layer on (section 6). Mode queries of the agents come
+   mode p's trajectory (P = 3 commands x 6 modes), from the first layer on. Mode queries of the agents come
    from the k-means motion anchors (6 per class x 12 steps in the agent's own frame); the plan trajectories from the
    k-means planning anchors (6 per command), refined by SPA into scene-conditioned anchors when SPA is on.
 2. L layers of: temporal attention (agent queries: each to its own instance queue only; plan queries: to the ego's
@@ -13,7 +13,7 @@ REFERENCE section 1 ("Motion and planning") and section 6 (where GameAD's module
    agent-map attention (the nearest map elements), FFN, each with a residual and LayerNorm; then a refine into motion
    offsets (B, N, A, 12, 2) -> cumsum, motion scores, plan offsets (B, P, 6, 2) -> cumsum, plan scores.
 
-   The instance queue (REFERENCE section 1): each agent's own final agent queries of the last
+   The instance queue (SparseDrive's): each agent's own final agent queries of the last
    `PlannerConfig.temporal_queue` frames (4), found by track id (`agent_history`, one vectorised match of the
    current ids against the memory's), entered only by real, tracked agents with confidence > `queue_confidence`
    (0.2). Keys are the queued features plus the embedding of where the agent was, moved into the current ego frame
@@ -25,7 +25,7 @@ REFERENCE section 1 ("Motion and planning") and section 6 (where GameAD's module
    `InstanceBankConfig.track_threshold`, never queued).
 3. RCES after the layers (when on): history plan queries fused into the matching candidates; the final plan is
    re-read from the stabilised queries (and an optional consistency term, off by default, steers the choice).
-4. Post-processing: the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x 1.73 m x 1.1 placed 0.5 m
+4. Post-processing (plan_selection.py): the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x 1.73 m x 1.1 placed 0.5 m
    ahead of each waypoint along its heading, against agents with confidence >= 0.5 along their most likely motion;
    a colliding mode gets -999 unless every mode collides), the best-scoring mode is the chosen plan.
 
@@ -41,26 +41,17 @@ import torch
 from torch import nn
 
 from gamead import geometry
-from gamead.config import MRSAConfig, PlannerConfig, RCESConfig, RiskConfig, SPAConfig
+from gamead.config import MRSAConfig, PlannerConfig, RCESConfig, SPAConfig
 from gamead.outputs import LayerPrediction, ObjectTokens, PlanMemory, PlannerMemory, PlannerOutput
 from gamead.planning.equilibrium import RiskConsistentEquilibrium
 from gamead.planning.payload_adapter import StrategicPayloadAdapter
+from gamead.planning.plan_selection import NUM_COMMANDS, agent_pose, select_plan
 from gamead.planning.risk import risk_matrix
 from gamead.planning.sparse_attention import MinimaxRiskSparseAttention, PlainCrossAttention
-from gamead.types import EGO_STATUS_DIM, HISTORY_STEPS, KEYFRAME_DT, Batch, Command, EgoStatusIndex
+from gamead.types import EGO_STATUS_DIM, HISTORY_STEPS, KEYFRAME_DT, Batch, EgoStatusIndex
 
-NUM_COMMANDS = len(Command)
-RESCORE_EGO_LENGTH = 4.08
-"""Ego box length (m) of collision-aware rescoring (REFERENCE section 1 post-processing)."""
-RESCORE_EGO_WIDTH = 1.73
-"""Ego box width (m) of collision-aware rescoring."""
-COLLISION_PENALTY = -999.0
-"""Score given to a colliding plan mode (unless every mode collides)."""
 POSITION_SCALE = 50.0
 """Metres mapped to 1.0 before position embeddings."""
-SELECT_RISK = RiskConfig(max_agents=64)
-"""The risk kernel of the risk-aware mode choice (PlannerConfig.risk_select): geometry's constants, the PRE metric's,
-over the 64 most confident agents (MRSA's default)."""
 
 
 # --- building blocks ----------------------------------------------------------------------------------------------
@@ -161,7 +152,7 @@ class PlannerLayer(nn.Module):
         a, p = s.agent_q, s.plan_q
         an, pn = self.agent_norms, self.plan_norms
         a = an[0](a, self._own_history(a + s.agent_pe, s.history_key, s.history))
-        ego_kv = s.memory.ego_feat[:, None]  # (B, 1, C) the ego's own history (REFERENCE section 1)
+        ego_kv = s.memory.ego_feat[:, None]  # (B, 1, C) the ego's own history (SparseDrive's rule)
         p = pn[0](p, self.plan_temporal(p, ego_kv, ego_kv, s.memory.ego_valid[:, None]))
         keys = torch.cat([a + s.agent_pe, s.ego_tok[:, None]], 1)  # (B, N + 1, C)
         values = torch.cat([a, s.ego_tok[:, None]], 1)
@@ -284,7 +275,7 @@ class Refine(nn.Module):
         """agent_mode_q (B, N, A, C), plan_q (B, P, C), agent pose (B, N, 2) + (B, N) -> LayerPrediction."""
         b, n, a, _ = agent_mode_q.shape
         local = self.motion_reg(agent_mode_q).view(b, n, a, self.cfg.motion_steps, 2).cumsum(-2)  # (B, N, A, T, 2)
-        motion = geometry.from_frame(local, _pose(agent_pos, agent_yaw)[:, :, None, None])  # (B, N, A, T, 2)
+        motion = geometry.from_frame(local, agent_pose(agent_pos, agent_yaw)[:, :, None, None])  # (B, N, A, T, 2)
         score = self.motion_cls(agent_mode_q).squeeze(-1)  # (B, N, A)
         return self.plan(plan_q, motion, score)
 
@@ -298,10 +289,6 @@ class Refine(nn.Module):
             plan_offsets=offsets,
             plan_score=self.plan_cls(plan_q).squeeze(-1),  # (B, P)
         )
-
-
-def _pose(pos: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
-    return torch.cat([pos, yaw[..., None]], -1)  # (..., 3)
 
 
 def constant_velocity_motion(
@@ -394,7 +381,7 @@ class MotionPlanner(nn.Module):
             memory = self.empty_memory(b, tokens.agent_feat.device)
         memory = memory.reset(batch.is_first)
         ego_tok = self._ego_token(batch)  # (B, C)
-        if tokens.ego_feat is not None:  # camera mode's image ego feature (REFERENCE section 1)
+        if tokens.ego_feat is not None:  # camera mode's image ego feature (SparseDrive's)
             ego_tok = ego_tok + tokens.ego_feat
         templates = self._templates(tokens, batch, b)  # (B, P, T, 2)
         plan_q = ego_tok[:, None] + self.plan_mode_embed(templates.flatten(-2) / 10.0)  # (B, P, C)
@@ -472,7 +459,7 @@ class MotionPlanner(nn.Module):
     def _anchor_motion(self, tokens: ObjectTokens) -> torch.Tensor:
         """(B, N, A, Tm, 2) the class motion anchors moved into the ego frame (the first risk matrix's motion)."""
         return geometry.from_frame(
-            self._agent_anchors(tokens), _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None, None]
+            self._agent_anchors(tokens), agent_pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None, None]
         )
 
     def _initial_motion(self, tokens: ObjectTokens) -> torch.Tensor:
@@ -579,86 +566,3 @@ def _check_anchors(cfg: PlannerConfig, motion: torch.Tensor, plan: torch.Tensor)
             f"anchors.planning: expected ({NUM_COMMANDS}, {cfg.plan_modes}, {cfg.plan_steps}, 2), "
             f"got {tuple(plan.shape)}"
         )
-
-
-# --- post-processing ----------------------------------------------------------------------------------------------
-
-
-def select_plan(
-    pred: LayerPrediction,
-    tokens: ObjectTokens,
-    command: torch.Tensor,
-    cfg: PlannerConfig,
-    consistency: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The command's modes, the risk-aware choice (when cfg.risk_select > 0), collision-aware rescoring (when
-    cfg.rescore), the best mode (REFERENCE section 1 post-processing).
-
-    The risk-aware choice subtracts cfg.risk_select x `worst_case_risk` from each mode's logit before rescoring: the
-    paper's minimax reading of the decision ("the ego vehicle selects strategies under worst-case opponent
-    behaviors") applied to the choice among the command's modes; an extension, off by default (issue 12 measures it).
-
-    `consistency` (B, P): RCES's term added to the scores before choosing (None: nothing added).
-    Returns (plans (B, modes, T, 2), rescored logits (B, modes), chosen mode index within the command (B,)).
-    """
-    b, _, t, _ = pred.plan.shape
-    by_command = pred.plan.view(b, NUM_COMMANDS, cfg.plan_modes, t, 2)  # (B, 3, modes, T, 2)
-    score = pred.plan_score if consistency is None else pred.plan_score + consistency
-    scores_by = score.view(b, NUM_COMMANDS, cfg.plan_modes)  # (B, 3, modes)
-    sel = command.clamp(0, NUM_COMMANDS - 1)
-    plans = by_command[torch.arange(b), sel]  # (B, modes, T, 2)
-    scores = scores_by[torch.arange(b), sel]  # (B, modes)
-    if cfg.risk_select:
-        scores = scores - cfg.risk_select * worst_case_risk(plans.detach(), pred, tokens)
-    if cfg.rescore:
-        collide = plan_collisions(plans.detach(), pred, tokens, cfg)  # (B, modes)
-        penalise = collide & ~collide.all(1, keepdim=True)
-        scores = torch.where(penalise, torch.full_like(scores, COLLISION_PENALTY), scores)
-    return plans, scores, scores.argmax(1)
-
-
-def worst_case_risk(plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTokens) -> torch.Tensor:
-    """(B, modes) each plan mode's largest minimax risk over the agents, in [0, 1]: `risk.risk_matrix` of the plans
-    against the final motion prediction (worst agent mode, worst step, times the agent's confidence); 0 without
-    agents. The same kernel as MRSA's prior and the PRE metric, evaluated whether MRSA is on or off."""
-    risk = risk_matrix(
-        plans, pred.motion.detach(), tokens.agent_pos, tokens.agent_confidence, tokens.agent_mask, SELECT_RISK
-    )  # (B, modes, N)
-    return risk.amax(-1) if risk.shape[-1] else risk.new_zeros(risk.shape[:2])
-
-
-def plan_collisions(
-    plans: torch.Tensor, pred: LayerPrediction, tokens: ObjectTokens, cfg: PlannerConfig
-) -> torch.Tensor:
-    """(B, modes) bool: whether each plan's ego box meets a confident agent along one of its cfg.rescore_motion_modes
-    most likely motions (1: the most likely only, SparseDrive's rule)."""
-    b, m, t, _ = plans.shape
-    heading = geometry.trajectory_headings(plans)  # (B, modes, T)
-    shift = cfg.ego_forward_shift * torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # (B, modes, T, 2)
-    size = plans.new_tensor([RESCORE_EGO_LENGTH, RESCORE_EGO_WIDTH]) * cfg.ego_box_scale
-    ego = torch.cat([plans + shift, size.expand(b, m, t, 2), heading[..., None]], -1)  # (B, modes, T, 5)
-    agents = agent_boxes_along_motion(pred, tokens, t, cfg.rescore_motion_modes)  # (B, N, K, T, 5)
-    hit = geometry.boxes_intersect(ego[:, :, None, None], agents[:, None])  # (B, modes, N, K, T)
-    valid = tokens.agent_mask & (tokens.agent_confidence >= cfg.rescore_confidence)  # (B, N)
-    return (hit.flatten(3) & valid[:, None, :, None]).any(-1).any(-1)
-
-
-def agent_boxes_along_motion(pred: LayerPrediction, tokens: ObjectTokens, steps: int, modes: int = 1) -> torch.Tensor:
-    """(B, N, K, steps, 5) BEV boxes of each agent along its K = min(modes, A) most likely motion modes (heading from
-    the motion), the most likely first; an agent without motion modes stands (K = 1, at its position)."""
-    b, n, a, tm, _ = pred.motion.shape
-    if a:
-        k = min(modes, a)
-        score = pred.motion_score
-        # K = 1 keeps argmax's tie-breaking (the first best), so SparseDrive's rule drives exactly as it did before
-        best = score.argmax(-1, keepdim=True) if k == 1 else geometry.top_k_indices(score, k)  # (B, N, K)
-        idx = best[..., None, None].expand(-1, -1, -1, tm, 2)  # (B, N, K, Tm, 2)
-        traj = pred.motion.detach().gather(2, idx)[:, :, :, :steps]  # (B, N, K, T, 2)
-    else:
-        k = 1
-        traj = tokens.agent_pos[:, :, None, None].expand(b, n, 1, steps, 2)
-    pose = _pose(tokens.agent_pos, tokens.agent_yaw)[:, :, None, None]  # (B, N, 1, 1, 3)
-    local = geometry.to_frame(traj, pose)  # (B, N, K, T, 2) in the agent's frame at t = 0
-    yaw = tokens.agent_yaw[:, :, None, None] + geometry.trajectory_headings(local)  # (B, N, K, T)
-    size = tokens.agent_size[:, :, None, None].expand(-1, -1, k, traj.shape[3], -1)  # (B, N, K, T, 2)
-    return torch.cat([traj, size, yaw[..., None]], -1)

@@ -11,15 +11,8 @@ import torch
 from gamead.config import PlannerConfig, get_config
 from gamead.model import build_model
 from gamead.outputs import LayerPrediction, ObjectTokens, PlannerMemory
-from gamead.planning.motion_planner import (
-    COLLISION_PENALTY,
-    constant_velocity_motion,
-    ego_motion_from_history,
-    plan_collisions,
-    select_plan,
-    topk_mask,
-    worst_case_risk,
-)
+from gamead.planning.motion_planner import constant_velocity_motion, ego_motion_from_history, topk_mask
+from gamead.planning.plan_selection import COLLISION_PENALTY, plan_collisions, select_plan, worst_case_risk
 from gamead.planning.risk import risk_matrix
 from gamead.testing.fakes import random_frame
 from gamead.types import EgoStatusIndex, collate
