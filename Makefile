@@ -27,20 +27,21 @@ test: venv
 test-fast: venv
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
-# Speed benchmarks, each with its in-run baseline. (bench/ablation.py trains models: run it by hand, see --help.)
-BENCHES := metrics_speed render_speed deformable_speed planner_latency model_latency attention_dilution
+# Speed benchmarks, each with its in-run baseline and the ratio printed. (bench/device_check.sh is the GPU check,
+# run by hand on a GPU machine; experiments/ holds the investigations, each with its README.)
+BENCHES := metrics_speed render_speed deformable_speed planner_latency model_latency camera_profile export_speed
 
 bench: venv
 	@for name in $(BENCHES); do echo "== bench/$$name.py"; $(PY) bench/$$name.py || exit 1; done
 
 lint: venv
-	$(VENV)/bin/ruff check gamead tests bench
-	$(VENV)/bin/ruff format --check gamead tests bench
+	$(VENV)/bin/ruff check gamead tests bench experiments
+	$(VENV)/bin/ruff format --check gamead tests bench experiments
 	$(VENV)/bin/lint-imports --no-cache
 
 format: venv
-	$(VENV)/bin/ruff format gamead tests bench
-	$(VENV)/bin/ruff check --fix gamead tests bench
+	$(VENV)/bin/ruff format gamead tests bench experiments
+	$(VENV)/bin/ruff check --fix gamead tests bench experiments
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache .hypothesis

@@ -186,11 +186,9 @@ def main(argv: list[str] | None = None) -> int:
                             "ms_all": ms, "peak_mib": peak})  # fmt: skip
     _print(results, args)
     if args.out:
-        from report_io import checkout_commit
+        from gamead.io import checkout_commit, write_json
 
-        from gamead.io import write_json
-
-        provenance = {"commit": checkout_commit(), "command": " ".join(["python", *sys.argv]),
+        provenance = {"commit": checkout_commit(__file__), "command": " ".join(["python", *sys.argv]),
                       "load_average": os.getloadavg(), "threads": torch.get_num_threads()}  # fmt: skip
         settings = {k: v for k, v in vars(args).items() if k != "memory_case"}
         write_json({**provenance, "args": settings, "results": results}, args.out)

@@ -338,3 +338,34 @@ def evaluate_camera_detection(
     path = det.write_results(results, Path(out) / "detection_results.json")
     summary = det.evaluate_detection(nusc, path, split, Path(out) / "detection")
     return {f.name: getattr(summary, f.name) for f in dataclasses.fields(summary) if f.name != "raw"}
+
+
+def detection_by_range(
+    checkpoint: str | os.PathLike, data: str | os.PathLike, scenes: Sequence[str], batch_size: int = 4
+) -> dict[str, Any]:
+    """A camera checkpoint's detection on `scenes`, each run in time order with its memory on the CPU (as
+    `gamead eval` does): {"checkpoint", "step", "frames", "ap": {str(range): {"vehicle_AP", "AP_car", "num_gt"}} with
+    the boxes within each band edge of center_ap.RANGE_BANDS counted, "bands": center_ap.errors_by_range over those
+    bands, "seconds"}. Raises ValueError for a model without perception."""
+    import time
+
+    from gamead.checkpoint import model_from_checkpoint
+    from gamead.metrics.center_ap import RANGE_BANDS, errors_by_range, evaluate_detection_ap
+
+    model, _, state = model_from_checkpoint(checkpoint)
+    if not model.needs_images:
+        raise ValueError(f"{checkpoint}: not a camera model (no perception)")
+    model.eval()
+    samples = CameraSamples()
+    start = time.perf_counter()
+    with torch.no_grad():
+        run_model(model, data, list(scenes), batch_size, "cpu", False, samples.add)
+    frames = list(zip(samples.detections, samples.gt, samples.gt_points, strict=True))
+    ap = {r: evaluate_detection_ap(frames, r) for r in RANGE_BANDS[1:]}
+    return {
+        "checkpoint": str(checkpoint), "step": int(state["step"]), "frames": len(frames),
+        "ap": {str(r): {"vehicle_AP": a["vehicle_AP"], "AP_car": a["AP_car"], "num_gt": a["num_gt"]}
+               for r, a in ap.items()},
+        "bands": errors_by_range(frames, RANGE_BANDS),
+        "seconds": time.perf_counter() - start,
+    }  # fmt: skip

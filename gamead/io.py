@@ -4,6 +4,9 @@ Each writer writes to a temporary file in the destination's directory, flushes i
 destination (an atomic replace on POSIX), so a crash leaves either the old file or the new one. The file gets the
 permissions the umask gives a new file (0644 under umask 022), as open() would, so a shared results folder stays
 readable by the group.
+
+The experiments (experiments/) write their results through `write_results` (OUT.json and OUT.md) and name their own
+checkout with `checkout_commit`.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ import functools
 import hashlib
 import json
 import os
+import subprocess
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -112,3 +116,26 @@ def tree_differences(old: Any, new: Any, prefix: str = "", root: str = "value") 
         return out
     same = json.dumps(finite(old), sort_keys=True) == json.dumps(finite(new), sort_keys=True)
     return [] if same else [prefix.rstrip(".") or root]
+
+
+def write_results(out: str | os.PathLike, result: Mapping[str, Any], lines: Sequence[str]) -> None:
+    """An experiment's result: OUT.json (the data) and OUT.md (the markdown lines), each written atomically; the
+    markdown is printed too."""
+    out = Path(out)
+    write_json(result, out.with_suffix(".json"))
+    with atomic_open(out.with_suffix(".md"), "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def checkout_commit(path: str | os.PathLike) -> str:
+    """The short commit of the git checkout that holds `path` ("unknown" outside one). An experiment names its own
+    checkout's commit this way: it may run from one checkout against another checkout's gamead (PYTHONPATH), whose
+    commit `gamead.study.report.code_commit` gives."""
+    here = Path(path).resolve()
+    where = here if here.is_dir() else here.parent
+    try:
+        done = subprocess.run(["git", "-C", str(where), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return "unknown"
+    return done.stdout.strip() or "unknown"

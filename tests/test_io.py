@@ -43,3 +43,16 @@ def test_atomic_writes_get_the_mode_open_would_give(tmp_path, umask: int, mode: 
         os.umask(old)
     for name in ("a.json", "b.npz", "c.pt", "plain"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
+
+
+def test_write_results_writes_the_json_and_the_markdown(tmp_path, capsys) -> None:
+    io.write_results(tmp_path / "sub" / "probe", {"x": math.nan, "n": 2}, ["# title", "", "| a |"])
+    assert json.loads((tmp_path / "sub" / "probe.json").read_text()) == {"x": None, "n": 2}
+    assert (tmp_path / "sub" / "probe.md").read_text() == "# title\n\n| a |\n"
+    assert capsys.readouterr().out == "# title\n\n| a |\n"
+
+
+def test_checkout_commit_names_the_checkout_or_unknown(tmp_path) -> None:
+    here = io.checkout_commit(io.__file__)
+    assert here == "unknown" or (len(here) >= 7 and all(c in "0123456789abcdef" for c in here))
+    assert io.checkout_commit(tmp_path) == "unknown"  # no git checkout holds a fresh temporary folder

@@ -11,7 +11,7 @@ the evidence script that runs after training.
 All variants share the same weights (the state dict is copied), so the only differences are top-M and beta * R_bar:
 "top-M only" is MRSA with beta = 0, "beta only" is MRSA with M = N (every agent kept).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/attention_dilution.py --agents 8 16 32 64 --scenes 200
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.attention.attention_dilution --agents 8 16 32 64 --scenes 200
 
 With --city N the same measure runs on the real keyframes of N expert-driven episodes of the world's `city` family
 (issue 15): the agents are every annotated box within 50 m of the ego, their positions and velocities those of the

@@ -2,11 +2,12 @@
 
 Runs (or resumes) both closed-loop runs, then pairs their episodes by seed and writes OUT/bridge_vs_native.md and .json:
 per driver the mean scores, and the bridge-minus-native difference with its bootstrap 95 % CI over the paired
-episodes (exact McNemar on collisions). The native run uses the PID ego (Bench2Drive's controller and the kinematic
-bicycle); the bridge drives the leaderboard agent, which runs the same model at 2 Hz and the same PID at 20 Hz, through
-the bridge's own throttle/brake/steer bicycle (docs/bench2drive.md).
+episodes and the exact McNemar test on collisions (gamead.metrics.paired.paired_difference, native as A and the bridge
+as B). The native run uses the PID ego (Bench2Drive's controller and the kinematic bicycle); the bridge drives the
+leaderboard agent, which runs the same model at 2 Hz and the same PID at 20 Hz, through the bridge's own
+throttle/brake/steer bicycle (docs/bench2drive.md).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bridge_vs_native.py \
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.bench2drive.bridge_vs_native \
         --planner runs/study/models/gamead-seed0/checkpoint.pt --family intersection --episodes 20 --seed 40000 \
         --out results/bench2drive_bridge
 """
@@ -21,10 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
+from gamead.metrics.paired import LABELS, PAIRED_KEYS, paired_difference
 
-SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0),
-          ("success", "SR %", 100.0))  # fmt: skip
+KEYS = (*PAIRED_KEYS, "success")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,15 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     result = {"planner": args.planner, "family": args.family, "seeds": [args.seed, args.seed + args.episodes - 1],
               "pairs": len(seeds), "command": "python " + " ".join(sys.argv), "seconds_this_call": seconds,
               "means": {}, "diff": {}}  # fmt: skip
-    for key, label, scale in SCORES:
-        vals = {n: np.asarray([scale * paired_score(runs[n][s], key) for s in seeds]) for n in runs}
-        result["means"][key] = {n: float(v.mean()) + 0.0 if len(v) else float("nan") for n, v in vals.items()}
-        mean, low, high = paired_bootstrap({0: vals["bridge"] - vals["native"]})
-        result["diff"][key] = {"label": label, "mean": mean, "ci_low": low, "ci_high": high}
-    col = {n: [paired_score(runs[n][s], "collision") for s in seeds] for n in runs}
-    b = sum(x > y for x, y in zip(col["bridge"], col["native"], strict=True))
-    c = sum(x < y for x, y in zip(col["bridge"], col["native"], strict=True))
-    result["mcnemar"] = {"only_bridge": b, "only_native": c, "p": mcnemar_exact(b, c)}
+    paired = paired_difference({0: (runs["native"], runs["bridge"])}, KEYS)
+    for key, d in paired["scores"].items():
+        result["means"][key] = {"native": d["a"], "bridge": d["b"]}
+        result["diff"][key] = {k: d[k] for k in ("label", "mean", "ci_low", "ci_high")}
+    result["mcnemar"] = paired["mcnemar"]
     result["episode_seconds"] = {n: float(np.mean([runs[n][s].get("seconds", np.nan) for s in seeds])) for n in runs}
     out = Path(args.out)
     write_json(result, out / "bridge_vs_native.json")
@@ -78,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
              f"({len(seeds)} paired). Command: `{result['command']}`.", "",
              "| score | native (PID ego) | bridge (leaderboard agent) | bridge − native [95 % CI] |",
              "|---|---|---|---|"]  # fmt: skip
-    for key, label, _ in SCORES:
+    for key in KEYS:
         m, d = result["means"][key], result["diff"][key]
-        lines.append(f"| {label} | {m['native']:.1f} | {m['bridge']:.1f} | {d['mean']:.1f} [{d['ci_low']:.1f}, "
+        lines.append(f"| {LABELS[key]} | {m['native']:.1f} | {m['bridge']:.1f} | {d['mean']:.1f} [{d['ci_low']:.1f}, "
                      f"{d['ci_high']:.1f}] |")  # fmt: skip
     mc = result["mcnemar"]
     es = result["episode_seconds"]
-    lines += ["", f"McNemar on collisions: only the bridge {mc['only_bridge']}, only native {mc['only_native']}, "
+    lines += ["", f"McNemar on collisions: only the bridge {mc['only_b']}, only native {mc['only_a']}, "
               f"p = {mc['p']:.3g}. Wall seconds per episode (one core, other jobs running): native "
               f"{es['native']:.1f}, bridge {es['bridge']:.1f}.", ""]  # fmt: skip
     with atomic_open(out / "bridge_vs_native.md", "w") as handle:

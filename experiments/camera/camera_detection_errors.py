@@ -14,7 +14,7 @@ The held-out scenes are the camera study's test split (gamead.study.plan.split_s
 counts), optionally the first --scenes-per-family of each family to keep the run short; --scenes names others (the
 training scenes of an overfitting probe, say).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/camera_detection_errors.py --data runs/camera/world \
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.camera_detection_errors --data runs/camera/world \
         --checkpoints runs/camera2/models/rta-seed0/checkpoint.pt ... [--scenes-per-family 2] \
         [--out results/camera_detection_errors]
 """
@@ -29,9 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report_io import checkout_commit, write_results
-
+from gamead.io import checkout_commit, write_results
 from gamead.metrics.center_ap import RANGE_BANDS
 
 RANGES = RANGE_BANDS[1:]
@@ -61,35 +59,9 @@ def car_pixels(data: str, scene: str, ranges: tuple[float, ...]) -> list[float]:
     return [fy * CAR_HEIGHT / r for r in ranges]
 
 
-def probe(checkpoint: str, data: str, scenes: list[str], batch_size: int) -> dict[str, Any]:
-    import torch
-
-    from gamead.checkpoint import model_from_checkpoint
-    from gamead.evaluate import CameraSamples, run_model
-    from gamead.metrics.center_ap import errors_by_range, evaluate_detection_ap
-
-    model, _, state = model_from_checkpoint(checkpoint)
-    if not model.needs_images:
-        raise SystemExit(_bad(f"--checkpoints {checkpoint}: not a camera model (no perception)"))
-    model.eval()
-    samples = CameraSamples()
-    start = time.perf_counter()
-    with torch.no_grad():
-        run_model(model, data, scenes, batch_size, "cpu", False, samples.add)
-    frames = list(zip(samples.detections, samples.gt, samples.gt_points))
-    ap = {r: evaluate_detection_ap(frames, r) for r in RANGES}
-    return {
-        "checkpoint": checkpoint, "step": int(state["step"]), "frames": len(frames),
-        "ap": {str(r): {"vehicle_AP": a["vehicle_AP"], "AP_car": a["AP_car"], "num_gt": a["num_gt"]}
-               for r, a in ap.items()},
-        "bands": errors_by_range(frames, RANGE_BANDS),
-        "seconds": time.perf_counter() - start,
-    }  # fmt: skip
-
-
 def lines(result: dict[str, Any]) -> list[str]:
     out = [
-        "# What limits camera detection, by range (bench/camera_detection_errors.py)", "",
+        "# What limits camera detection, by range (experiments/camera/camera_detection_errors.py)", "",
         f"Commit `{result['commit']}`, command `{result['command']}`, {len(result['scenes'])} scenes "
         f"({result['scene_source']}), "
         f"wall time {result['seconds']:.0f} s. Found = one of the frame's 50 best-scoring predictions of the class "
@@ -135,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         return _bad(f"--data {args.data}: no such record store")
     import torch
 
+    from gamead.evaluate import detection_by_range
+
     torch.set_num_threads(1)
     start = time.perf_counter()
     scenes = args.scenes or heldout(args.data, args.train_per_family, args.val_per_family, args.scenes_per_family)
@@ -142,11 +116,15 @@ def main(argv: list[str] | None = None) -> int:
         return _bad(f"--data {args.data}: no held-out scenes")
     mids = tuple((lo + hi) / 2 for lo, hi in itertools.pairwise(RANGE_BANDS))
     result: dict[str, Any] = {
-        "commit": checkout_commit(), "command": shlex.join(["bench/camera_detection_errors.py", *sys.argv[1:]]),
+        "commit": checkout_commit(__file__),
+        "command": shlex.join(["python", "-m", "experiments.camera.camera_detection_errors", *sys.argv[1:]]),
         "scenes": scenes, "scene_source": "given by --scenes" if args.scenes else "the test split",
         "car_pixels": car_pixels(args.data, scenes[0], mids),
-        "models": [probe(c, args.data, scenes, args.batch_size) for c in args.checkpoints],
     }  # fmt: skip
+    try:
+        result["models"] = [detection_by_range(c, args.data, scenes, args.batch_size) for c in args.checkpoints]
+    except ValueError as err:
+        return _bad(f"--checkpoints {err}")
     result["seconds"] = time.perf_counter() - start
     write_results(args.out, result, lines(result))
     return 0

@@ -1,14 +1,14 @@
 """Experiment: what each of issue 30's levers does to a camera detector fitted to a few scenes, paired by seed.
 
-Every variant is tiny-camera stage 1 trained on the same scenes with the same seed and steps, then scored on those
-same scenes with the memory carried (camera_detection_errors.probe): car AP within 30 m (mean over the 0.5 / 1 / 2 /
-4 m thresholds), the share of vehicles found within 4 m per 10 m band, and the found boxes' median score. A lever's
-row is `range30` plus that one lever, so its difference to `range30` at the same seed is the lever's effect; `old` is
-the preset as it was (targets within 50 m), `all` every lever together.
+Every variant is tiny-camera stage 1 trained on the same scenes with the same seed and steps, then scored on those same
+scenes with the memory carried (gamead.evaluate.detection_by_range): car AP within 30 m (mean over the 0.5 / 1 / 2 / 4 m
+thresholds), the share of vehicles found within 4 m per 10 m band, and the found boxes' median score. A lever's row is
+`range30` plus that one lever, so its difference to `range30` at the same seed is the lever's effect; `old` is the
+preset as it was (targets within 50 m), `all` every lever together.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/camera_levers.py --data runs/levers/world \
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.camera_levers --data runs/levers/world \
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
-    .venv/bin/python bench/camera_levers.py --runs runs/levers --report results/camera_levers/levers_300
+    .venv/bin/python -m experiments.camera.camera_levers --runs runs/levers --report results/camera_levers/levers_300
 
 A job whose run directory already holds a `levers.json` of the same config, store, scenes and steps is not redone,
 so the jobs of one call can be split over two processes and the report gathered at the end; any other file there is
@@ -26,11 +26,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from camera_detection_errors import probe
-from report_io import checkout_commit, write_results
-
 from gamead.config import REFERENCE_MATCH_WEIGHTS, Aux2DConfig, CameraConfig, DepthConfig, ExperimentConfig, get_config
+from gamead.evaluate import detection_by_range
+from gamead.io import checkout_commit, write_results
 
 RANGE30 = {"camera__detection__loss__target_range": 30.0}
 LEVER_CHANGES: dict[str, dict[str, Any]] = {
@@ -88,13 +86,14 @@ def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
     train(cfg, args.data, out, scenes=args.scenes, steps=args.steps, seed=int(seed),
           progress=False, overwrite=True)  # fmt: skip
     trained = time.perf_counter() - start
-    scored = probe(str(out / "checkpoint.pt"), args.data, args.scenes, batch_size=2)
+    scored = detection_by_range(str(out / "checkpoint.pt"), args.data, args.scenes, batch_size=2)
     losses = json.loads((out / "losses.json").read_text())
     result = {
         "variant": name, "preset": args.preset if name == "recipe" else "tiny-camera", "seed": int(seed),
         "steps": args.steps, "scenes": args.scenes, "data": str(args.data), "config": cfg.to_dict(),
-        "commit": checkout_commit(),
-        "command": shlex.join(["bench/camera_levers.py", *sys.argv[1:]]), "train_seconds": trained,
+        "commit": checkout_commit(__file__),
+        "command": shlex.join(["python", "-m", "experiments.camera.camera_levers", *sys.argv[1:]]),
+        "train_seconds": trained,
         "probe": scored, "first_loss": _mean_total(losses[:25]), "last_loss": _mean_total(losses[-25:]),
     }  # fmt: skip
     done.write_text(json.dumps(result, indent=2))
@@ -114,7 +113,7 @@ def report(runs: str, out: str) -> None:
     seeds = sorted({r["seed"] for r in results})
     first = results[0]
     lines = [
-        "# Issue 30's levers on a camera detector fitted to a few scenes (bench/camera_levers.py)", "",
+        "# Issue 30's levers on a camera detector fitted to a few scenes (experiments/camera/camera_levers.py)", "",
         f"{first.get('preset', 'tiny-camera')} stage 1, {first['steps']} steps at batch 2, scenes "
         f"{', '.join(first['scenes'])} (trained and scored on the same scenes), seeds {seeds}. "
         f"Commit(s) {sorted({r['commit'] for r in results})}; "

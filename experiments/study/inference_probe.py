@@ -4,10 +4,11 @@ A cheap cause test for issue 12: no retraining, only MRSA's top-M, beta, normali
 RCES's match temperature differ (none of them has weights, so the state dict is the trained one). Each override
 writes a derived checkpoint `OUT/models/<run>__<override>/checkpoint.pt`, drives the same episode seeds (PID ego)
 as the checkpoint as trained, and is paired with it: the difference with a bootstrap 95 % CI over training seeds
-(checkpoints) and episodes, and an exact McNemar test on collisions. Run on the validation seeds (30000+), never
-on the study's test seeds.
+(checkpoints) and episodes, and an exact McNemar test on collisions (gamead.metrics.paired.paired_difference, the
+checkpoint as trained as A, the override as B: only_b = only the override collides). Run on the validation seeds
+(30000+), never on the study's test seeds.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/inference_probe.py \
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.study.inference_probe \
         --checkpoints runs/study/models/gamead-seed0/checkpoint.pt runs/study/models/gamead-seed1/checkpoint.pt \
         --family merge --episodes 60 --seed 30000 --out runs/probe --results results/inference_probe_merge \
         --override beta0:beta=0 --override all_agents:top_m=50 --override absolute:normalise=absolute
@@ -27,9 +28,8 @@ import numpy as np
 import torch
 
 from gamead.io import atomic_open, write_json
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
+from gamead.metrics.paired import PAIRED_KEYS, SCALES, paired_difference, paired_score
 
-SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
 KINDS = {
     "mrsa.beta": float,
     "mrsa.top_m": int,
@@ -47,7 +47,7 @@ makes RCES's match strength exp(-d / temperature) 0 for any past plan that is no
 
 def bad_input(message: str) -> SystemExit:
     """Print a one-line error about bad input and return the SystemExit to raise: exit code 2, as the gamead CLI."""
-    print(f"{Path(sys.argv[0]).name}: error: {message}", file=sys.stderr)
+    print(f"inference_probe.py: error: {message}", file=sys.stderr)
     return SystemExit(2)
 
 
@@ -94,6 +94,12 @@ def derive(checkpoint: Path, name: str, changes: dict, out: Path) -> Path:
     tmp.replace(target)
     write_json(made_from, record)
     return target
+
+
+def checkpoint_means(runs: list[dict[int, dict]]) -> dict[str, float]:
+    """{score: the mean over checkpoints of each checkpoint's mean (scaled as gamead.metrics.paired.SCALES)}."""
+    return {key: float(np.mean([np.mean([SCALES[key] * paired_score(r, key) for r in run.values()]) for run in runs]))
+            for key in PAIRED_KEYS}  # fmt: skip
 
 
 def run_jobs(jobs: list[list[str]], workers: int) -> None:
@@ -145,28 +151,15 @@ def main(argv: list[str] | None = None) -> int:
               "means": {}, "diff": {}, "mcnemar": {}}  # fmt: skip
     names = ["as_trained", *overrides]
     for name in names:
-        per = {}
-        for i, ckpt in enumerate(args.checkpoints):
-            eps = episodes[(ckpt, name)]
-            per[i] = {key: np.asarray([scale * paired_score(eps[s], key) for s in seeds if s in eps])
-                      for key, _, scale in SCORES}  # fmt: skip
-        result["means"][name] = {key: float(np.mean([per[i][key].mean() for i in per])) for key, _, _ in SCORES}
+        runs_of = [{s: r for s, r in episodes[(ckpt, name)].items() if s in seeds} for ckpt in args.checkpoints]
+        result["means"][name] = checkpoint_means(runs_of)
         if name == "as_trained":
             continue
-        result["diff"][name], b, c = {}, 0, 0
-        for key, _, scale in SCORES:
-            diffs = {}
-            for i, ckpt in enumerate(args.checkpoints):
-                mine, base = episodes[(ckpt, name)], episodes[(ckpt, "as_trained")]
-                common = [s for s in seeds if s in mine and s in base]
-                diffs[i] = np.asarray([scale * (paired_score(mine[s], key) - paired_score(base[s], key))
-                                       for s in common])  # fmt: skip
-                if key == "collision":
-                    b += int(sum(paired_score(mine[s], key) > paired_score(base[s], key) for s in common))
-                    c += int(sum(paired_score(mine[s], key) < paired_score(base[s], key) for s in common))
-            mean, low, high = paired_bootstrap(diffs)
-            result["diff"][name][key] = {"mean": mean, "ci_low": low, "ci_high": high}
-        result["mcnemar"][name] = {"only_override": b, "only_as_trained": c, "p": mcnemar_exact(b, c)}
+        trained = [{s: r for s, r in episodes[(ckpt, "as_trained")].items() if s in seeds} for ckpt in args.checkpoints]
+        paired = paired_difference(dict(enumerate(zip(trained, runs_of, strict=True))), PAIRED_KEYS)
+        result["diff"][name] = {key: {k: d[k] for k in ("mean", "ci_low", "ci_high")}
+                                for key, d in paired["scores"].items()}  # fmt: skip
+        result["mcnemar"][name] = paired["mcnemar"]
     write_json(result, args.results.with_suffix(".json"))
     lines = [f"# Inference-time module overrides, {args.family}, episode seeds {seeds[0]}..{seeds[-1]}", "",
              f"Command: `{result['command']}`. Checkpoints: {', '.join(f'`{c}`' for c in result['checkpoints'])}. "
@@ -183,11 +176,11 @@ def main(argv: list[str] | None = None) -> int:
         if name == "as_trained":
             row += " - | - | - | - |"
         else:
-            for key, _, _ in SCORES:
+            for key in PAIRED_KEYS:
                 d = result["diff"][name][key]
                 row += f" {d['mean']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}] |"
             mc = result["mcnemar"][name]
-            row += f" {mc['only_override']} / {mc['only_as_trained']}, {mc['p']:.3g} |"
+            row += f" {mc['only_b']} / {mc['only_a']}, {mc['p']:.3g} |"
         lines.append(row)
     with atomic_open(args.results.with_suffix(".md"), "w") as handle:
         handle.write("\n".join(lines) + "\n")

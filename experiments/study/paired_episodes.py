@@ -1,16 +1,16 @@
 """Paired closed-loop comparisons of episode files: B minus A on the same (family, episode seed).
 
-For probes whose episodes live outside a study (bench/inference_probe.py runs, one directory per model): each
-`--pair NAME A B` names two sets of episode JSONL files (globs, comma-separated); the episodes are keyed by the
-record's family and seed, the last record of a seed in a file counts (a retry replaces its failed attempt), and only
-keys present in both sets are compared. Per pair: the collision rate, DS and RC of each side, the mean difference
-B - A with a bootstrap 95 % CI over the paired episodes, and the exact McNemar test on collisions (b = only B
-collides, c = only A). A file holding records of more than one run key, or two files holding the same episode, is
-refused (the episodes would mix runs).
+For probes whose episodes live outside a study (experiments/study/inference_probe.py runs, one directory per
+model): each `--pair NAME A B` names two sets of episode JSONL files (globs, comma-separated); the episodes are keyed
+by the record's family and seed, the last record of a seed in a file counts (a retry replaces its failed attempt),
+and only keys present in both sets are compared. Per pair (gamead.metrics.paired.paired_difference): the collision
+rate, DS and RC of each side, the mean difference B - A with a bootstrap 95 % CI over the paired episodes, and the
+exact McNemar test on collisions (only_b: only B collides, only_a: only A). A file holding records of more than one
+run key, or two files holding the same episode, is refused (the episodes would mix runs).
 
 Training seeds: A and B may each hold several groups separated by ";" (one per training seed, in the same order on
 both sides: group i of A pairs with group i of B). The difference is then bootstrapped over the groups and, within
-each drawn group, over its episodes (`paired_bootstrap`, as `gamead study` does); the side means and the McNemar
+each drawn group, over its episodes (as `gamead study` does); the side means and the McNemar
 counts pool every pair.
 
 Where route completion goes: a collision ends an episode, so a lower RC is either earlier crashes or slower driving.
@@ -19,7 +19,7 @@ its mean RC difference, whose share-weighted sum is the pooled mean RC differenc
 where neither side collides, the time-out rate and the efficiency (ego speed over the surrounding traffic's, %) of
 each side, and the RC difference's CI: there RC is lost only by driving too slowly to finish.
 
-    .venv/bin/python bench/paired_episodes.py \
+    .venv/bin/python -m experiments.study.paired_episodes \
         --pair "GameAD, K=3 vs as trained" 'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0_*_pid.jsonl' \
             'runs/probe_k/gamead/closed_loop/episodes_gamead-seed0__k3_*_pid.jsonl' \
         --out results/study_crowd/probe_k
@@ -36,11 +36,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from report_io import write_results
 
-from gamead.metrics.closed_loop import mcnemar_exact, paired_bootstrap, paired_score
-
-SCORES = (("collision", "col %", 100.0), ("driving_score", "DS", 1.0), ("route_completion", "RC %", 1.0))
+from gamead.io import write_results
+from gamead.metrics.paired import PAIRED_KEYS, paired_bootstrap, paired_difference, paired_score
+from gamead.study.report import pairs_table
 
 
 class BadInput(ValueError):
@@ -89,16 +88,11 @@ def compare(a: dict | list[dict], b: dict | list[dict]) -> dict[str, Any]:
     commons = [sorted(set(ga) & set(gb)) for ga, gb in zip(groups_a, groups_b, strict=True)]
     row: dict[str, Any] = {"pairs": sum(map(len, commons)), "pairs_per_group": [len(c) for c in commons],
                            "families": sorted({k[0] for c in commons for k in c})}  # fmt: skip
-    for key, _, scale in SCORES:
-        va, vb = ([np.asarray([scale * paired_score(g[k], key) for k in c]) for g, c in zip(side, commons, strict=True)]
-                  for side in (groups_a, groups_b))  # fmt: skip
-        mean, low, high = paired_bootstrap({i: y - x for i, (x, y) in enumerate(zip(va, vb, strict=True))})
-        means = [float(np.concatenate(v).mean()) if row["pairs"] else float("nan") for v in (va, vb)]
-        row[key] = {"a": means[0], "b": means[1], "diff": mean, "ci_low": low, "ci_high": high}
-    split = rc_by_outcome(groups_a, groups_b, commons)
-    only_b, only_a = split["only_b"]["pairs"], split["only_a"]["pairs"]
-    row["mcnemar"] = {"only_b": only_b, "only_a": only_a, "p": mcnemar_exact(only_b, only_a)}
-    row["rc_by_outcome"] = split
+    paired = paired_difference(dict(enumerate(zip(groups_a, groups_b, strict=True))), PAIRED_KEYS)
+    for key, d in paired["scores"].items():
+        row[key] = {"a": d["a"], "b": d["b"], "diff": d["mean"], "ci_low": d["ci_low"], "ci_high": d["ci_high"]}
+    row["mcnemar"] = paired["mcnemar"]
+    row["rc_by_outcome"] = rc_by_outcome(groups_a, groups_b, commons)
     return row
 
 
@@ -166,23 +160,6 @@ def main(argv: list[str] | None = None) -> int:
     lines += _outcome_table(rows)
     write_results(out, result, lines)
     return 0
-
-
-def pairs_table(rows: dict[str, dict[str, Any]]) -> list[str]:
-    """Markdown: one row per comparison (compare's result): pairs, each score A -> B with the difference and its CI,
-    and McNemar's b / c and p."""
-    lines = ["| comparison | pairs | col % A → B | Δcol [95 % CI] | DS A → B | ΔDS [95 % CI] | RC % A → B | "
-             "ΔRC [95 % CI] | McNemar b / c, p |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for name, row in rows.items():
-        groups = row["pairs_per_group"]
-        cells = [name, str(row["pairs"]) + (f" ({' + '.join(map(str, groups))})" if len(groups) > 1 else "")]
-        for key, _, _ in SCORES:
-            r = row[key]
-            cells += [f"{r['a']:.1f} → {r['b']:.1f}", f"{r['diff']:+.1f} [{r['ci_low']:+.1f}, {r['ci_high']:+.1f}]"]
-        mc = row["mcnemar"]
-        cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
-        lines.append("| " + " | ".join(cells) + " |")
-    return lines
 
 
 def _outcome_table(rows: dict[str, dict[str, Any]]) -> list[str]:

@@ -2,12 +2,12 @@
 
 The study runs in parts, each with its own report (results/study.md for the three-seed GameAD / baseline pair,
 results/study_ablations/ for the ablations and rescoring off, results/study_choice/ for the beta sweep), and the
-paired comparisons of each part live in the JSON that bench/paired_episodes.py wrote. This script reads those files
-(nothing is recomputed; every number is the source's) and writes one page: a table per `--pairs` file, the candidates
-and the choice of each `--study` report that drove validation seeds, and the open-loop test rows of every variant
-(rescoring on and off), each row naming the file it came from and each source its commit and command.
+paired comparisons of each part live in the JSON that experiments/study/paired_episodes.py wrote. This script reads
+those files (nothing is recomputed; every number is the source's) and writes one page: a table per `--pairs` file,
+the candidates and the choice of each `--study` report that drove validation seeds, and the open-loop test rows of
+every variant (rescoring on and off), each row naming the file it came from and each source its commit and command.
 
-    .venv/bin/python bench/study_summary.py --out results/study_summary \\
+    .venv/bin/python -m experiments.study.study_summary --out results/study_summary \\
         --pairs "GameAD against the baseline, three training seeds" results/study_seeds.json \\
         --pairs "Modules removed and rescoring off, seed 0" results/study_ablations/pairs.json \\
         --study results/study.json --study results/study_ablations/study.json
@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from paired_episodes import pairs_table
-from report_io import checkout_commit, write_results
+from gamead.io import checkout_commit, write_results
+from gamead.study.report import pairs_table
 
 OPEN_LOOP = (("cumulative:L2_avg", "L2 m (cum.)", 3), ("cumulative:col_avg", "col % (cum.)", 3),
              ("at-step:L2_avg", "L2 m (at-step)", 3), ("at-step:col_avg", "col % (at-step)", 3))  # fmt: skip
@@ -50,7 +50,8 @@ def read_source(path: str, needs: tuple[str, ...]) -> dict[str, Any]:
 def summary_lines(pairs: list[tuple[str, str, dict]], studies: list[tuple[str, dict]]) -> list[str]:
     """The page's markdown from the loaded sources (title, path, data) and (path, data)."""
     lines = ["# The GameAD study on one page (issue 12)", "",
-             "Every number is copied from the file its section names (bench/study_summary.py recomputes nothing). "
+             "Every number is copied from the file its section names (experiments/study/study_summary.py recomputes "
+             "nothing). "
              "Differences are B − A on the same training seed, family and episode seed, with bootstrap 95 % CIs "
              "over training seeds and, within them, episodes; McNemar: exact two-sided, b = only B collides, "
              "c = only A.", ""]  # fmt: skip
@@ -94,7 +95,7 @@ def summary_lines(pairs: list[tuple[str, str, dict]], studies: list[tuple[str, d
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", nargs=2, action="append", default=[], metavar=("TITLE", "JSON"),
-                        help="a bench/paired_episodes.py result (its rows become one table)")  # fmt: skip
+                        help="an experiments/study/paired_episodes.py result (its rows become one table)")  # fmt: skip
     parser.add_argument(
         "--study",
         action="append",
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     lines = summary_lines(pairs, studies)
     result = {"sources": {"pairs": [[t, p] for t, p, _ in pairs], "studies": [p for p, _ in studies]},
-              "command": "python " + " ".join(sys.argv), "commit": checkout_commit(),
+              "command": "python " + " ".join(sys.argv), "commit": checkout_commit(__file__),
               "seconds": time.perf_counter() - start}  # fmt: skip
     lines += ["", f"Page written at commit `{result['commit']}` by `{result['command']}`."]
     write_results(args.out, result, lines)

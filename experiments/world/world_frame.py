@@ -1,6 +1,7 @@
 """Make docs/world_frame.png: one keyframe's 6 cameras in the nuScenes layout beside its bird's-eye view.
 
-    .venv/bin/python bench/world_frame.py [--family city] [--seed 0] [--keyframe 10] [--density D] [--hand-made]
+    .venv/bin/python -m experiments.world.world_frame [--family city] [--seed 0] [--keyframe 10] [--density D] \
+        [--hand-made]
 
 By default the scene is a real world keyframe (gamead/world/world.py, driven by the privileged expert); with
 --hand-made (or when the world cannot be built) it is render_example.example_scene, a hand-built intersection.

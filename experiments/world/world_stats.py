@@ -1,6 +1,6 @@
 """Measure the world per family: seconds per keyframe of recording and of closed loop, and how crowded a keyframe is.
 
-    SDL_VIDEODRIVER=offscreen OMP_NUM_THREADS=1 .venv/bin/python bench/world_stats.py --episodes 4 \
+    SDL_VIDEODRIVER=offscreen OMP_NUM_THREADS=1 .venv/bin/python -m experiments.world.world_stats --episodes 4 \
         --out results/world_stats_after.json [--families city intersection] [--density 1.0]
 
 Per family and seeded episode (seeds 50000 + i, disjoint from the tests' and the validation's):
@@ -15,7 +15,7 @@ Per family and seeded episode (seeds 50000 + i, disjoint from the tests' and the
 Timings are wall seconds on whatever machine runs this (2 shared CPU cores here); they are printed and stored with
 the machine's load average so before/after runs can be judged side by side.
 
-    .venv/bin/python bench/world_stats.py --report   # results/world_stats.md from the JSON files below
+    .venv/bin/python -m experiments.world.world_stats --report   # results/world_stats.md from the JSON files below
 
 --report composes results/world_stats.md from results/world_stats_{before,before_paired,after,density1}.json and the
 100-episode closed-loop summaries in results/world_validation/ (whatever of them exists). before_paired and after

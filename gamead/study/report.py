@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from gamead.io import atomic_open, write_json
-from gamead.metrics.paired import mean_scores
+from gamead.metrics.paired import PAIRED_KEYS, mean_scores
 from gamead.study.paired import CLOSED_KEYS, compare, episodes_of
 from gamead.study.plan import BASELINE, VAL_LOSSES, VARIANTS, StudyConfig, Task, open_loop_dir, run_dir, split_scenes
 from gamead.study.replays import REPLAYS
@@ -378,6 +378,24 @@ def _timings_section(timings: Sequence[Mapping[str, Any]]) -> list[str]:
     return lines + (
         [f"- {kind}: {sec / 60:.1f} min of worker time" for kind, sec in by_kind.items()] or ["- nothing yet"]
     )
+
+
+def pairs_table(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """Markdown of paired comparisons as a pairs file holds them (experiments/study/paired_episodes.py's `rows`: per
+    comparison its pairs, per PAIRED_KEYS score each side's mean `a`, `b` and the difference `diff` with its CI, and
+    McNemar's counts): one row per comparison, each score A -> B with the difference, and McNemar's b / c and p."""
+    lines = ["| comparison | pairs | col % A → B | Δcol [95 % CI] | DS A → B | ΔDS [95 % CI] | RC % A → B | "
+             "ΔRC [95 % CI] | McNemar b / c, p |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, row in rows.items():
+        groups = row["pairs_per_group"]
+        cells = [name, str(row["pairs"]) + (f" ({' + '.join(map(str, groups))})" if len(groups) > 1 else "")]
+        for key in PAIRED_KEYS:
+            r = row[key]
+            cells += [f"{r['a']:.1f} → {r['b']:.1f}", f"{r['diff']:+.1f} [{r['ci_low']:+.1f}, {r['ci_high']:+.1f}]"]
+        mc = row["mcnemar"]
+        cells.append(f"{mc['only_b']} / {mc['only_a']}, {mc['p']:.3g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def _plot_curves(curves: Mapping[str, Mapping[str, list]], path: Path) -> Path | None:

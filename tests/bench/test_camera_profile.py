@@ -3,15 +3,12 @@ model on random frames accounts for the whole step."""
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from camera_profile import PARTS, PartTimer, category, main, profile
+from bench.camera_profile import PARTS, PartTimer, category, main, profile
 
 
 class _Sleep(torch.nn.Module):

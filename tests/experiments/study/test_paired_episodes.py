@@ -1,14 +1,13 @@
-"""bench/paired_episodes.py: known paired differences, and episode files that would mix runs are refused (exit 2)."""
+"""experiments/study/paired_episodes.py: known paired differences, and episode files that would mix runs are
+refused (exit 2)."""
 
 from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from paired_episodes import compare, load, main
+from experiments.study.paired_episodes import compare, load, main
 
 
 def _write(path: Path, rows: list[tuple[int, float, float]], run_key: str = "k", family: str = "merge") -> str:

@@ -1,16 +1,14 @@
-"""bench/study_summary.py: the page carries its sources' numbers unchanged; a bad source is one line, exit 2."""
+"""experiments/study/study_summary.py: the page carries its sources' numbers unchanged; a bad source is one line,
+exit 2."""
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-import paired_episodes
-import study_summary
-
-from tests.bench.test_paired_episodes import _write
+from experiments.study import paired_episodes, study_summary
+from gamead.study.report import pairs_table
+from tests.experiments.study.test_paired_episodes import _write
 
 
 def _study(path: Path) -> str:
@@ -37,7 +35,7 @@ def test_the_page_copies_every_source(tmp_path):
     assert study_summary.main(argv) == 0
     text = (tmp_path / "page.md").read_text()
     pairs = json.loads((tmp_path / "pairs.json").read_text())
-    assert "## Both sides" in text and "\n".join(paired_episodes.pairs_table(pairs["rows"])) in text
+    assert "## Both sides" in text and "\n".join(pairs_table(pairs["rows"])) in text
     assert "| B − A | 3 | 33.3 → 33.3 | +0.0 [" in text and "1 / 1, 1 |" in text
     assert "Chosen: **beta_0**" in text and "| beta_0 | 125 | 19.2 | 73.1 | 91.1 |" in text
     assert "| beta_1 |" not in text  # a candidate without episodes has no row

@@ -1,0 +1,1 @@
+"""experiments/bench2drive: see README.md."""

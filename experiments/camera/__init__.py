@@ -1,0 +1,1 @@
+"""experiments/camera: see README.md."""

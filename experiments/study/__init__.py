@@ -1,0 +1,1 @@
+"""experiments/study: see README.md."""

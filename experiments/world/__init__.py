@@ -1,0 +1,1 @@
+"""experiments/world: see README.md."""
