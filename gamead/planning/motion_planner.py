@@ -25,9 +25,10 @@ SparseDrive's motion and planning head, with GameAD's modules where the paper's 
    `InstanceBankConfig.track_threshold`, never queued).
 3. RCES after the layers (when on): history plan queries fused into the matching candidates; the final plan is
    re-read from the stabilised queries (and an optional consistency term, off by default, steers the choice).
-4. Post-processing (plan_selection.py): the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x 1.73 m x 1.1 placed 0.5 m
-   ahead of each waypoint along its heading, against agents with confidence >= 0.5 along their most likely motion;
-   a colliding mode gets -999 unless every mode collides), the best-scoring mode is the chosen plan.
+4. Post-processing (plan_selection.py): the GT command's 6 modes, collision-aware rescoring (an ego box 4.08 x
+   1.73 m x 1.1 placed 0.5 m ahead of each waypoint along its heading, against agents with confidence >= 0.5 along
+   their most likely motion; a colliding mode gets -999 unless every mode collides), the best-scoring mode is the
+   chosen plan.
 
 Temporal state goes in and comes out: `outputs, memory = planner(tokens, batch, memory)`; a slot whose
 `batch.is_first` is True starts from empty memory.
