@@ -34,8 +34,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from gamead.data.nuscenes import _patch, _pieces, check_convert_config, resize_crop
+from gamead.data.nuscenes import _patch, _pieces, check_convert_config
 from gamead.data.nuscenes_poses import flat_transform, pose2d, rotate_velocity
+from gamead.data.nuscenes_sensors import resize_crop
 from gamead.data.tracks import agent_arrays, ego_track, future_box_arrays, future_track
 from gamead.errors import GameadError
 from gamead.geometry import resample_polyline, wrap_angle

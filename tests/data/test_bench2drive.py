@@ -191,7 +191,8 @@ def test_a_non_finite_number_is_refused_naming_file_and_field(tmp_path, token: s
     path = tmp_path / "00000.json.gz"
     with gzip.open(path, "wt", encoding="utf-8") as handle:
         handle.write(json.dumps(anno).replace('"SPEED"', token))
-    with pytest.raises(b2d.Bench2DriveError, match=r"00000\.json\.gz: bounding_boxes\[0\]\.speed is .*expected a finite"):
+    message = r"00000\.json\.gz: bounding_boxes\[0\]\.speed is .*expected a finite"
+    with pytest.raises(b2d.Bench2DriveError, match=message):
         b2d.read_annotation(path)
 
 

@@ -15,6 +15,7 @@ from nuscenes.eval.detection.utils import category_to_detection_name
 
 from gamead.data import nuscenes as nu
 from gamead.data import nuscenes_poses as poses
+from gamead.data import nuscenes_sensors as sensors
 from gamead.data.store import list_scenes, read_dataset_meta, read_scene
 from gamead.testing import nuscenes_fixture as fx
 from gamead.types import (
@@ -29,7 +30,7 @@ from gamead.types import (
     empty_frame,
 )
 
-pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes.CanBusMissingWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes_sensors.CanBusMissingWarning")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def geometry(dataset):
 def scenes(dataset, geometry):
     """Converted frames of both scenes without cameras, by scene name."""
     info, nusc = dataset
-    can = nu.open_can_bus(info.root)
+    can = sensors.open_can_bus(info.root)
     config = nu.ConvertConfig(image_size=None)
     return {name: nu.convert_scene(nusc, name, geometry, can, config) for name in info.scenes}
 
@@ -273,16 +274,16 @@ def test_ego_status_from_can_bus(scenes):
 
 def test_can_absent_path_warns_once_per_scene(dataset, geometry):
     info, nusc = dataset
-    can = nu.open_can_bus(info.root)
+    can = sensors.open_can_bus(info.root)
     config = nu.ConvertConfig(image_size=None)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         frames = nu.convert_scene(nusc, "scene-0002", geometry, can, config)
         nu.convert_scene(nusc, "scene-0001", geometry, can, config)
-    missing = [w for w in caught if issubclass(w.category, nu.CanBusMissingWarning)]
+    missing = [w for w in caught if issubclass(w.category, sensors.CanBusMissingWarning)]
     assert len(missing) == 1 and "scene-0002" in str(missing[0].message)
     assert all(not f.ego_status.any() for f in frames)
-    with pytest.warns(nu.CanBusMissingWarning, match="scene-0001"):
+    with pytest.warns(sensors.CanBusMissingWarning, match="scene-0001"):
         frames = nu.convert_scene(nusc, "scene-0001", None, None, config)  # no can_bus directory at all
     assert all(not f.ego_status.any() and f.num_map == 0 for f in frames)
 
@@ -323,13 +324,13 @@ def test_resize_crop_intrinsics_hand_computed():
     k = np.array([[1266.0, 0.0, 816.0], [0.0, 1266.0, 491.0], [0.0, 0.0, 1.0]])
     image = np.zeros((900, 1600, 3), dtype=np.uint8)
     image[600:610, 1000:1010] = 255
-    out, k2 = nu.resize_crop(image, k, (704, 256))
+    out, k2 = sensors.resize_crop(image, k, (704, 256))
     assert out.shape == (256, 704, 3)
     np.testing.assert_allclose(k2, [[1266 * 0.44, 0, 816 * 0.44], [0, 1266 * 0.44, 491 * 0.44 - 140], [0, 0, 1]])
     ys, xs = np.nonzero(out[..., 0] > 128)
     assert xs.mean() == pytest.approx(1005 * 0.44, abs=1.0) and ys.mean() == pytest.approx(605 * 0.44 - 140, abs=1.0)
     with pytest.raises(ValueError, match="--image-size 704 500"):
-        nu.resize_crop(image, k, (704, 500))
+        sensors.resize_crop(image, k, (704, 500))
 
 
 def test_camera_calibration_projects_box_onto_its_pixels(dataset, geometry):
@@ -394,8 +395,8 @@ def test_scene_without_agents_converts(tmp_path):
     )
     info = fx.make_nuscenes_fixture(tmp_path, fx.FixtureConfig(image_size=(352, 198)), scenes=[scene])
     nusc = NuScenes(info.version, str(tmp_path), verbose=False)
-    with pytest.warns(nu.CanBusMissingWarning):
-        frames = nu.convert_scene(nusc, "scene-0007", None, nu.open_can_bus(tmp_path), nu.ConvertConfig())
+    with pytest.warns(sensors.CanBusMissingWarning):
+        frames = nu.convert_scene(nusc, "scene-0007", None, sensors.open_can_bus(tmp_path), nu.ConvertConfig())
     assert len(frames) == 8 and all(f.num_agents == 0 and f.future_boxes.shape == (6, 0, 5) for f in frames)
     assert frames[0].cameras.images.shape == (6, 128, 352, 3)
 
@@ -448,12 +449,15 @@ def test_fixture_scene_table_builds_the_scripted_scenes():
 def test_an_image_too_short_for_the_size_says_what_it_has_and_what_fits() -> None:
     import numpy as np
 
-    from gamead.data.nuscenes import resize_crop
+    from gamead.data.nuscenes_sensors import resize_crop
 
     image, k = np.zeros((90, 160, 3), dtype=np.uint8), np.eye(3)
-    with pytest.raises(ValueError, match=r"--image-size 160 160 \(width height\): a 160 x 90 \(width x height\) camera "
-                                         r"image resized to width 160 has 90 rows, fewer than the 160 asked for; ask "
-                                         r"for at most 90 rows"):
+    with pytest.raises(
+        ValueError,
+        match=r"--image-size 160 160 \(width height\): a 160 x 90 \(width x height\) camera "
+        r"image resized to width 160 has 90 rows, fewer than the 160 asked for; ask "
+        r"for at most 90 rows",
+    ):
         resize_crop(image, k, (160, 160))
     out, _ = resize_crop(image, k, (160, 90))
     assert out.shape == (90, 160, 3)

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from gamead.data import nuscenes as nu
+from gamead.data import nuscenes_sensors as sensors
 from gamead.data.store import read_dataset_meta, read_scene, write_dataset_meta
 from gamead.testing import nuscenes_fixture as fx
 from gamead.types import CAMERA_NAMES, collate
 
-pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes.CanBusMissingWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes_sensors.CanBusMissingWarning")
 
 STORED = (352, 128)
 """The default stored image size: the fixture's 800 x 450 JPEGs x0.44 -> 352 x 198, bottom 128 rows (top 70 cut)."""
@@ -67,27 +68,27 @@ def test_sparse_depth_hand_computed():
             [4.99, 2.49, 10.0],  # (99.9, 49.9): the last pixel
         ]
     )
-    depth = nu.sparse_depth(points, k, (100, 50))
+    depth = sensors.sparse_depth(points, k, (100, 50))
     assert depth.shape == (50, 100) and depth.dtype == np.float32
     expected = {(25, 50): 10.0, (30, 60): 10.0, (25, 49): 20.0, (25, 48): 20.0, (0, 0): 1.0, (49, 99): 10.0}
     assert {tuple(p) for p in np.argwhere(depth > 0)} == set(expected)
     for (row, col), z in expected.items():
         assert depth[row, col] == pytest.approx(z)
     rng = np.random.default_rng(0)
-    np.testing.assert_array_equal(nu.sparse_depth(points[rng.permutation(len(points))], k, (100, 50)), depth)
-    empty = nu.sparse_depth(np.zeros((0, 3)), k, (100, 50))
+    np.testing.assert_array_equal(sensors.sparse_depth(points[rng.permutation(len(points))], k, (100, 50)), depth)
+    empty = sensors.sparse_depth(np.zeros((0, 3)), k, (100, 50))
     assert empty.shape == (50, 100) and not empty.any()
 
 
 def test_pcd_bin_reads_xyz_and_names_a_bad_file(tmp_path):
     cloud = np.arange(10, dtype=np.float32).reshape(2, 5)
     cloud.tofile(tmp_path / "ok.pcd.bin")
-    np.testing.assert_array_equal(nu.read_lidar_file(tmp_path / "ok.pcd.bin"), [[0, 1, 2], [5, 6, 7]])
+    np.testing.assert_array_equal(sensors.read_lidar_file(tmp_path / "ok.pcd.bin"), [[0, 1, 2], [5, 6, 7]])
     np.zeros(7, dtype=np.float32).tofile(tmp_path / "short.pcd.bin")
     with pytest.raises(ValueError, match=r"short\.pcd\.bin.*multiple of 5"):
-        nu.read_lidar_file(tmp_path / "short.pcd.bin")
+        sensors.read_lidar_file(tmp_path / "short.pcd.bin")
     with pytest.raises(FileNotFoundError, match=r"absent\.pcd\.bin"):
-        nu.read_lidar_file(tmp_path / "absent.pcd.bin")
+        sensors.read_lidar_file(tmp_path / "absent.pcd.bin")
 
 
 # --- the whole chain --------------------------------------------------------------------------------------------------
@@ -185,7 +186,7 @@ def test_agent_pixels_hold_the_agent_distance(dataset, frames, scene_name, k):
         for v, proj in enumerate(global2pixel):
             pix = inside @ proj[:3, :3].T + proj[:3, 3]  # (p, 3): u z, v z, z
             centre_z = float(proj[2, :3] @ box.center + proj[2, 3])
-            pix = pix[pix[:, 2] >= nu.MIN_LIDAR_DEPTH]
+            pix = pix[pix[:, 2] >= sensors.MIN_LIDAR_DEPTH]
             col, row = np.floor(pix[:, 0] / pix[:, 2]), np.floor(pix[:, 1] / pix[:, 2])
             keep = (col >= 0) & (col < STORED[0]) & (row >= 0) & (row < STORED[1])
             got = frame.cameras.depth[v, row[keep].astype(int), col[keep].astype(int)]
@@ -199,7 +200,7 @@ def test_depth_is_sparse_non_negative_and_zero_without_points(frames, tmp_path):
     for scene in frames.values():
         depth = np.stack([f.cameras.depth for f in scene])  # (T, V, H, W)
         assert depth.dtype == np.float32 and np.isfinite(depth).all() and (depth >= 0).all()
-        assert (depth[depth > 0] >= nu.MIN_LIDAR_DEPTH).all()
+        assert (depth[depth > 0] >= sensors.MIN_LIDAR_DEPTH).all()
         assert 0 < (depth > 0).mean() < 0.01
     _info, nusc = _small_dataset(tmp_path, "scene-0010", 1)
     np.zeros((0, 5), dtype=np.float32).tofile(_lidar_file(nusc, nusc.sample[0]))  # an empty sweep

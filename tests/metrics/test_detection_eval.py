@@ -14,7 +14,7 @@ from gamead.metrics import detection as det
 from gamead.testing import nuscenes_fixture as fx
 from gamead.types import AGENT_CLASSES, BoxIndex
 
-pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes.CanBusMissingWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::gamead.data.nuscenes_sensors.CanBusMissingWarning")
 
 
 @pytest.fixture(scope="module")
