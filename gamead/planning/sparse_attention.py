@@ -20,7 +20,7 @@ whose attention and FFN both add their input back): x = LayerNorm(query + W_o al
 beta = 0 and top_m >= N, MRSA keeps every agent in its original order and equals it exactly (the paper's "special
 case"), given the same weights; both classes share parameter names so a state dict moves between them.
 
-`attention_mass_on_top_risk` is the core of the attention-dilution study (bench/attention_dilution.py).
+`attention_mass_on_top_risk` is the core of the attention-dilution study (experiments/attention/).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A hand-built scene for the renderer: a four-way intersection with traffic (benchmark, tests, docs).
 
 Used by bench/render_speed.py (a typical scene: ~30 vehicles, ~20 road polygons, ~40 markings),
-tests/world/test_render.py and, when the world is unavailable, bench/world_frame.py.
+tests/world/test_render.py and, when the world is unavailable, experiments/world/world_frame.py.
 """
 
 from __future__ import annotations

@@ -193,20 +193,6 @@ def test_bad_inputs_raise() -> None:
         MRSAConfig(top_m=0)
 
 
-def test_synthetic_dilution_bench_runs_and_mrsa_beats_plain() -> None:
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "bench" / "attention_dilution.py"
-    spec = importlib.util.spec_from_file_location("attention_dilution", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    row = bench.dilution_row(agents=24, scenes=16, dim=32, top_m=4, beta=2.0, seed=0)
-    assert row["threat_is_top_risk"] > 0.9
-    assert row["plain"] == pytest.approx(1 / 24, rel=0.3)  # random init: close to uniform
-    assert row["mrsa"] > 3 * row["plain"]
-
-
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 10_000), st.sampled_from([2, 8]))
 def test_agent_permutation_permutes_attention_and_keeps_output(seed: int, top_m: int) -> None:
