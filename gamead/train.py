@@ -1,6 +1,6 @@
 """The training loop: single process or torchrun DDP, streaming batches that carry the memory, exact resume.
 
-REFERENCE section 1 "Training" / "Streaming": AdamW (weight decay 1e-3), cosine schedule with linear warm-up (ratio
+SparseDrive's training and streaming recipe: AdamW (weight decay 1e-3), cosine schedule with linear warm-up (ratio
 1/3), gradient clipping at 25, autocast on CUDA (bf16; off on CPU). Each batch slot walks whole scenes in time order
 (gamead.data.loader.SequenceSampler); the planner memory is carried from one batch to the next, detached, and reset per
 slot at a scene start. TensorBoard scalars and a tqdm bar; an atomic checkpoint every N steps holds the model,

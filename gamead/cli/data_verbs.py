@@ -124,12 +124,12 @@ def _convert_bench2drive_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _convert_bench2drive(args: argparse.Namespace) -> int:
-    from gamead.data import bench2drive
+    from gamead.data import bench2drive, bench2drive_clips
 
     if args.workers < 1:
         raise ValueError(f"--workers: expected >= 1, got {args.workers}")
-    clips = bench2drive.find_clips(args.dataroot)
-    names = bench2drive.read_clip_list(args.clips, clips) if args.clips else None
+    clips = bench2drive_clips.find_clips(args.dataroot)
+    names = bench2drive_clips.read_clip_list(args.clips, clips) if args.clips else None
     config = config_from_args(bench2drive.ConvertConfig, args,
                               image_size=None if args.no_cameras else tuple(args.image_size))  # fmt: skip
     result = bench2drive.convert_bench2drive(args.dataroot, args.out, config, clips=names)

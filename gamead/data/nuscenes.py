@@ -1,6 +1,6 @@
-"""nuScenes -> Frame records through nuscenes-devkit (REFERENCE section 1, "Data conversion").
+"""nuScenes -> Frame records through nuscenes-devkit, as SparseDrive converts them.
 
-The canonical ego frame of a keyframe (DESIGN.md: x forward, y left, z up) is built from its LIDAR_TOP sample_data,
+The canonical ego frame of a keyframe (x forward, y left, z up) is built from its LIDAR_TOP sample_data,
 as peers use the LIDAR_TOP frame: the origin is the LiDAR's mounting point projected to the ego's ground level (x, y
 of the LiDAR in global coordinates, z of the ego pose), the axes are the ego pose's heading (flat: yaw only). For a
 perfectly mounted LiDAR this is the LIDAR_TOP frame (x right, y forward) turned by +90 degrees about z, so positions
@@ -21,7 +21,7 @@ Per keyframe (one `Frame`):
 - map: in the 60 m (x) x 30 m (y) patch around the origin, dividers (road and lane dividers), pedestrian crossings
   (overlapping ones merged, their outlines) and boundaries (outlines of the union of road segments and lanes), each
   clipped to the patch and resampled to MAP_POINTS points;
-- cameras: the 6 images resized by width and bottom-cropped (REFERENCE: 1600 x 900 -> x0.44 -> 704 x 396 -> bottom 256
+- cameras: the 6 images resized by width and bottom-cropped (SparseDrive: 1600 x 900 -> x0.44 -> 704 x 396 -> bottom 256
   rows; by default x0.22 -> 352 x 128), intrinsics adjusted to match, camera -> canonical transforms through the global
   frame (each camera has its own timestamp and ego pose);
 - depth (with cameras, `ConvertConfig.lidar_depth`): the keyframe's LIDAR_TOP sweep projected into each stored image
