@@ -71,7 +71,7 @@ def _episodes(collisions: list[int], rc: list[float], first_seed: int = 0, faile
             for i, (c, r) in enumerate(zip(collisions, rc))}  # fmt: skip
 
 
-def test_paired_comparison_known_values() -> None:
+def test_paired_difference_known_values() -> None:
     """B − A over the shared seeds: the mean differences, McNemar's discordant counts and p, a failed episode counted
     as paired_score says (0 RC, no collision), a seed only one side has left out."""
     a = _episodes([1, 0, 0, 1, 0], [40.0, 100.0, 100.0, 50.0, 100.0])
@@ -85,7 +85,7 @@ def test_paired_comparison_known_values() -> None:
         assert score["ci_low"] <= score["mean"] <= score["ci_high"]
 
 
-def test_paired_comparison_pools_training_seeds_and_handles_no_pairs() -> None:
+def test_paired_difference_pools_training_seeds_and_handles_no_pairs() -> None:
     a0, b0 = _episodes([1, 1], [0.0, 0.0]), _episodes([0, 0], [100.0, 100.0])
     a1, b1 = _episodes([0, 0], [100.0, 100.0], 10), _episodes([0, 0], [100.0, 100.0], 10)
     out = paired.paired_difference({0: (a0, b0), 1: (a1, b1)})
