@@ -134,7 +134,10 @@ def _standing_span(kerb: Kerb) -> tuple[float, float] | None:
 
 
 class Crowd:
-    """The crowd bodies of one episode and what the renderer and the map need of them (sidewalks, crosswalks)."""
+    """The crowd bodies of one episode on its road: placed once (`populate`), moved every simulation step (`step`:
+    their crowd_behaviour motions, to which the Crowd is the Surroundings: its road, random stream and crossers),
+    riders coming and going at keyframes (`keyframe`); and what the renderer and the map need of it (sidewalks,
+    parking bands, crosswalks, in highway-env's frame)."""
 
     def __init__(self, road: Road, density: float, mix: CrowdMix, seed: int):
         self.road = road
@@ -149,11 +152,12 @@ class Crowd:
 
     @property
     def crossers(self) -> list[CrowdBody]:
+        """The bodies that cross at crosswalks (Crosser motions), waiting or on the road."""
         return [b for b in self.bodies if isinstance(b.motion, Crosser)]
 
     def populate(self, route_points: np.ndarray, ego: Vehicle) -> None:
-        """Place the episode's crowd along the ego's route, (P, 2) points, none within 10 m of the ego (nothing at
-        density 0)."""
+        """Place the episode's crowd on the kerbs within reach of the ego's route, `route_points` (P, 2) in
+        highway-env's frame: nothing within 10 m of the ego, nothing at all at density 0."""
         if self.density <= 0.0:
             return
         self.kerbs = [k for k in kerbs_of(self.road.network, route_points) if k.populated[0] < k.populated[1]]
