@@ -1,4 +1,4 @@
-"""Family definitions (defaults, environments, start lanes, lane routes) and lane routes' known values."""
+"""Family definitions (defaults, environments, start lanes, lane routes, the context they read), lane routes."""
 
 from __future__ import annotations
 
@@ -64,3 +64,21 @@ def test_route_known_values():
     np.testing.assert_allclose(route.interpolate(np.array([-1.0, 0.5, 99.0])), [[0, 0], [0.5, 0], [3, 1]])
     np.testing.assert_allclose(route.tangent(np.array(0.5)), [1.0, 0.0])
     assert route.curvature().shape == (4,) and route.curvature()[0] > 0.0  # the 45-degree bend is in the window
+
+
+@pytest.mark.parametrize("name", families.FAMILIES)
+def test_a_family_starts_an_episode_from_its_context_alone(name):
+    """A family reads the episode only through its FamilyContext (no World): the start it gives from a context built
+    by hand is the World's, and the World's context holds the World's own road and random stream."""
+    cfg = families.family_config(name, episode_keyframes=1)
+    env = families.make_env(cfg, seed=5)
+    ctx = families.FamilyContext(config=cfg, env=env, road=env.road, rng=np.random.default_rng(5))
+    definition = families.definition(name)
+    start = definition.start(ctx)
+    lanes = definition.route_lanes(ctx, start)
+    world = World(cfg)
+    world.reset(5)
+    assert world.context.road is world.road and world.context.rng is world.rng
+    np.testing.assert_allclose(start.position, world.ego.position, atol=1e-9)
+    assert lanes == world.route.lanes
+    assert len(definition.lane_routes(ctx, start, lanes)) == len(world.paths)
