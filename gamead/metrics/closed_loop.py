@@ -1,4 +1,4 @@
-"""Closed-loop scores per episode and their bootstrap aggregates (Bench2Drive-style, REFERENCE section 4, adapted).
+"""Closed-loop scores per episode and their bootstrap aggregates (Bench2Drive's, adapted to the world).
 
 Per episode (one seeded drive in the world):
 
