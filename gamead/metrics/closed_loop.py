@@ -339,7 +339,7 @@ def driven_risk(log: Sequence[Snapshot], rng: float, params: PlanningMetricParam
     k_total = len(log)
     traj = np.zeros((k_total, PLAN_STEPS, 2))
     mask = np.zeros((k_total, PLAN_STEPS), dtype=bool)
-    per_step = [[] for _ in range(PLAN_STEPS)]
+    per_step: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(PLAN_STEPS)]
     for k in range(k_total):
         pose = log[k].ego[[EgoIndex.X, EgoIndex.Y, EgoIndex.YAW]]
         for t in range(PLAN_STEPS):
@@ -385,7 +385,7 @@ comparisons (gamead.metrics.paired) and the reports read; 0/1 keys become rates 
 
 
 def bootstrap_ci(
-    values: Sequence[float], resamples: int = 1000, seed: int = 0, level: float = 0.95
+    values: Sequence[float | None], resamples: int = 1000, seed: int = 0, level: float = 0.95
 ) -> tuple[float, float, float]:
     """(mean, low, high): percentile bootstrap of the mean over the finite values; NaNs when there are none."""
     x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)

@@ -13,7 +13,7 @@ other score (`paired_score`), so that a pair is never dropped from the headline 
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -54,7 +54,7 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
 
 
 def paired_bootstrap(
-    diffs: Mapping[Hashable, np.ndarray], resamples: int = 2000, seed: int = 0, level: float = 0.95
+    diffs: Mapping[Any, np.ndarray], resamples: int = 2000, seed: int = 0, level: float = 0.95
 ) -> tuple[float, float, float]:
     """(mean, low, high) of a paired difference, bootstrapped over training seeds and, within each drawn seed, over
     its episodes (`diffs` = {training seed: per-episode differences}). The point estimate is the mean of the seeds'
@@ -91,7 +91,7 @@ def discordant(pairs: Iterable[tuple[Record, Record]]) -> dict[str, Any]:
 
 
 def paired_difference(
-    groups: Mapping[Hashable, tuple[Mapping[Hashable, Record], Mapping[Hashable, Record]]],
+    groups: Mapping[Any, tuple[Mapping[Any, Record], Mapping[Any, Record]]],
     keys: Sequence[str] = PAIRED_KEYS,
 ) -> dict[str, Any]:
     """B minus A on the same episodes. `groups`: {training seed: (A's episodes, B's episodes)}, each {episode key:

@@ -40,7 +40,9 @@ def open_loop_row(cfg: StudyConfig, variant: str, split: str, rescore: bool) -> 
         for convention in ("cumulative", "at-step"):
             metrics = planning.evaluate_planning(inputs, convention=convention)
             for key, _ in OPEN_COLUMNS:
-                per_seed.setdefault(f"{convention}:{key}", []).append(float(metrics[key]))
+                value = metrics[key]
+                assert isinstance(value, int | float), f"{key}: {value!r}"  # the OPEN_COLUMNS metrics are numbers
+                per_seed.setdefault(f"{convention}:{key}", []).append(float(value))
     return {"seeds": seeds, "mean": {k: float(np.mean(v)) for k, v in per_seed.items()},
             "std": {k: float(np.std(v)) for k, v in per_seed.items()}}  # fmt: skip
 
