@@ -38,6 +38,7 @@ lint: venv
 	$(VENV)/bin/ruff check gamead tests bench experiments
 	$(VENV)/bin/ruff format --check gamead tests bench experiments
 	$(VENV)/bin/lint-imports --no-cache
+	$(VENV)/bin/mypy
 
 format: venv
 	$(VENV)/bin/ruff format gamead tests bench experiments

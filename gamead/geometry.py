@@ -10,12 +10,13 @@ Frames: SE(2) poses are (..., 3) = x, y, yaw of a frame's origin and heading exp
 from __future__ import annotations
 
 import math
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
+Angle = TypeVar("Angle", float, np.ndarray, torch.Tensor)
 
 TTC_EPS = 1e-3
 """Added to the closing speed in the TTC denominator (paper: epsilon = 1e-3)."""
@@ -34,8 +35,8 @@ def _xp(x: Array):
     return torch if isinstance(x, torch.Tensor) else np
 
 
-def wrap_angle(angle: Array) -> Array:
-    """(array) Angles wrapped into [-pi, pi)."""
+def wrap_angle(angle: Angle) -> Angle:
+    """(array or float) Angles wrapped into [-pi, pi)."""
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -73,9 +74,8 @@ def relative_pose(pose: Array, reference: Array) -> Array:
 
 def box_corners(boxes: Array) -> Array:
     """(array) BEV boxes (..., 5) = x, y, length, width, yaw -> corners (..., 4, 2), counter-clockwise."""
-    xp = _xp(boxes)
-    signs = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]], dtype=np.float64)
-    if xp is torch:
+    signs: Any = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]], dtype=np.float64)
+    if isinstance(boxes, torch.Tensor):
         signs = torch.as_tensor(signs, dtype=boxes.dtype, device=boxes.device)
     half = boxes[..., None, 2:4] * signs  # (..., 4, 2)
     return rotate(half, boxes[..., None, 4]) + boxes[..., None, 0:2]

@@ -18,7 +18,7 @@ when it is off; all off gives the SparseDrive baseline. Camera training stage 1 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -31,6 +31,9 @@ from gamead.perception.sparse_perception import SparsePerception
 from gamead.planning.motion_planner import MotionPlanner
 from gamead.planning.object_encoder import ObjectEncoder
 from gamead.types import AGENT_CLASSES, Batch
+
+if TYPE_CHECKING:
+    from gamead.data.anchors import TrajectoryAnchors
 
 Encoder = ObjectEncoder | SparsePerception
 """The two encoders (module docstring: the contract they share)."""
@@ -95,7 +98,7 @@ def place_model(model: GameAD, cfg: ExperimentConfig, device: str | torch.device
     return model
 
 
-def anchor_arrays(anchors: Any | None = None) -> tuple[np.ndarray, np.ndarray]:
+def anchor_arrays(anchors: TrajectoryAnchors | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(motion (classes, 6, 12, 2), planning (3, 6, 6, 2)) from a gamead.data.anchors.Anchors, or its defaults."""
     if anchors is None:
         from gamead.data.anchors import default_anchors
@@ -107,7 +110,7 @@ def anchor_arrays(anchors: Any | None = None) -> tuple[np.ndarray, np.ndarray]:
     return motion, planning
 
 
-def build_planner(cfg: ExperimentConfig, anchors: Any | None = None) -> MotionPlanner:
+def build_planner(cfg: ExperimentConfig, anchors: TrajectoryAnchors | None = None) -> MotionPlanner:
     """The motion planner of a config, seeded with the anchors' k-means motion and planning trajectories."""
     motion, planning = anchor_arrays(anchors)
     modules = cfg.modules
@@ -117,7 +120,7 @@ def build_planner(cfg: ExperimentConfig, anchors: Any | None = None) -> MotionPl
     )  # fmt: skip
 
 
-def build_model(cfg: ExperimentConfig, anchors: Any | None = None) -> GameAD:
+def build_model(cfg: ExperimentConfig, anchors: TrajectoryAnchors | None = None) -> GameAD:
     """Build the model a config describes. `anchors`: an Anchors record (None: the data-free defaults).
 
     `cfg.mode` picks the encoder here, and only here. The parts are created in the order the two model classes

@@ -406,7 +406,7 @@ class Batch:
 
     def to(self, device: torch.device | str) -> Batch:
         """A copy with every tensor moved to `device`."""
-        moved = {}
+        moved: dict[str, Any] = {}
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
             moved[field.name] = value.to(device) if isinstance(value, torch.Tensor) else value
@@ -496,14 +496,15 @@ def collate(frames: Sequence[Frame], is_first: Sequence[bool] | None = None) -> 
         map_class=i64(padded("map_class", 0)),
         map_mask=boolean(map_mask),
     )
-    cams = [f.cameras for f in frames]
-    if all(c is not None for c in cams):
+    cams = [f.cameras for f in frames if f.cameras is not None]
+    if len(cams) == len(frames):
         batch.images = torch.as_tensor(np.stack([c.images for c in cams])).permute(0, 1, 4, 2, 3).float() / 255.0
         batch.intrinsics = f32(np.stack([c.intrinsics for c in cams]))  # (B, V, 3, 3)
         batch.sensor2ego = f32(np.stack([c.sensor2ego for c in cams]))  # (B, V, 4, 4)
         batch.lidar2img = f32(np.stack([c.lidar2img() for c in cams]))  # (B, V, 4, 4)
-        if all(c.depth is not None for c in cams):
-            batch.depth = f32(np.stack([c.depth for c in cams]))  # (B, V, H, W)
-    elif any(c is not None for c in cams):
+        depths = [c.depth for c in cams if c.depth is not None]
+        if len(depths) == len(cams):
+            batch.depth = f32(np.stack(depths))  # (B, V, H, W)
+    elif cams:
         raise ValidationError("collate: some frames have cameras and some do not; a batch must be all or none")
     return batch

@@ -12,7 +12,7 @@ import dataclasses
 import json
 import types
 import typing
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from gamead.config.camera import CameraConfig
 from gamead.config.modules import ModulesConfig
@@ -238,7 +238,7 @@ T = TypeVar("T")
 def _replace(obj: T, changes: dict[tuple[str, ...], Any], where: str) -> T:
     """dataclasses.replace along dotted paths (tuples of field names); a whole section given with changes to its
     fields gets both, the changes on top."""
-    names = {f.name for f in dataclasses.fields(obj)}
+    names = {f.name for f in dataclasses.fields(cast(Any, obj))}
     unknown = sorted({path[0] for path in changes} - names)
     if unknown:
         raise ValueError(f"{where}: unknown field(s) {unknown}; expected some of {sorted(names)}")
@@ -252,7 +252,7 @@ def _replace(obj: T, changes: dict[tuple[str, ...], Any], where: str) -> T:
         if not dataclasses.is_dataclass(section):
             raise ValueError(f"{where}.{name}: is {section!r}, not a config whose fields can be set (None = off)")
         direct[name] = _replace(section, inner, f"{where}.{name}")
-    return dataclasses.replace(obj, **direct)
+    return cast(T, dataclasses.replace(cast(Any, obj), **direct))
 
 
 def _from_dict(cls: type[T], data: Any, where: str, base: T | None = None) -> T:
@@ -260,7 +260,7 @@ def _from_dict(cls: type[T], data: Any, where: str, base: T | None = None) -> T:
     dict leaves out come from `base` (the default of the field this section fills), else from cls's defaults."""
     if not isinstance(data, dict):
         raise ValueError(f"{where}: expected a JSON object, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {f.name: f for f in dataclasses.fields(cast(Any, cls))}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ValueError(f"{where}: unknown field(s) {unknown}; expected some of {sorted(fields)}")
@@ -269,7 +269,7 @@ def _from_dict(cls: type[T], data: Any, where: str, base: T | None = None) -> T:
     for name, value in data.items():
         default = getattr(base, name) if base is not None else _default(fields[name])
         values[name] = _field_value(hints[name], value, f"{where}.{name}", default)
-    return dataclasses.replace(base, **values) if base is not None else cls(**values)
+    return cast(T, dataclasses.replace(cast(Any, base), **values)) if base is not None else cls(**values)
 
 
 def _field_value(hint: Any, value: Any, where: str, default: Any) -> Any:
@@ -279,7 +279,7 @@ def _field_value(hint: Any, value: Any, where: str, default: Any) -> Any:
     optional = type(None) in arms
     if value is None and optional:
         return None
-    configs = [arm for arm in arms if dataclasses.is_dataclass(arm)]
+    configs: list[Any] = [arm for arm in arms if dataclasses.is_dataclass(arm)]
     if configs:
         if not isinstance(value, dict):
             expected = "a JSON object or null (off)" if optional else "a JSON object"

@@ -11,7 +11,7 @@ leaves a dict of today's layout as it is. The two readers of saved configs, `gam
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, cast
 
 FLAT_MODULE_FIELDS: dict[str, tuple[str, ...]] = {
     "top_m": ("mrsa", "top_m"),
@@ -77,9 +77,9 @@ def migrate_config(data: Any) -> Any:
     flat_modules = isinstance(modules, dict) and _is_flat_modules(modules)
     flat_camera = isinstance(camera, dict) and _is_flat_camera(camera)
     if flat_modules:
-        data["modules"] = _nested_modules(modules)
+        data["modules"] = _nested_modules(cast(dict, modules))
     if flat_camera:
-        data["camera"], rta = _nested_camera(camera)
+        data["camera"], rta = _nested_camera(cast(dict, camera))
         if rta:
             _merge_rta(data, rta)
     return data

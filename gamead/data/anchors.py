@@ -21,6 +21,7 @@ import os
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -40,6 +41,17 @@ MAP_HALF_Y = 15.0
 """Half the map patch along y (30 m lateral)."""
 DUPLICATE_NOISE = 1e-3
 """Standard deviation (in the data's units) of the noise on duplicated centres when samples are fewer than clusters."""
+
+
+class TrajectoryAnchors(Protocol):
+    """What a planner is built from: the motion and planning anchor trajectories. An `Anchors` record is one (and
+    also carries the perception's detection centres and map polylines); so are the arrays a checkpoint holds."""
+
+    @property
+    def motion(self) -> np.ndarray: ...
+
+    @property
+    def planning(self) -> np.ndarray: ...
 
 
 @dataclasses.dataclass

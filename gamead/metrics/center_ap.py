@@ -141,7 +141,7 @@ def errors_by_range(
     "gt", "found" (fraction), "radial_m" and "tangential_m" (medians over the found boxes, NaN without any) and
     "score" (median score of the found predictions); "band" is a [lo, hi] list, so the rows go into JSON as they
     are."""
-    rows = [{"band": [lo, hi], "gt": 0, "found": [], "radial": [], "tangential": [], "score": []}
+    rows: list[dict[str, Any]] = [{"band": [lo, hi], "gt": 0, "found": [], "radial": [], "tangential": [], "score": []}
             for lo, hi in itertools.pairwise(bands)]  # fmt: skip
     for pred, gt, points in frames:
         top = np.argsort(-pred.scores, kind="stable")[:top_k] if len(pred.scores) else np.zeros(0, int)

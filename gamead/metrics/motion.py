@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -107,7 +108,9 @@ def _errors(pred_traj: np.ndarray, gt_traj: np.ndarray, gt_mask: np.ndarray) -> 
 def evaluate_motion(samples: Iterable[MotionSample], params: MotionMetricParams | None = None) -> dict[str, float]:
     """minADE, minFDE, MR and EPA per motion class and their mean over classes with GT (keys like minADE_car)."""
     params = params or MotionMetricParams()
-    acc = {c: {"ade": [], "fde": [], "miss": [], "hit": 0, "fp": 0, "gt": 0} for c in MOTION_CLASSES}
+    acc: dict[str, dict[str, Any]] = {
+        c: {"ade": [], "fde": [], "miss": [], "hit": 0, "fp": 0, "gt": 0} for c in MOTION_CLASSES
+    }
     for s in samples:
         keep = s.pred_score >= params.score_threshold
         p_cls, g_cls = MOTION_CLASS_OF[s.pred_class[keep]], MOTION_CLASS_OF[s.gt_class]

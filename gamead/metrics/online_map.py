@@ -96,7 +96,9 @@ def _match_sample(dist: np.ndarray, scores: np.ndarray, threshold: float) -> np.
 
 def evaluate_map(samples: Iterable[MapSample], thresholds: Sequence[float] = THRESHOLDS) -> dict[str, float]:
     """AP per class and threshold (keys like AP_divider_0.5), AP per class averaged over thresholds, and mAP."""
-    per = {(c, t): ([], [], 0) for c in range(len(MAP_CLASSES)) for t in thresholds}
+    per: dict[tuple[int, float], tuple[list, list, int]] = {
+        (c, t): ([], [], 0) for c in range(len(MAP_CLASSES)) for t in thresholds
+    }
     for s in samples:
         pred, gt = _resample(s.pred), _resample(s.gt)
         for c in range(len(MAP_CLASSES)):

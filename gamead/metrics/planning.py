@@ -391,7 +391,7 @@ def evaluate_planning(
     inputs: PlanningInputs,
     convention: Convention = "cumulative",
     params: PlanningMetricParams | None = None,
-) -> dict[str, float | int | str | None]:
+) -> dict[str, float | int | str | list[str] | None]:
     """Every planning metric in one flat dict (the JSON of `gamead eval-planning`).
 
     Keys: L2_1s L2_2s L2_3s L2_avg, col_*, PRE_*, TPC_*, TPC_aligned_* (NaN without scene/timestamp/ego_pose),
@@ -422,7 +422,7 @@ def evaluate_planning(
         "TPC": (tpc_legacy(pred), all_steps),
         "gt_col": (gt_col.double(), step_valid),
     }
-    if inputs.has_poses:
+    if inputs.scene is not None and inputs.timestamp is not None and inputs.ego_pose is not None:  # has_poses
         ts, pose = torch.as_tensor(inputs.timestamp, dtype=torch.float64), torch.as_tensor(inputs.ego_pose)
         per_step["TPC_aligned"] = tpc_aligned(pred, inputs.scene[idx.numpy()], ts[idx], pose[idx].double(), params.dt)
     _check_finite(inputs.source, per_step, idx)

@@ -27,7 +27,7 @@ inference when it seeds) and their maps go out in `PerceptionOutput.depth` / `.a
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -46,6 +46,9 @@ from gamead.perception.sparse_decoder import FrameContext
 from gamead.perception.topology_anchoring import BidirectionalTopologyAnchoring, TopologyAnchoring, run_anchored_heads
 from gamead.types import MAP_POINTS, Batch, BoxIndex
 
+if TYPE_CHECKING:
+    from gamead.data.anchors import TrajectoryAnchors
+
 DEFAULT_BOX_SIZE = (4.5, 1.9, 1.7)
 """Length, width, height (m) given to detection anchors built from k-means centres."""
 
@@ -60,7 +63,7 @@ def _spread(n_have: int, n_want: int) -> np.ndarray:
     return np.arange(n_want) % n_have
 
 
-def detection_anchors(anchors: Any | None, num: int) -> torch.Tensor:
+def detection_anchors(anchors: TrajectoryAnchors | None, num: int) -> torch.Tensor:
     """(num, 11) box anchors from an Anchors record's k-means centres (car-sized, yaw 0), or the data-free disc."""
     centres = getattr(anchors, "detection", None)
     if centres is None or len(centres) == 0:
@@ -72,7 +75,7 @@ def detection_anchors(anchors: Any | None, num: int) -> torch.Tensor:
     return boxes_to_anchor(boxes)
 
 
-def map_anchors(anchors: Any | None, num: int) -> torch.Tensor:
+def map_anchors(anchors: TrajectoryAnchors | None, num: int) -> torch.Tensor:
     """(num, L * 2) polyline anchors from an Anchors record's k-means polylines, or straight segments."""
     lines = getattr(anchors, "map", None)
     if lines is None or len(lines) == 0:
@@ -114,7 +117,7 @@ class SparsePerception(nn.Module):
         cfg: CameraConfig,
         token_dim: int,
         rta: RTAConfig | None,
-        anchors: Any | None = None,
+        anchors: TrajectoryAnchors | None = None,
         planner_tokens: bool = True,
     ) -> None:
         super().__init__()

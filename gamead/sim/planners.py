@@ -32,6 +32,7 @@ from gamead.types import EGO_LENGTH, KEYFRAME_DT, PLAN_STEPS, CameraSet, EgoStat
 from gamead.world import idm
 from gamead.world import world as world_lib
 from gamead.world.idm import IDMParams
+from gamead.world.routes import Route
 
 if TYPE_CHECKING:
     from gamead.model import GameAD
@@ -149,7 +150,7 @@ class IDMPlanner:
         leader_speed = float(np.dot(frame.agent_velocity[i], tangent[nearest[i]]))
         return max(float(gaps[i]), 0.0), leader_speed
 
-    def _speed_cap(self, route: world_lib.Path, s0: float) -> Callable[[float], float]:
+    def _speed_cap(self, route: Route, s0: float) -> Callable[[float], float]:
         """Speed cap at metres ahead: the family's limit and the curvature limit, looked 10 m ahead."""
         kappa = route.curvature()
         limit = self.world.config.ego_speed_limit

@@ -58,7 +58,7 @@ class RecordingPlanner:
         self.mrsa = False
         if isinstance(inner, CheckpointPlanner):
             self.tap = OutputTap(inner.model)
-            inner.model = self.tap
+            inner.model = self.tap  # type: ignore[assignment]  # the tap calls the model and answers for it
             self.mrsa = getattr(self.tap.model.planner, "risk", None) is not None
 
     def reset(self, seed: int) -> None:
@@ -71,21 +71,22 @@ class RecordingPlanner:
         if self.tap is None:
             panel.note = "builtin planner: no attention, no risk"
         else:
-            self._model_view(panel)
+            self._model_view(panel, self.tap)
         self.panels.append(panel)
         return plan
 
-    def _model_view(self, panel: PanelFrame) -> None:
+    def _model_view(self, panel: PanelFrame, tap: OutputTap) -> None:
         """The chosen mode's row of the last layer's attention and risk, and the command's modes, into `panel`."""
-        outputs = self.tap.last
+        outputs = tap.last
         out, tokens = outputs.planner, outputs.tokens
         chosen = int(out.chosen_index[0])
         mask = tokens.agent_mask[0].cpu().numpy().astype(bool)  # (N',)
         panel.modes = out.command_plans[0].detach().cpu().numpy().astype(np.float64)  # (M, T, 2)
         panel.mode_scores = out.command_scores[0].detach().cpu().numpy().astype(np.float64)  # (M,)
-        panel.attention = out.attention[0, chosen].detach().cpu().numpy()[mask]  # (N'valid,)
+        attention = out.attention[0, chosen].detach().cpu().numpy()[mask]  # (N'valid,)
+        panel.attention = attention
         panel.attention_xy = tokens.agent_pos[0].detach().cpu().numpy()[mask]  # (N'valid, 2)
-        panel.on_boxes = not self.tap.model.needs_images and len(panel.attention) == panel.frame.num_agents
+        panel.on_boxes = not tap.model.needs_images and len(attention) == panel.frame.num_agents
         if self.mrsa:
             panel.risk = out.risk[0, chosen].detach().cpu().numpy()[mask]
         else:

@@ -125,7 +125,8 @@ class CameraStudyConfig:
             raise ValueError(f"--max-range: expected metres > 0, got {self.max_range}")
         require_integers(self, "camera_study", ("plan_steps", "episodes", "episode_seed"), minimum=0)
         if self.plan_steps:
-            missing = sorted({stage1_of(p) for p in PLANNERS} - {None, *self.variants})
+            needed = {stage1_of(p) for p in PLANNERS}
+            missing = sorted(v for v in needed if v is not None and v not in self.variants)
             if missing:
                 raise ValueError(f"--plan-steps: the camera planners start from the stage-1 variants {missing}; "
                                  "add them to --variants")  # fmt: skip

@@ -64,7 +64,7 @@ def render_bev(
     boxes = np.asarray(scene.boxes, dtype=np.float64)
     colors = base_colors(scene, len(boxes))
     for corners, color in zip(prep.corners[:, :4, :2], colors):
-        _bev_box(image, px(corners), tuple(int(c) for c in color))
+        _bev_box(image, px(corners), (int(color[0]), int(color[1]), int(color[2])))
     ego = geometry.box_corners(np.array([0.0, 0.0, EGO_LENGTH, EGO_WIDTH, 0.0]))
     _bev_box(image, px(ego), BEV_EGO_COLOR)
     for cam in rig or ():

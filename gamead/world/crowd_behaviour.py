@@ -180,7 +180,7 @@ class Rider:
         ahead = [
             c.position
             for c in around.crossers
-            if c.motion.crossing
+            if getattr(c.motion, "crossing", False)
             and 0.0 < float(np.dot(c.position - body.position, self.kerb.direction)) < 6.0 + body.LENGTH / 2
             and abs(float(np.dot(c.position - body.position, self.kerb.outward))) < 1.5
         ]

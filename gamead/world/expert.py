@@ -119,6 +119,8 @@ class Expert:
             cand.cost = self.score(world, cand)
             if cand.cost < best_cost:
                 best, best_cost = cand, cand.cost
+        if best is None:
+            raise ValueError(f"expert: none of {len(candidates)} candidates has a finite optimistic cost")
         return best
 
     # - candidates -
@@ -316,7 +318,7 @@ class Expert:
         (cached: the crosswalks of an episode do not move)."""
         if index not in self._conflicts:
             path = world.paths[index]
-            walks = [c.outline for c in world.crowd.crosswalks] if world.crowd is not None else []
+            walks = [c.outline for c in world.crowd.crosswalks]
             zones = conflict_zones(world.road.network, path) | crosswalk_zones(path, walks)
             self._conflicts[index] = zones.astype(np.float64)
         return self._conflicts[index]

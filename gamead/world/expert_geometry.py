@@ -210,7 +210,7 @@ def midpoints(boxes: np.ndarray) -> np.ndarray:
     return mid
 
 
-def body_extents(body, path: Route, s: np.ndarray) -> tuple[float, float]:
+def body_extents(body, path: Route, s: float | np.ndarray) -> tuple[float, float]:
     """(lateral, longitudinal) half extents of a body's box relative to a path's direction at arc length s."""
     t = path.tangent(s)
     dh = body.heading - math.atan2(t[1], t[0])

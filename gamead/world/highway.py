@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
@@ -67,7 +68,7 @@ class ForwardIDM(IDMVehicle):
 
     def step(self, dt: float) -> None:
         super().step(dt)
-        self.speed = max(float(self.speed), 0.0)
+        self.speed = max(float(self.speed), 0.0)  # type: ignore[has-type]  # highway-env's
 
 
 class TrafficIDM(ForwardIDM):
@@ -126,7 +127,7 @@ class ScriptedVehicle(Vehicle):
 # --- road copies ------------------------------------------------------------------------------------------------
 
 
-def deep_copy_road(road, vehicles: Sequence) -> tuple[object, dict]:
+def deep_copy_road(road, vehicles: Sequence) -> tuple[Any, dict]:
     """A copy of `road` holding copies of `vehicles` (and the same static objects); the network is shared.
 
     Returns (road copy, {id(original vehicle): copy}). Lanes and the network are not copied (they are static).

@@ -303,7 +303,9 @@ def _face_polygons(
 ) -> tuple[list[np.ndarray], list[int], list[bool]]:
     """Visible polygons of box m in pixels (each (L, 2)), body before its window band, with face index and
     is-glass flag. Near-clipped only when some corner of the box is behind the near plane."""
-    pixels, faces, glass = [], [], []
+    pixels: list[np.ndarray] = []
+    faces: list[int] = []
+    glass: list[bool] = []
     for face in np.flatnonzero(boxes.offsets[m] < 0):
         windowed = glass_ok and face < len(SIDE_FACES)
         if boxes.in_front[m]:
@@ -331,7 +333,7 @@ def _draw_box(view: CameraView, boxes: _CameraBoxes, m: int, prep: Prepared, cam
     Label k + 1 marks polygon k; a face's depth at a pixel centre is d / (n . r) for the ray r = ((u - cx) / f,
     (v - cy) / f, 1), clamped to the face's depth range against rasterisation overshoot at silhouettes.
     """
-    pixels, faces, glass = _face_polygons(boxes, m, cam, bool(prep.has_glass[boxes.index[m]]))
+    pixels, face_list, glass_list = _face_polygons(boxes, m, cam, bool(prep.has_glass[boxes.index[m]]))
     if not pixels:
         return
     allpix = np.concatenate(pixels)
@@ -342,8 +344,8 @@ def _draw_box(view: CameraView, boxes: _CameraBoxes, m: int, prep: Prepared, cam
         return
     labels = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
     for k, pix in enumerate(pixels):
-        cv2.fillPoly(labels, [fixed_point(pix, (x0, y0))], k + 1, cv2.LINE_8, FIXED_SHIFT)
-    faces = np.asarray(faces)
+        cv2.fillPoly(labels, [fixed_point(pix, (x0, y0))], k + 1, cv2.LINE_8, FIXED_SHIFT)  # type: ignore[call-overload]
+    faces = np.asarray(face_list)
     table = np.zeros((len(faces) + 1, len(_Plane)), dtype=np.float32)  # row 0: no polygon -> z = inf
     table[0, _Plane.NZ], table[0, _Plane.ZLO], table[0, _Plane.ZHI] = -1.0, np.inf, np.inf
     table[1:, _Plane.NX : _Plane.NZ + 1] = boxes.normals[m, faces]
@@ -361,7 +363,7 @@ def _draw_box(view: CameraView, boxes: _CameraBoxes, m: int, prep: Prepared, cam
     np.copyto(zrect, z, where=closer)
     b = boxes.index[m]
     np.copyto(view.owner[y0:y1, x0:x1], b, where=closer)
-    glass = np.asarray(glass)[:, None]
+    glass = np.asarray(glass_list)[:, None]
     colors = np.where(glass, prep.glass_colors[b, np.minimum(faces, 3)], prep.face_colors[b, faces])  # (K, 3)
     colors = np.concatenate([np.zeros((1, 3)), colors]).round().astype(np.uint8)
     np.copyto(view.image[y0:y1, x0:x1], colors[labels], where=closer[..., None])

@@ -74,7 +74,7 @@ class _Fill:
 def _reference_fill(view: CameraView, fill: _Fill, cam: CameraSpec) -> None:
     """Full-image mask of one polygon, depth-tested; the pixels it wins take its colour, depth and box."""
     mask = np.zeros(view.depth.shape, dtype=np.uint8)
-    cv2.fillPoly(mask, [fixed_point(project(fill.poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)
+    cv2.fillPoly(mask, [fixed_point(project(fill.poly, cam))], 1, cv2.LINE_8, FIXED_SHIFT)  # type: ignore[call-overload]
     hit = (mask > 0) & ((fill.z < view.depth) if fill.strict else (fill.z <= view.depth))
     view.depth[hit] = fill.z[hit]
     view.image[hit] = np.round(fill.color).astype(np.uint8)

@@ -43,12 +43,12 @@ class Route:
         lateral = float((seg[0] * rel[1] - seg[1] * rel[0]) / norm)
         return float(self.s[i0] + t * norm), lateral, i
 
-    def interpolate(self, s: np.ndarray) -> np.ndarray:
+    def interpolate(self, s: float | np.ndarray) -> np.ndarray:
         """Points (..., 2) at arc lengths s (...), clamped to the route."""
         s = np.clip(s, 0.0, self.length)
         return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], -1)
 
-    def tangent(self, s: np.ndarray) -> np.ndarray:
+    def tangent(self, s: float | np.ndarray) -> np.ndarray:
         """Unit tangents (..., 2) at arc lengths s."""
         ahead, behind = self.interpolate(s + 0.5), self.interpolate(s - 0.5)
         d = ahead - behind

@@ -34,7 +34,7 @@ class LaneGrid:
         self.safe = reach - cell / math.sqrt(2.0)
         self.full = network.get_closest_lane_index
         samples, owners = [], []
-        self.indices = []
+        self.indices: list[tuple] = []
         for _from, to_dict in network.graph.items():
             for _to, lanes in to_dict.items():
                 for _id, lane in enumerate(lanes):

@@ -14,6 +14,8 @@ is every KEYFRAME_DT = 0.5 s (2 Hz). Speed-ups that keep highway-env's outcomes 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from highway_env.vehicle.objects import Obstacle
 
@@ -68,15 +70,18 @@ class World:
         self.ego_follower: EgoFollower = ego_follower if ego_follower is not None else ExactFollower()
         self.follower_state = None
         self.sim_states: list[np.ndarray] = []
-        self.env = None
-        self.road = None
-        self.ego: ScriptedVehicle | None = None
-        self.route: Route | None = None
+        # The episode's state, set by reset(seed) (read before it, an AttributeError): highway-env's environment and
+        # road, the ego, its route, the road geometry, the families' context and the crowd.
+        self.env: Any
+        self.road: Any
+        self.ego: ScriptedVehicle
+        self.route: Route
+        self.geometry: RoadGeometry
+        self.context: FamilyContext
+        self.crowd: Crowd
         self.paths: list[Route] = []
-        self.geometry: RoadGeometry | None = None
         self.log: list[Snapshot] = []
         self.rng = np.random.default_rng(0)
-        self.context: FamilyContext | None = None
         self.collided = False
         self.off_road = False
         self.keyframe = 0
@@ -84,7 +89,6 @@ class World:
         self._route_start = 0.0
         self._route_hint: int | None = None
         self.progress = 0.0
-        self.crowd: Crowd | None = None
 
     # - public state -
 
