@@ -41,6 +41,7 @@ from gamead.io import atomic_open, finite, tree_differences, write_json
 from gamead.metrics import closed_loop as scores
 from gamead.metrics.planning import PlanningMetricParams
 from gamead.sim import controller as ctl
+from gamead.sim.episode_record import NATIVE, EpisodeRecord
 from gamead.sim.planners import (
     BUILTIN_PLANNERS,
     Planner,
@@ -59,8 +60,6 @@ EPISODE_SCHEMA = 2
 """Version of the episode record; part of every run identity (records of another schema are never reused)."""
 DEFAULT_EGO = "exact"
 """The ego used when none is named (the World's own plan-following ego)."""
-NATIVE = "native"
-"""ClosedLoopConfig.through of the native closed loop (the planner's plan drives the ego model directly)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -331,14 +330,16 @@ def identity_differences(old: Any, new: Any) -> list[str]:
     return tree_differences(old, new, root="identity")
 
 
-def read_episodes(path: str | os.PathLike, repair: bool = True) -> list[dict[str, Any]]:
-    """The complete JSON lines of an episode file ([] if missing). A torn line (a crash mid-write) is skipped; with
-    `repair` (only by the process holding the file's lock) the file is rewritten without it, so that appending goes on
-    cleanly."""
+def read_episodes(path: str | os.PathLike, repair: bool = True) -> list[EpisodeRecord]:
+    """The records of an episode file's complete JSON lines ([] if missing). A torn line (a crash mid-write) is
+    skipped; with `repair` (only by the process holding the file's lock) the file is rewritten without it, its other
+    lines as they were, so that appending goes on cleanly. A line that is JSON but no episode record is a ValueError
+    naming the file and line."""
     path = Path(path)
     if not path.is_file():
         return []
-    good, torn = [], False
+    good: list[dict[str, Any]] = []
+    torn = False
     for line in path.read_text().splitlines():
         try:
             good.append(json.loads(line))
@@ -347,14 +348,14 @@ def read_episodes(path: str | os.PathLike, repair: bool = True) -> list[dict[str
     if torn and repair:
         with atomic_open(path, "w") as handle:
             handle.writelines(json.dumps(e) + "\n" for e in good)
-    return good
+    return [EpisodeRecord.from_json(e, f"{path}: line {i + 1}") for i, e in enumerate(good)]
 
 
 def append_episode(path: str | os.PathLike, record: Mapping[str, Any]) -> None:
     """Append one JSON line and flush it to disk (fsync) before returning."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    line = json.dumps(finite(record), allow_nan=False)
+    line = json.dumps(finite(dict(record)), allow_nan=False)
     with open(path, "a") as handle:
         handle.write(line + "\n")
         handle.flush()
@@ -378,23 +379,23 @@ def run_files(cfg: ClosedLoopConfig) -> list[Path]:
     )
 
 
-def episode_history(cfg: ClosedLoopConfig) -> dict[int, list[dict[str, Any]]]:
+def episode_history(cfg: ClosedLoopConfig) -> dict[int, list[EpisodeRecord]]:
     """{seed: its records in file order} over this run's files (any shard); other shards' torn lines are skipped."""
-    out: dict[int, list[dict[str, Any]]] = {}
+    out: dict[int, list[EpisodeRecord]] = {}
     for path in run_files(cfg):
         for record in read_episodes(path, repair=False):
-            out.setdefault(int(record["seed"]), []).append(record)
+            out.setdefault(record.seed, []).append(record)
     return out
 
 
-def finished_episodes(cfg: ClosedLoopConfig) -> dict[int, dict[str, Any]]:
+def finished_episodes(cfg: ClosedLoopConfig) -> dict[int, EpisodeRecord]:
     """{seed: record} of the episodes already in this run's files (any shard), last record per seed."""
     return {seed: records[-1] for seed, records in episode_history(cfg).items()}
 
 
 def check_identity(
     cfg: ClosedLoopConfig, identity: Mapping[str, Any], restart: bool = False
-) -> dict[int, list[dict[str, Any]]]:
+) -> dict[int, list[EpisodeRecord]]:
     """Make sure cfg.out holds episodes of this very run (same run key) or none; write the identity file. Returns the
     run's episode history (episode_history) that was checked: empty after a restart.
 
@@ -405,7 +406,7 @@ def check_identity(
     key = run_key(identity)
     old = _read_identity(cfg.identity_file)
     history = episode_history(cfg)
-    keys = {r.get("run_key") for records in history.values() for r in records}
+    keys = {r.run_key for records in history.values() for r in records}
     if old is not None:
         keys.add(old.get("key"))
     stale = keys - {key}
@@ -467,17 +468,16 @@ def pending_seeds(cfg: ClosedLoopConfig, history: Mapping[int, Sequence[Mapping[
     return todo
 
 
-def safe_episode(world: World, planner: Planner, seed: int, cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """run_episode, with any exception recorded as a failed episode (status "failed", the error and its origin)."""
-    meta = {"seed": seed, "family": cfg.family, "planner": planner_tag(cfg.planner), "ego": cfg.ego}
-    if cfg.through != NATIVE:
-        meta["through"] = cfg.through
+def safe_episode(world: World, planner: Planner, seed: int, cfg: ClosedLoopConfig) -> EpisodeRecord:
+    """run_episode, with any exception recorded as a failed episode (status FAILED, the error and its origin)."""
+    meta = {"seed": seed, "family": cfg.family, "planner": planner_tag(cfg.planner), "ego": cfg.ego,
+            "through": cfg.through}  # fmt: skip
     try:
-        return {**meta, "status": "ok", **run_episode(world, planner, seed, cfg)}
+        return EpisodeRecord.ok_episode(meta, run_episode(world, planner, seed, cfg))
     except Exception as err:  # a failing episode is data; the run goes on
         origin = traceback.extract_tb(err.__traceback__)[-1]
         where = f"{Path(origin.filename).name}:{origin.lineno}"
-        return {**meta, "status": "failed", "error": f"{type(err).__name__}: {err}", "where": where}
+        return EpisodeRecord.failed_episode(meta, f"{type(err).__name__}: {err}", where)
 
 
 def run_closed_loop(
@@ -511,9 +511,9 @@ def run_closed_loop(
             bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
             for seed in bar:
                 attempt = len(history.get(seed, [])) + 1
-                record = {**safe_episode(world, planner, seed, cfg), "attempt": attempt, "run_key": key}
+                record = safe_episode(world, planner, seed, cfg).with_run(attempt, key)
                 append_episode(cfg.episode_file, record)
-                if record["status"] == "ok":
+                if record.ok:
                     bar.set_postfix(DS=f"{record['driving_score']:.0f}", col=int(record["collision"]))
     return write_summary(cfg, identity)
 
@@ -537,11 +537,7 @@ def write_summary(cfg: ClosedLoopConfig, identity: Mapping[str, Any] | None = No
         seeds=[cfg.seed, cfg.seed + cfg.episodes - 1],
         expected=cfg.episodes,
         missing=len(wanted - set(history)),
-        failures=[
-            {"seed": e["seed"], "error": e.get("error"), "attempts": len(history[e["seed"]])}
-            for e in episodes
-            if e.get("status") != "ok"
-        ],
+        failures=[{"seed": e.seed, "error": e.error, "attempts": len(history[e.seed])} for e in episodes if not e.ok],
         max_attempts=cfg.max_attempts,
         run_key=run_key(identity),
         identity=dict(identity),

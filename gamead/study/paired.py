@@ -14,7 +14,7 @@ CLOSED_KEYS: tuple[str, ...] = ("collision", "driving_score", "route_completion"
 """The closed-loop scores of the study's report (keys of gamead.metrics.closed_loop.SCORES)."""
 
 
-def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str, Any]]:
+def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], Mapping[str, Any]]:
     """{(family, episode seed): last record} of a closed-loop task's episodes that are in its seed range and were
     driven by this very run (their run key is the one the model's checkpoint, the world and the code make now): the
     episodes of a model retrained in place, or of other code, are not reported as this model's."""
@@ -25,7 +25,7 @@ def episodes_of(cfg: StudyConfig, task: Task) -> dict[tuple[str, int], dict[str,
         return {}
     key = run_key(run_identity(run))
     wanted = range(task.first_seed, task.first_seed + task.episodes)
-    return {(task.family, s): r for s, r in finished_episodes(run).items() if s in wanted and r.get("run_key") == key}
+    return {(task.family, s): r for s, r in finished_episodes(run).items() if s in wanted and r.run_key == key}
 
 
 def compare(
