@@ -1,13 +1,17 @@
 """What the camera study's two parts share (gamead/study/camera.py: stage-1 perception; camera_planning.py:
-planning): the stage-1 variants, where every model's run lives, and the report's small readers and formatters."""
+planning): the study's config and tasks, the stage-1 variants and the planners, where every model's run lives, and
+the report's small readers and formatters."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+from gamead.study.plan import require_integers
 
 CAMERA_VARIANTS: dict[str, tuple[tuple[str, Any], ...]] = {
     "rta_off": (("modules__rta", None),),
@@ -19,8 +23,127 @@ paper's), and the bidirectional ablation."""
 REFERENCE = "rta_off"
 
 
-def camera_run_dir(cfg: Any, name: str, seed: int) -> Path:
-    """OUT/models/<name>-seed<seed>: the run of a stage-1 variant or a planner (a CameraStudyConfig `cfg`)."""
+PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
+PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
+    "cam_gamead": ("rta", ()),
+    "cam_baseline": ("rta_off", PLANNER_OFF),
+    "obj_gamead": (None, ()),
+    "obj_baseline": (None, PLANNER_OFF),
+}
+"""planner -> (the stage-1 variant it starts from, None for object mode; its ExperimentConfig.replace changes)."""
+
+
+def stage1_of(planner: str) -> str | None:
+    return PLANNERS[planner][0]
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraStudyConfig:
+    """What the camera study runs.
+
+    Attributes:
+        data: the record store, recorded with cameras.
+        out: run directory (models, curves, test metrics, timings).
+        results: where camera_study.md, camera_study.json and camera_study_curves.png go.
+        preset: camera preset every variant trains (its stage-1 form).
+        steps, chunk, batch_size: training steps, steps between validation passes, batch size.
+        train_per_family, val_per_family: the scene split by index within each family (the rest is the test split).
+        variants: CAMERA_VARIANTS to run; RTA off must be among them (everything is compared with it).
+        seeds: training seeds (every variant trains at each; pairs are by seed).
+        max_range: metres around the ego within which detection AP counts boxes.
+        eval_batch_size: batch size of the validation and test passes.
+        workers: processes running tasks at once.
+        plan_steps: stage-2 steps of the camera planners and training steps of their object twins
+            (gamead/study/camera_planning.py); 0 runs no planning at all.
+        family, episodes, episode_seed, ego: the closed loop of every planner: the family, episodes per planner and
+            training seed, the first episode seed (test seeds, as `gamead study`'s), the ego model; 0 episodes
+            drives none.
+        episode_keyframes: closed-loop episode length (None: the world's, 40 keyframes = 20 s).
+    """
+
+    data: str
+    out: str = "runs/camera_study"
+    results: str = "results"
+    preset: str = "tiny-camera"
+    steps: int = 2000
+    chunk: int = 250
+    batch_size: int = 2
+    train_per_family: int = 50
+    val_per_family: int = 2
+    variants: tuple[str, ...] = tuple(CAMERA_VARIANTS)
+    seeds: tuple[int, ...] = (0, 1)
+    max_range: float = 30.0
+    eval_batch_size: int = 4
+    workers: int = 2
+    plan_steps: int = 0
+    family: str = "intersection"
+    episodes: int = 100
+    episode_seed: int = 40_000
+    ego: str = "pid"
+    episode_keyframes: int | None = None
+
+    def __post_init__(self) -> None:
+        require_integers(self, "camera_study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
+                                                "eval_batch_size", "workers"), minimum=1)  # fmt: skip
+        unknown = [v for v in self.variants if v not in CAMERA_VARIANTS]
+        if unknown:
+            raise ValueError(f"--variants: unknown {unknown}; expected some of {list(CAMERA_VARIANTS)}")
+        if REFERENCE not in self.variants:
+            raise ValueError(f"--variants: the camera study compares against {REFERENCE!r}; include it")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds: expected distinct training seeds, got {list(self.seeds)}")
+        if not (math.isfinite(self.max_range) and self.max_range > 0):
+            raise ValueError(f"--max-range: expected metres > 0, got {self.max_range}")
+        require_integers(self, "camera_study", ("plan_steps", "episodes", "episode_seed"), minimum=0)
+        if self.plan_steps:
+            needed = {stage1_of(p) for p in PLANNERS}
+            missing = sorted(v for v in needed if v is not None and v not in self.variants)
+            if missing:
+                raise ValueError(f"--plan-steps: the camera planners start from the stage-1 variants {missing}; "
+                                 "add them to --variants")  # fmt: skip
+            from gamead.sim.controller import EGO_MODELS
+            from gamead.world.families import FAMILIES
+
+            if self.family not in FAMILIES:
+                raise ValueError(f"--family: expected one of {list(FAMILIES)}, got {self.family!r}")
+            if self.ego not in EGO_MODELS:
+                raise ValueError(f"--ego: expected one of {list(EGO_MODELS)}, got {self.ego!r}")
+        if self.episode_keyframes is not None and self.episode_keyframes < 1:
+            raise ValueError(f"--episode-keyframes: expected >= 1, got {self.episode_keyframes}")
+
+    @property
+    def root(self) -> Path:
+        return Path(self.out)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraTask:
+    """`train` (stage 1 in chunks, a validation pass after each) or `test` (the final model on the test scenes) of a
+    stage-1 variant; `plan_train`, `plan_test` or `drive` (stage 2 or object training, open loop, closed loop) of a
+    planner (PLANNERS)."""
+
+    kind: str
+    variant: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind} {self.variant}-seed{self.seed}"
+
+    @property
+    def needs(self) -> str | None:
+        if self.kind == "train":
+            return None
+        if self.kind == "test":
+            return CameraTask("train", self.variant, self.seed).name
+        if self.kind == "plan_train":
+            stage1 = stage1_of(self.variant)
+            return None if stage1 is None else CameraTask("train", stage1, self.seed).name
+        return CameraTask("plan_train", self.variant, self.seed).name
+
+
+def camera_run_dir(cfg: CameraStudyConfig, name: str, seed: int) -> Path:
+    """OUT/models/<name>-seed<seed>: the run of a stage-1 variant or a planner."""
     return cfg.root / "models" / f"{name}-seed{seed}"
 
 

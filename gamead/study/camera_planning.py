@@ -18,16 +18,19 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from gamead.study.camera_base import CAMERA_VARIANTS, camera_run_dir, cell, finite_mean, read_json, store_resolution
+from gamead.study.camera_base import (
+    CAMERA_VARIANTS,
+    PLANNERS,
+    CameraStudyConfig,
+    CameraTask,
+    camera_run_dir,
+    cell,
+    finite_mean,
+    read_json,
+    stage1_of,
+    store_resolution,
+)
 
-PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
-PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
-    "cam_gamead": ("rta", ()),
-    "cam_baseline": ("rta_off", PLANNER_OFF),
-    "obj_gamead": (None, ()),
-    "obj_baseline": (None, PLANNER_OFF),
-}
-"""planner -> (the stage-1 variant it starts from, None for object mode; its ExperimentConfig.replace changes)."""
 PAIRS = (("cam_gamead", "cam_baseline"), ("obj_gamead", "obj_baseline"), ("cam_gamead", "obj_gamead"),
          ("cam_baseline", "obj_baseline"))  # fmt: skip
 """The paired closed-loop comparisons (first minus second, same training seed and episode seeds)."""
@@ -39,11 +42,7 @@ KEYFRAME_SECONDS = 0.5
 """Simulated seconds between two keyframes (the world plans at 2 Hz)."""
 
 
-def stage1_of(planner: str) -> str | None:
-    return PLANNERS[planner][0]
-
-
-def planner_config(cfg: Any, planner: str, seed: int):
+def planner_config(cfg: CameraStudyConfig, planner: str, seed: int):
     """The ExperimentConfig of a planner (CameraStudyConfig `cfg`) at a training seed."""
     from gamead.config import get_config
     from gamead.perception.sparse_perception import with_stage
@@ -61,7 +60,7 @@ def planner_config(cfg: Any, planner: str, seed: int):
     return base.replace(**dict(changes))
 
 
-def closed_loop_run(cfg: Any, planner: str, seed: int):
+def closed_loop_run(cfg: CameraStudyConfig, planner: str, seed: int):
     """The ClosedLoopConfig of a planner's episodes (under OUT/closed_loop/)."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.sim.closed_loop import ClosedLoopConfig
@@ -75,7 +74,7 @@ def closed_loop_run(cfg: Any, planner: str, seed: int):
 # --- tasks (run in worker processes) --------------------------------------------------------------------------------
 
 
-def run_planning_task(cfg: Any, task: Any) -> bool:
+def run_planning_task(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     """Run (or find finished) a `plan_train`, `plan_test` or `drive` task; True when anything ran."""
     return {"plan_train": _train, "plan_test": _test, "drive": _drive}[task.kind](cfg, task)
 
@@ -99,7 +98,7 @@ def started_from(run: Path, init: Path | None) -> tuple[dict[str, str] | None, b
     return want, had is not None and had.get("sha256") != want["sha256"]
 
 
-def _train(cfg: Any, task: Any) -> bool:
+def _train(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     from gamead.checkpoint import CHECKPOINT
     from gamead.io import write_json
     from gamead.study.plan import split_scenes, training_view
@@ -120,7 +119,7 @@ def _train(cfg: Any, task: Any) -> bool:
     return True
 
 
-def _test(cfg: Any, task: Any) -> bool:
+def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     """Open-loop planning (and, for camera models, perception) metrics on the test scenes, rescoring on; reused while
     the checkpoint (its sha256) and the scene list are the same."""
     from gamead.checkpoint import CHECKPOINT
@@ -141,7 +140,7 @@ def _test(cfg: Any, task: Any) -> bool:
     return True
 
 
-def _drive(cfg: Any, task: Any) -> bool:
+def _drive(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     from gamead.sim.closed_loop import episode_history, pending_seeds, run_closed_loop
 
     run = closed_loop_run(cfg, task.variant, task.seed)
