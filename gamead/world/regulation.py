@@ -29,6 +29,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from highway_env import utils
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 
@@ -53,10 +54,12 @@ class JunctionRules:
         release(road)
         self.stamp(road)
         vehicles = road.vehicles
+        predictions = Predictions()
         for i in range(len(vehicles) - 1):
             for j in range(i + 1, len(vehicles)):
-                if RegulatedRoad.is_conflict_possible(vehicles[i], vehicles[j]):
+                if conflict_possible(vehicles[i], vehicles[j], predictions):
                     make_yield(self.yielder(road, vehicles[i], vehicles[j]))
+                    predictions.clear()  # a yielding vehicle predicts another path (and may change its neighbours')
 
     def stamp(self, road) -> None:
         """Give each committed vehicle the check count at which it became committed (`committed_at`; None when it is
@@ -93,6 +96,45 @@ class JunctionRules:
         lane = road.network.get_lane(lane_index)
         to_junction = lane.length - lane.local_coordinates(vehicle.position)[0] - vehicle.LENGTH / 2
         return to_junction < max(float(vehicle.speed), 0.0) ** 2 / (2.0 * COMMIT_DECELERATION)
+
+
+CONFLICT_TIMES = np.arange(0.25, 3.0, 0.25)
+"""Seconds ahead at which two vehicles' constant-speed predictions are compared (RegulatedRoad.is_conflict_possible's
+horizon 3 s and step 0.25 s)."""
+
+
+class Predictions:
+    """Each vehicle's constant-speed prediction over CONFLICT_TIMES, made once per right-of-way check instead of once
+    per pair (highway-env deep-copies the whole road for every prediction). A prediction reads only the road's
+    current state, which nothing changes between two yields: `clear()` after each one keeps every result exact."""
+
+    def __init__(self) -> None:
+        self._made: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+
+    def __call__(self, vehicle) -> tuple[list[np.ndarray], list[float]]:
+        key = id(vehicle)
+        if key not in self._made:
+            self._made[key] = vehicle.predict_trajectory_constant_speed(CONFLICT_TIMES)
+        return self._made[key]
+
+    def clear(self) -> None:
+        self._made.clear()
+
+
+def conflict_possible(v1, v2, predictions: Predictions) -> bool:
+    """RegulatedRoad.is_conflict_possible on cached predictions: whether the two boxes, lengthened 1.5x and narrowed
+    to 0.9x, overlap at some predicted time."""
+    positions_1, headings_1 = predictions(v1)
+    positions_2, headings_2 = predictions(v2)
+    for position_1, heading_1, position_2, heading_2 in zip(positions_1, headings_1, positions_2, headings_2):
+        if np.linalg.norm(position_2 - position_1) > v1.LENGTH:  # highway-env's spherical pre-check
+            continue
+        if utils.rotated_rectangles_intersect(
+            (position_1, 1.5 * v1.LENGTH, 0.9 * v1.WIDTH, heading_1),
+            (position_2, 1.5 * v2.LENGTH, 0.9 * v2.WIDTH, heading_2),
+        ):
+            return True
+    return False
 
 
 def in_the_way(vehicle, other, reach: float = IN_THE_WAY_REACH) -> bool:

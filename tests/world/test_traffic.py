@@ -183,3 +183,22 @@ def test_of_two_committed_vehicles_the_later_one_yields(junction):
     assert first.committed_at == 5
     assert rules.yielder(junction.road, first, later) is later
     assert rules.yielder(junction.road, later, first) is later
+
+
+@pytest.mark.parametrize("family", ["city", "intersection"])
+def test_cached_predictions_give_highway_envs_conflicts_pair_by_pair(family):
+    """Predictions made once per check give the pairs highway-env's own is_conflict_possible gives (it predicts both
+    vehicles again for every pair), keyframe by keyframe while the traffic crosses the junction."""
+    world = World(family_config(family))
+    world.reset(40003)
+    conflicts = 0
+    for _ in range(20):
+        world.step(np.zeros((6, 2)))  # the ego stands; traffic crosses the junction
+        vehicles = world.road.vehicles
+        predictions = regulation.Predictions()
+        pairs = [(a, b) for i, a in enumerate(vehicles) for b in vehicles[i + 1 :]]
+        cached = [regulation.conflict_possible(a, b, predictions) for a, b in pairs]
+        assert cached == [bool(RegulatedRoad.is_conflict_possible(a, b)) for a, b in pairs]  # it returns None for no
+        assert len(predictions._made) == len(vehicles)
+        conflicts += sum(cached)
+    assert conflicts > 0
