@@ -27,6 +27,7 @@ import torch
 
 from gamead.config import CameraConfig, ExperimentConfig, LossConfig
 from gamead.outputs import LayerPrediction, Outputs, PerceptionOutput, PlannerOutput
+from gamead.perception.denoising import denoise_loss
 from gamead.perception.dense_heads import aux2d_loss, centre_targets, depth_loss
 from gamead.perception.detection_loss import DetectionTargets, detection_loss, sigmoid_focal_loss
 from gamead.perception.online_map import MapTargets, map_loss
@@ -36,10 +37,11 @@ from gamead.types import Batch
 PLANNER_TERMS = ("motion_cls", "motion_reg", "plan_cls", "plan_reg", "ego_status", "spa_anchor")
 """The planner's loss terms (LossTerms fields)."""
 PERCEPTION_TERMS = (
-    "det_cls", "det_box", "det_centerness", "det_yawness", "map_cls", "map_reg", "depth", "aux_heatmap",
-    "aux_offset", "aux_depth",
+    "det_cls", "det_box", "det_centerness", "det_yawness", "det_dn_cls", "det_dn_box", "map_cls", "map_reg", "depth",
+    "aux_heatmap", "aux_offset", "aux_depth",
 )  # fmt: skip
-"""Camera perception's loss terms (LossTerms fields); the last four only with the dense heads on."""
+"""Camera perception's loss terms (LossTerms fields); det_dn_* only with denoising on, the last four only with the
+dense heads on."""
 
 
 @dataclasses.dataclass
@@ -49,6 +51,8 @@ class LossTerms:
     Attributes:
         det_cls, det_box, det_centerness, det_yawness: detection head, summed over decoder layers and weighted by
             camera.detection.loss (its term weights and its `weight`; None without perception outputs).
+        det_dn_cls, det_dn_box: the detection head's denoising queries (camera.detection.denoise; None when it is
+            off, in eval mode, or when the batch has no target).
         map_cls, map_reg: online map head, weighted by camera.map.loss (None without perception outputs).
         depth: the dense depth branch's L1 (camera.dense_depth; None when it is off, 0 when the batch has no depth map).
         aux_heatmap, aux_offset, aux_depth: the 2D auxiliary head's terms (camera.aux2d; None when it is off).
@@ -63,6 +67,8 @@ class LossTerms:
     det_box: torch.Tensor | None = None
     det_centerness: torch.Tensor | None = None
     det_yawness: torch.Tensor | None = None
+    det_dn_cls: torch.Tensor | None = None
+    det_dn_box: torch.Tensor | None = None
     map_cls: torch.Tensor | None = None
     map_reg: torch.Tensor | None = None
     depth: torch.Tensor | None = None
@@ -257,6 +263,9 @@ def perception_losses(
         "det_cls": det.cls, "det_box": det.box, "det_centerness": det.centerness, "det_yawness": det.yawness,
         "map_cls": mp.cls, "map_reg": mp.reg,
     }  # fmt: skip
+    if perception.denoise is not None and cam.detection.denoise is not None:
+        dn = denoise_loss(perception.denoise, det_cfg, cam.detection.denoise)
+        terms.update({"det_dn_cls": dn.cls, "det_dn_box": dn.box})
     terms.update(dense_losses(perception, batch, targets, cam))
     if perception.agent_query is None:
         return terms, batch

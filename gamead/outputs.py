@@ -384,6 +384,26 @@ class Aux2DOutput:
 
 
 @dataclasses.dataclass
+class DenoiseOutput:
+    """The detection head's denoising queries (training with camera.detection.denoise on): noisy copies of the
+    frame's GT boxes, decoded beside the real queries (perception/denoising.py). D = groups x copies per group.
+
+    Attributes:
+        layers: every decoder layer's predictions for them, anchor (B, D, 11), cls_logits (B, D, K), quality.
+        target: (B, D, 11) the GT box each query copies, AnchorIndex layout, ego frame (zeros for padding).
+        label: (B, D) int64 class of that GT (0 for padding).
+        positive: (B, D) bool, a small-noise copy: trained to its GT's class and box.
+        valid: (B, D) bool, a copy of a real GT (False for padding); valid and not positive: trained as background.
+    """
+
+    layers: list[DecoderPrediction]
+    target: torch.Tensor
+    label: torch.Tensor
+    positive: torch.Tensor
+    valid: torch.Tensor
+
+
+@dataclasses.dataclass
 class PerceptionOutput:
     """What camera perception returns for one frame besides the planner's tokens.
 
@@ -396,6 +416,7 @@ class PerceptionOutput:
         depth: the dense depth branch's maps, (B, V, H_l, W_l) metres per FPN level, finest first (training with
             camera.dense_depth on; else None).
         aux2d: the 2D auxiliary head's maps (training with camera.aux2d on, or whenever it seeds queries; else None).
+        denoise: the detection head's denoising queries (training with camera.detection.denoise on; else None).
     """
 
     detection: HeadOutput
@@ -404,6 +425,7 @@ class PerceptionOutput:
     agent_query: torch.Tensor | None = None
     depth: list[torch.Tensor] | None = None
     aux2d: Aux2DOutput | None = None
+    denoise: DenoiseOutput | None = None
 
 
 @dataclasses.dataclass

@@ -17,7 +17,7 @@ perception head its own config. The tree, with the file each part lives in:
       camera: CameraConfig            camera.py
         backbone: BackboneConfig
         decoder: DecoderConfig
-        detection: DetectionConfig      bank: InstanceBankConfig, loss: DetectionLossConfig
+        detection: DetectionConfig      bank: InstanceBankConfig, loss: DetectionLossConfig, denoise: DenoiseConfig
         map: MapConfig                  bank: InstanceBankConfig, loss: MapLossConfig
 
 A config holds what only its component reads; a width shared with the component's parent (C, heads, FFN width) has
@@ -32,6 +32,7 @@ from gamead.config.camera import (
     BackboneConfig,
     CameraConfig,
     DecoderConfig,
+    DenoiseConfig,
     DepthConfig,
     DetectionConfig,
     DetectionLossConfig,
@@ -51,6 +52,7 @@ __all__ = [
     "BackboneConfig",
     "CameraConfig",
     "DecoderConfig",
+    "DenoiseConfig",
     "DepthConfig",
     "DetectionConfig",
     "DetectionLossConfig",

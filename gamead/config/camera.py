@@ -190,6 +190,38 @@ class DetectionLossConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DenoiseConfig:
+    """Sparse4D v3's denoising groups (perception/denoising.py; training only): `groups` groups of noisy copies of
+    the frame's detection targets are decoded beside the real queries, each query trained towards its own GT box
+    without matching. Per group, every GT gives a positive (noise uniform in +-scale per anchor column, trained to
+    the GT's class and box) and, with `negatives`, a negative (noise of 1 to 2 scales, either sign, trained to
+    background). Real queries never attend to them and groups not to each other; they enter neither the instance
+    bank's memory, the track ids nor the head's output, and nothing is added in eval mode.
+
+    Attributes:
+        groups: denoising groups per frame (Sparse4D v3: 5).
+        max_gt: GT boxes per frame that get copies (the first ones; Sparse4D v3: 32).
+        position_noise: metres; the noise scale of x, y, z (Sparse4D v3: 2.0).
+        shape_noise: the noise scale of the log sizes, sin / cos yaw and vx, vy (Sparse4D v3: 0.5; vz gets none).
+        negatives: add a negative copy of every GT per group (Sparse4D v3: on).
+        weight: factor on the denoising terms (times the detection loss's `weight`, cls_weight and box_weight).
+    """
+
+    groups: int = 5
+    max_gt: int = 32
+    position_noise: float = 2.0
+    shape_noise: float = 0.5
+    negatives: bool = True
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.groups < 1 or self.max_gt < 1:
+            raise ValueError(f"DenoiseConfig: groups and max_gt must be >= 1, got {self.groups} and {self.max_gt}")
+        if self.position_noise < 0 or self.shape_noise < 0 or self.weight < 0:
+            raise ValueError("DenoiseConfig: position_noise, shape_noise and weight must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
 class DetectionConfig:
     """The sparse detection head (perception/detection.py).
 
@@ -198,12 +230,14 @@ class DetectionConfig:
         num_classes: detection classes (AGENT_CLASSES).
         num_learned_points: learned key points per box (besides the 7 fixed ones).
         loss: losses and matching.
+        denoise: Sparse4D v3's denoising groups (training only), None for off.
     """
 
     bank: InstanceBankConfig = InstanceBankConfig(num_queries=100, num_temporal=50)
     num_classes: int = len(AGENT_CLASSES)
     num_learned_points: int = 2
     loss: DetectionLossConfig = DetectionLossConfig()
+    denoise: DenoiseConfig | None = None
 
 
 @dataclasses.dataclass(frozen=True)

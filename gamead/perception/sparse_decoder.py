@@ -4,7 +4,10 @@ Each layer = temporal attention (to the remembered instances), self-attention, n
 concat(aggregated, input), norm, refine; with `first_layer_attention` off layer 0 starts at the aggregation, as in
 Sparse4D. Attention is decoupled: queries and keys are concat(feature, anchor embedding) (2C), values are projected
 to 2C and the output back to C. After the first layer the instance bank merges the top
-current instances with the remembered ones. The decoder is stepped layer by layer (`begin` / `step` / `finish`) so
+current instances with the remembered ones. Training may add extra queries (`ExtraQueries`: Sparse4D v3's denoising
+groups, perception/denoising.py), decoded in the same layers beside the bank's behind a self-attention mask; they
+never enter the bank's merge, its memory, the track ids or the head's output.
+The decoder is stepped layer by layer (`begin` / `step` / `finish`) so
 that a caller can put RTA between the map head's and the detection head's layers (where the paper puts it); `forward`
 runs all layers. What kind of instance it decodes (boxes in detection.py, polylines in online_map.py) comes in as the
 anchor encoder, the key-point generator and the refinement module.
@@ -65,8 +68,10 @@ class DecoupledAttention(nn.Module):
         key: torch.Tensor,
         key_pos: torch.Tensor,
         key_mask: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """query (B, Q, C) + residual; keys (B, K, C); key_mask (B, K) True = attend. A row with no key adds 0."""
+        """query (B, Q, C) + residual; keys (B, K, C); key_mask (B, K) True = attend; attn_mask (Q, K) True = may
+        not attend (every row must keep a key). A row with no key adds 0."""
         if key.shape[1] == 0:
             return query
         has_key = torch.ones(query.shape[0], dtype=torch.bool, device=query.device)
@@ -76,7 +81,8 @@ class DecoupledAttention(nn.Module):
             padding = ~(key_mask | ~has_key[:, None])  # all-padded rows attend to everything, then get zeroed
         q = torch.cat([query, query_pos], -1)  # (B, Q, 2C)
         k = torch.cat([key, key_pos], -1)  # (B, K, 2C)
-        out, _ = self.attention(q, k, self.value_in(key), key_padding_mask=padding, need_weights=False)
+        value = self.value_in(key)
+        out, _ = self.attention(q, k, value, key_padding_mask=padding, attn_mask=attn_mask, need_weights=False)
         out = self.out(out) * has_key[:, None, None].to(query.dtype)
         return query + self.dropout(out)
 
@@ -132,6 +138,62 @@ class FrameContext:
 
 
 @dataclasses.dataclass
+class ExtraQueries:
+    """Training-only queries decoded beside the bank's Q queries (Sparse4D v3's denoising groups: built by
+    perception/denoising.py), in rows Q.. of every layer. Self-attention goes through `attn_mask`; the per-query
+    parts (temporal attention, aggregation, FFN, RTA's gate, refinement) treat them as any query.
+
+    Attributes:
+        feature: (B, D, C) instance features (zeros at the start, as the bank's).
+        anchor: (B, D, Dim) their anchors.
+        anchor_embed: (B, D, C).
+        attn_mask: (Q + D, Q + D) bool self-attention mask over [bank queries, extra queries], True = may not attend
+            (`joint_attention_mask`).
+        layers: their predictions, one per finished layer.
+    """
+
+    feature: torch.Tensor
+    anchor: torch.Tensor
+    anchor_embed: torch.Tensor
+    attn_mask: torch.Tensor
+    layers: list[DecoderPrediction] = dataclasses.field(default_factory=list)
+
+
+def joint_attention_mask(num_queries: int, extra_mask: torch.Tensor) -> torch.Tensor:
+    """(Q + D, Q + D) bool, True = may not attend: the Q bank queries see each other only, the D extra queries
+    see each other as extra_mask (D, D) says (True = may not attend) and never a bank query, as Sparse4D v3 masks its
+    denoising queries."""
+    d = extra_mask.shape[0]
+    mask = torch.ones(num_queries + d, num_queries + d, dtype=torch.bool, device=extra_mask.device)
+    mask[:num_queries, :num_queries] = False
+    mask[num_queries:, num_queries:] = extra_mask
+    return mask
+
+
+def _joined(state: DecoderState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Feature (B, Q + D, C), anchor embedding (B, Q + D, C), anchor (B, Q + D, Dim) of the bank queries followed by
+    the extra ones, and the self-attention mask; the state's own tensors and None without extra queries."""
+    extra = state.extra
+    if extra is None:
+        return state.feature, state.anchor_embed, state.anchor, None
+    return (
+        torch.cat([state.feature, extra.feature], 1),
+        torch.cat([state.anchor_embed, extra.anchor_embed], 1),
+        torch.cat([state.anchor, extra.anchor], 1),
+        extra.attn_mask,
+    )
+
+
+def _split_prediction(pred: DecoderPrediction, q: int) -> tuple[DecoderPrediction, DecoderPrediction]:
+    """A prediction over (B, Q + D, ...) -> the bank queries' (B, Q, ...) and the extra queries' (B, D, ...)."""
+    quality = pred.quality
+    return (
+        DecoderPrediction(pred.anchor[:, :q], pred.cls_logits[:, :q], None if quality is None else quality[:, :q]),
+        DecoderPrediction(pred.anchor[:, q:], pred.cls_logits[:, q:], None if quality is None else quality[:, q:]),
+    )
+
+
+@dataclasses.dataclass
 class DecoderState:
     """The running state between layers of one frame.
 
@@ -141,6 +203,7 @@ class DecoderState:
         queries: what the bank handed out at `begin`.
         layers: predictions so far, one per finished layer.
         layer: index of the next layer.
+        extra: training-only queries decoded beside these (None: none).
     """
 
     feature: torch.Tensor
@@ -151,6 +214,7 @@ class DecoderState:
     queries: BankQueries
     layers: list[DecoderPrediction]
     layer: int = 0
+    extra: ExtraQueries | None = None
 
 
 class SparseDecoder(nn.Module):
@@ -200,12 +264,18 @@ class SparseDecoder(nn.Module):
         self.refine = nn.ModuleList(refine() for _ in range(n))
 
     def begin(
-        self, ctx: FrameContext, memory: InstanceMemory | None, seeds: torch.Tensor | None = None
+        self,
+        ctx: FrameContext,
+        memory: InstanceMemory | None,
+        seeds: torch.Tensor | None = None,
+        extra_anchor: torch.Tensor | None = None,
+        extra_mask: torch.Tensor | None = None,
     ) -> DecoderState:
         """The state before layer 0: the bank's anchors and zero features, and the warped memory (None: no memory).
 
         seeds (B, S, D), detached, replace the last S learned anchors for this frame (queries started near objects
-        found in the images: dense_heads.lift_peaks)."""
+        found in the images: dense_heads.lift_peaks). extra_anchor (B, E, D), detached, adds E training-only queries
+        (`ExtraQueries`) whose self-attention among themselves extra_mask (E, E) masks (True = may not attend)."""
         memory = memory if self.config.temporal else None
         queries = self.bank.get(ctx.timestamp, ctx.ego_pose, ctx.is_first, memory)
         if seeds is not None and seeds.shape[1] > 0:
@@ -220,7 +290,19 @@ class SparseDecoder(nn.Module):
             prior_confidence=queries.feature.new_zeros(b, q),
             queries=queries,
             layers=[],
+            extra=None if extra_anchor is None else self._extra_queries(queries, extra_anchor, extra_mask),
         )
+
+    def _extra_queries(
+        self, queries: BankQueries, anchor: torch.Tensor, group_mask: torch.Tensor | None
+    ) -> ExtraQueries:
+        """Extra queries at anchor (B, E, D) with zero features; group_mask (E, E) is their mutual attention mask."""
+        if group_mask is None or tuple(group_mask.shape) != (anchor.shape[1],) * 2:
+            raise ValueError(f"SparseDecoder.begin: extra_anchor {tuple(anchor.shape)} needs an (E, E) extra_mask")
+        b, q, c = queries.feature.shape
+        anchor = anchor.detach().to(queries.anchor.dtype)
+        feature = queries.feature.new_zeros(b, anchor.shape[1], c)
+        return ExtraQueries(feature, anchor, self.anchor_encoder(anchor), joint_attention_mask(q, group_mask))
 
     def step(
         self,
@@ -230,26 +312,32 @@ class SparseDecoder(nn.Module):
     ) -> DecoderState:
         """Run layer `state.layer`: attention, aggregation, FFN, refine (and the bank merge after layer 0).
 
-        `modulate` maps the layer's instance features (B, Q, C) to new ones right before the refinement: RTA's
-        entry point (topology_anchoring.run_anchored_heads), so the gated features make this layer's predictions
-        and feed the next layer.
+        `modulate` maps the layer's instance features (B, Q, C), or (B, Q + D, C) with extra queries, to new ones
+        right before the refinement: RTA's entry point (topology_anchoring.run_anchored_heads), so the gated features
+        make this layer's predictions and feed the next layer.
         """
         i = state.layer
-        x, embed = state.feature, state.anchor_embed
+        x, embed, anchor, attn_mask = _joined(state)  # (B, Q [+ D], ...): the bank's queries [and the extra ones]
         a = i - self.first_attention  # this layer's attention modules (none at layer 0 without first_layer_attention)
         if self.config.temporal and a >= 0:
             qs = state.queries
             temporal_embed = self.anchor_encoder(qs.temporal_anchor)
             x = self.temporal_attn[a](x, embed, qs.temporal_feature, temporal_embed, qs.temporal_mask)
         if a >= 0:
-            x = self.norm_attn[a](self.self_attn[a](x, embed, x, embed))
-        points = self.keypoints[i](state.anchor, x + embed)
+            x = self.norm_attn[a](self.self_attn[a](x, embed, x, embed, attn_mask=attn_mask))
+        points = self.keypoints[i](anchor, x + embed)
         sampled = self.aggregate[i](x, embed, points, ctx.features, ctx.lidar2img, ctx.image_size)
         x = self.norm_ffn[i](self.ffn[i](torch.cat([sampled, x], -1)))
         if modulate is not None:
             x = modulate(x)
-        pred = self.refine[i](x, state.anchor, embed, state.queries.dt)
-        state = dataclasses.replace(state, layers=[*state.layers, pred], layer=i + 1)
+        pred = self.refine[i](x, anchor, embed, state.queries.dt)
+        extra = state.extra
+        if extra is not None:
+            q = state.feature.shape[1]
+            pred, extra_pred = _split_prediction(pred, q)
+            extra = self._advance_extra(extra, x[:, q:], extra_pred)
+            x = x[:, :q]  # (B, Q, C)
+        state = dataclasses.replace(state, layers=[*state.layers, pred], layer=i + 1, extra=extra)
         anchor = pred.anchor.detach() if self.config.detach_anchors else pred.anchor
         track_id, prior = state.track_id, state.prior_confidence
         if i == 0 and self.config.temporal:
@@ -259,6 +347,13 @@ class SparseDecoder(nn.Module):
             state, feature=x, anchor=anchor, anchor_embed=self.anchor_encoder(anchor), track_id=track_id,
             prior_confidence=prior,
         )  # fmt: skip
+
+    def _advance_extra(self, extra: ExtraQueries, feature: torch.Tensor, pred: DecoderPrediction) -> ExtraQueries:
+        """The extra queries after a layer: its features (B, D, C) and refined anchors, as the bank's advance."""
+        anchor = pred.anchor.detach() if self.config.detach_anchors else pred.anchor
+        embed = self.anchor_encoder(anchor)
+        layers = [*extra.layers, pred]
+        return dataclasses.replace(extra, feature=feature, anchor=anchor, anchor_embed=embed, layers=layers)
 
     def finish(self, state: DecoderState, ctx: FrameContext) -> tuple[HeadOutput, InstanceMemory]:
         """Assign track ids and build the next frame's memory."""

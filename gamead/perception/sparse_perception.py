@@ -22,7 +22,9 @@ Settings: `gamead.config.CameraConfig`, one config per component (backbone, deco
 component takes as it is, with C = `CameraConfig.embed_dim`; RTA's is `ModulesConfig.rta`. The dense auxiliary heads
 (dense_heads.py: SparseDrive's depth branch, a 2D centre head that can also seed detection queries) are
 `CameraConfig.dense_depth` and `CameraConfig.aux2d`, each None for off; they run in training (the 2D head also at
-inference when it seeds) and their maps go out in `PerceptionOutput.depth` / `.aux2d` for the losses.
+inference when it seeds) and their maps go out in `PerceptionOutput.depth` / `.aux2d` for the losses. With
+`DetectionConfig.denoise`, training adds Sparse4D v3's denoising queries to the detection head (denoising.py); their
+predictions go out in `PerceptionOutput.denoise` only.
 """
 
 from __future__ import annotations
@@ -38,8 +40,10 @@ from gamead.geometry import top_k_indices
 from gamead.outputs import Aux2DOutput, HeadOutput, ImageFeatures, ObjectTokens, PerceptionMemory, PerceptionOutput
 from gamead.perception.backbone import ImageEncoder, load_backbone_weights
 from gamead.perception.deformable import FeatureTable
+from gamead.perception.denoising import DenoisingQueries, make_denoising_queries
 from gamead.perception.dense_heads import Aux2DHead, DenseDepthHead, lift_peaks
 from gamead.perception.detection import DetectionHead, QualityIndex, random_box_anchors
+from gamead.perception.detection_loss import DetectionTargets
 from gamead.perception.instance_bank import AnchorIndex, anchor_size, anchor_yaw, boxes_to_anchor
 from gamead.perception.online_map import MapHead, random_polyline_anchors
 from gamead.perception.sparse_decoder import FrameContext
@@ -145,16 +149,24 @@ class SparsePerception(nn.Module):
         table = FeatureTable.from_levels(features.levels, groups=self.cfg.decoder.num_groups)  # as both heads group
         ctx = FrameContext.from_batch(batch, table)
         aux2d, seeds = self._aux2d(features, batch)
+        denoising = self._denoising(batch)
+        extra = None if denoising is None else (denoising.anchor, denoising.group_mask)
         heads = run_anchored_heads(
-            self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map, detection_seeds=seeds
-        )
+            self.detection, self.online_map, self.rta, ctx, memory.detection, memory.map, detection_seeds=seeds,
+            detection_extra=extra,
+        )  # fmt: skip
         tokens, agent_query = None, None
         if self.planner_tokens:
             tokens, agent_query = self._tokens(heads.detection, heads.map, self._ego_feature(features))
         depth = None
         if self.depth_head is not None and self.training:
             depth = self.depth_head(features, batch.intrinsics)
-        out = PerceptionOutput(heads.detection, heads.map, features, agent_query, depth=depth, aux2d=aux2d)
+        denoise = None
+        if denoising is not None and heads.detection_extra is not None:
+            denoise = denoising.output(heads.detection_extra)
+        out = PerceptionOutput(
+            heads.detection, heads.map, features, agent_query, depth=depth, aux2d=aux2d, denoise=denoise
+        )
         return tokens, out, PerceptionMemory(heads.detection_memory, heads.map_memory)
 
     def _aux2d(self, features: ImageFeatures, batch: Batch) -> tuple[Aux2DOutput | None, torch.Tensor | None]:
@@ -168,6 +180,14 @@ class SparsePerception(nn.Module):
         if num > 0:
             seeds = lift_peaks(out, batch.lidar2img.float(), num, DEFAULT_BOX_SIZE)
         return out, seeds
+
+    def _denoising(self, batch: Batch) -> DenoisingQueries | None:
+        """Sparse4D v3's denoising queries of the batch's detection targets (training with denoise on; else None)."""
+        cfg = self.cfg.detection
+        if cfg.denoise is None or not self.training:
+            return None
+        targets = DetectionTargets.from_batch(batch, cfg.loss.min_points, cfg.loss.target_range)
+        return make_denoising_queries(targets, cfg.denoise)
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
         """AdamW groups: everything but the ResNet trunk (FPN included) at lr first (so the loop's logged lr is

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from gamead.config import RTAConfig
-from gamead.outputs import HeadOutput, InstanceMemory
+from gamead.outputs import DecoderPrediction, HeadOutput, InstanceMemory
 from gamead.perception.sparse_decoder import FrameContext, SparseDecoder
 
 
@@ -165,12 +165,14 @@ class AnchoredPerception:
     Attributes:
         detection: the detection head's output.  map: the map head's output.
         detection_memory / map_memory: temporal state for the next frame.
+        detection_extra: every detection layer's predictions (B, E, ...) for the extra queries (None without).
     """
 
     detection: HeadOutput
     map: HeadOutput
     detection_memory: InstanceMemory
     map_memory: InstanceMemory
+    detection_extra: list[DecoderPrediction] | None = None
 
 
 def run_anchored_heads(
@@ -181,13 +183,15 @@ def run_anchored_heads(
     detection_memory: InstanceMemory | None = None,
     map_memory: InstanceMemory | None = None,
     detection_seeds: torch.Tensor | None = None,
+    detection_extra: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> AnchoredPerception:
     """Run the detection and map heads (each with a `.decoder: SparseDecoder`) layer by layer with RTA between them.
 
     rta None gives SparseDrive's parallel heads. A TopologyAnchoring gates detection layer i by map layer i. The
     bidirectional variant also gates map layer i by detection layer i - 1 (nothing at layer 0), so that each
     direction reads features that already exist. detection_seeds (B, S, 11) replace the detection head's last S
-    learned anchors (SparseDecoder.begin).
+    learned anchors; detection_extra = (anchor (B, E, 11), mask (E, E)) adds training-only detection queries
+    (SparseDecoder.begin), whose predictions come back apart from the head's output.
     """
     det, mp = _decoder(detection, "detection"), _decoder(online_map, "online_map")
     if det.config.num_layers != mp.config.num_layers:
@@ -195,7 +199,8 @@ def run_anchored_heads(
             f"run_anchored_heads: the heads need the same number of layers, got {det.config.num_layers} (detection) "
             f"and {mp.config.num_layers} (map)"
         )
-    d, m = det.begin(ctx, detection_memory, detection_seeds), mp.begin(ctx, map_memory)
+    extra_anchor, extra_mask = (None, None) if detection_extra is None else detection_extra
+    d, m = det.begin(ctx, detection_memory, detection_seeds, extra_anchor, extra_mask), mp.begin(ctx, map_memory)
     for i in range(det.config.num_layers):
         map_gate = None
         if isinstance(rta, BidirectionalTopologyAnchoring) and i > 0:
@@ -209,7 +214,8 @@ def run_anchored_heads(
         d = det.step(d, ctx, det_gate)
     det_out, det_mem = det.finish(d, ctx)
     map_out, map_mem = mp.finish(m, ctx)
-    return AnchoredPerception(det_out, map_out, det_mem, map_mem)
+    extra_layers = None if d.extra is None else d.extra.layers
+    return AnchoredPerception(det_out, map_out, det_mem, map_mem, extra_layers)
 
 
 def _decoder(head: nn.Module, name: str) -> SparseDecoder:
