@@ -379,6 +379,8 @@ SCORES: tuple[tuple[str, str, float], ...] = (
     ("min_ttc", "min TTC s", 1.0),
     ("min_box_ttc", "min box TTC s", 1.0),
     ("pre", "PRE %", 1.0),
+    ("rescore_flags", "rescore flag %", 1.0),
+    ("mode_flips", "mode flip %", 1.0),
 )
 """(episode key, table label, scale) of every per-episode score, the one table the summaries (`aggregate`), the paired
 comparisons (gamead.metrics.paired) and the reports read; 0/1 keys become rates in % (scale 100)."""

@@ -239,6 +239,9 @@ def run_episode(world: World, planner: Planner, seed: int, cfg: ClosedLoopConfig
             collided_with = collision_class(world, before)
     trace = episode_trace(world, off_road, collided_with, cfg)
     record = scores.score_episode(trace, cfg.score)
+    decisions = getattr(planner, "decisions", None)  # a checkpoint planner's DecisionTrace
+    if decisions is not None:
+        record.update(decisions.scores())
     record.update(seconds=time.perf_counter() - start, sim_seconds=world.time,
                   route_length=float(world_value(world, "route_goal")))  # fmt: skip
     return record

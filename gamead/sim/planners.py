@@ -187,8 +187,38 @@ CameraRenderer = Callable[[Frame], CameraSet]
 """The cameras of an observation Frame (closed loop renders them from the world; `world_cameras`)."""
 
 
+@dataclasses.dataclass
+class DecisionTrace:
+    """How a checkpoint planner decided over one episode: at how many keyframes collision-aware rescoring penalised at
+    least one of the command's modes, and how often the chosen mode changed from one keyframe to the next while the
+    command stayed the same."""
+
+    keyframes: int = 0
+    flagged: int = 0
+    pairs: int = 0
+    flips: int = 0
+    last: tuple[int, int] | None = None
+
+    def add(self, command_scores: Any, chosen_index: int, command: int) -> None:
+        """One keyframe: its (modes,) rescored scores, the chosen mode (index into all plan modes), the command."""
+        from gamead.planning.plan_selection import COLLISION_PENALTY
+
+        self.keyframes += 1
+        self.flagged += bool((np.asarray(command_scores) == COLLISION_PENALTY).any())
+        if self.last is not None and self.last[0] == command:
+            self.pairs += 1
+            self.flips += self.last[1] != chosen_index
+        self.last = (command, chosen_index)
+
+    def scores(self) -> dict[str, float | None]:
+        """The episode's `rescore_flags` and `mode_flips` in % (None without keyframes or without a pair)."""
+        return {"rescore_flags": 100.0 * self.flagged / self.keyframes if self.keyframes else None,
+                "mode_flips": 100.0 * self.flips / self.pairs if self.pairs else None}  # fmt: skip
+
+
 class CheckpointPlanner:
     """A trained model (either input mode); its temporal memory is carried between keyframes and reset per episode.
+    `decisions` traces how it chose its plans in the current episode (DecisionTrace).
 
     Args:
         model: the model (set to eval mode here).
@@ -201,10 +231,12 @@ class CheckpointPlanner:
         self.cameras = cameras
         self.memory: Memory | None = None
         self.first = True
+        self.decisions = DecisionTrace()
 
     def reset(self, seed: int) -> None:
         self.memory = None
         self.first = True
+        self.decisions = DecisionTrace()
 
     def plan(self, frame: Frame) -> np.ndarray:
         import torch
@@ -217,6 +249,9 @@ class CheckpointPlanner:
         with torch.no_grad():
             outputs, self.memory = self.model(batch, self.memory)
         self.first = False
+        planner = outputs.planner
+        self.decisions.add(planner.command_scores[0].detach().cpu().numpy(), int(planner.chosen_index[0]),
+                           int(frame.command))  # fmt: skip
         plan = outputs.plan[0].detach().cpu().numpy().astype(np.float64)  # (T, 2)
         if plan.shape != (PLAN_STEPS, 2):
             raise ValueError(f"checkpoint planner: expected a ({PLAN_STEPS}, 2) plan, got shape {plan.shape}")

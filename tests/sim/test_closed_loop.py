@@ -201,6 +201,8 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
     assert run.episode_file.name == f"episodes_tiny_{FAMILY}.jsonl"
     assert [e["status"] for e in lines] == ["ok", "ok"], lines
     assert summary["episodes"] == 2
+    assert all(0.0 <= e["rescore_flags"] <= 100.0 for e in lines)  # the decision trace of a checkpoint planner
+    assert summary["scores"]["rescore_flags"]["n"] == 2
     from gamead.sim.planners import planner_factory
 
     world = World(family_config(FAMILY, **SHORT))
@@ -209,14 +211,15 @@ def test_checkpoint_planner_drives_with_memory(tmp_path):
     plan = planner.plan(frame)
     assert plan.shape == (PLAN_STEPS, 2) and np.isfinite(plan).all()
     assert planner.memory is not None and not planner.first
+    assert planner.decisions.keyframes == 1
     planner.reset(1)
-    assert planner.memory is None and planner.first
+    assert planner.memory is None and planner.first and planner.decisions.keyframes == 0
     with pytest.raises(FileNotFoundError, match=r"nope\.pt"):
         planner_factory(str(tmp_path / "nope.pt"))
 
 
 def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
-    """`rescore=False` (issue 12 point 7) names its own files and run key, and reaches the loaded model."""
+    """`rescore=False` names its own files and run key, and reaches the loaded model."""
     from gamead.sim.planners import planner_factory
 
     _tiny_checkpoint(tmp_path)
@@ -267,3 +270,16 @@ def test_the_run_key_follows_the_driving_code(tmp_path):
     cl.code_fingerprint.cache_clear()
     assert cl.code_fingerprint(str(tmp_path)) != first
     assert cl.run_identity(_cfg(tmp_path, planner="cv"))["code"] == cl.code_fingerprint()  # this package's own
+
+
+def test_the_decision_trace_counts_flagged_keyframes_and_flips_under_one_command():
+    from gamead.planning.plan_selection import COLLISION_PENALTY
+    from gamead.sim.planners import DecisionTrace
+
+    trace = DecisionTrace()
+    flagged, clean = np.array([COLLISION_PENALTY, 0.3, 0.1]), np.array([0.2, 0.3, 0.1])
+    for scores, chosen, command in ((flagged, 1, 2), (clean, 1, 2), (flagged, 2, 2), (clean, 0, 1), (clean, 0, 1)):
+        trace.add(scores, chosen, command)
+    # 2 of 5 keyframes flagged; pairs under one command: (1->1), (1->2), (0->0) -> one flip in three
+    assert trace.scores() == {"rescore_flags": 40.0, "mode_flips": pytest.approx(100.0 / 3)}
+    assert DecisionTrace().scores() == {"rescore_flags": None, "mode_flips": None}
