@@ -135,6 +135,7 @@ def test_a_partial_section_keeps_the_defaults_of_where_it_sits() -> None:
         ({"modules": {"spa": {"top_k": 3}}}, r"config\.modules\.spa: unknown field\(s\) \['top_k'\]"),
         ({"modules": {"mrsa": {"risk": {"tua": 1}}}}, r"config\.modules\.mrsa\.risk: unknown field\(s\) \['tua'\]"),
         ({"camera": {"detection": {"bank": {"num_anchors": 9}}}}, r"config\.camera\.detection\.bank: unknown"),
+        ({"camera": {"detection": {"denoise": {"group": 3}}}}, r"config\.camera\.detection\.denoise: unknown"),
         ({"modules": {"spa": 3}}, r"config\.modules\.spa: expected a JSON object or null \(off\), got int"),
         ({"camera": {"map": None}}, r"config\.camera\.map: expected a JSON object, got NoneType"),
     ],

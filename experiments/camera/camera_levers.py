@@ -4,7 +4,8 @@ Every variant is tiny-camera stage 1 trained on the same scenes with the same se
 scenes with the memory carried (gamead.evaluate.detection_by_range): car AP within 30 m (mean over the 0.5 / 1 / 2 / 4 m
 thresholds), the share of vehicles found within 4 m per 10 m band, and the found boxes' median score. A lever's row is
 `range30` plus that one lever, so its difference to `range30` at the same seed is the lever's effect; `old` is the
-preset as it was (targets within 50 m), `all` every lever together.
+preset as it was (targets within 50 m), `all` every lever together. `recipe` is the preset as it is, and
+`recipe-denoise` the preset plus Sparse4D v3's denoising groups (DenoiseConfig's defaults); their Δ is to `recipe`.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.camera_levers --data runs/levers/world \
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
@@ -26,7 +27,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gamead.config import REFERENCE_MATCH_WEIGHTS, Aux2DConfig, CameraConfig, DepthConfig, ExperimentConfig, get_config
+from gamead.config import (
+    REFERENCE_MATCH_WEIGHTS,
+    Aux2DConfig,
+    CameraConfig,
+    DenoiseConfig,
+    DepthConfig,
+    ExperimentConfig,
+    get_config,
+)
 from gamead.evaluate import detection_by_range
 from gamead.io import checkout_commit, write_results
 
@@ -47,15 +56,22 @@ TUNING: dict[str, dict[str, Any]] = {
     "seeds-memory": {"camera__aux2d": Aux2DConfig(seed_fraction=0.3), "camera__detection__bank__memory_threshold": 0.2},
 }
 """Settings tried around the seeded queries, each on top of range30 (after the lever table: seeds were the lever)."""
-VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING, "recipe"]
+RECIPE_CHANGES: dict[str, dict[str, Any]] = {"recipe-denoise": {"camera__detection__denoise": DenoiseConfig()}}
+"""Levers tried on top of the preset as it is (`recipe`), after the recipe was set."""
+VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING, "recipe", *RECIPE_CHANGES]
+
+
+def reference_of(name: str) -> str:
+    """The variant a variant's Δ is taken against: `recipe` for the levers on the recipe, `range30` for the rest."""
+    return "recipe" if name in RECIPE_CHANGES else "range30"
 
 
 def variant_config(name: str, preset: str = "tiny-camera") -> ExperimentConfig:
     """The stage-1 config of a variant (module docstring): `recipe` is the preset as it is (tiny-camera or
-    small-camera), every other one starts from tiny-camera with every lever off (CameraConfig's defaults and no cosine
-    floor: the preset before issue 30)."""
-    if name == "recipe":
-        return get_config(preset).replace(camera__stage=1)
+    small-camera) and `recipe-...` the preset with that lever; every other one starts from tiny-camera with every
+    lever off (CameraConfig's defaults and no cosine floor: the preset before issue 30)."""
+    if name == "recipe" or name in RECIPE_CHANGES:
+        return get_config(preset).replace(camera__stage=1, **RECIPE_CHANGES.get(name, {}))
     cfg = get_config("tiny-camera").replace(camera=CameraConfig(), train__min_lr_ratio=0.0, camera__stage=1)
     if name == "old":
         return cfg
@@ -89,7 +105,8 @@ def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
     scored = detection_by_range(str(out / "checkpoint.pt"), args.data, args.scenes, batch_size=2)
     losses = json.loads((out / "losses.json").read_text())
     result = {
-        "variant": name, "preset": args.preset if name == "recipe" else "tiny-camera", "seed": int(seed),
+        "variant": name, "preset": args.preset if name == "recipe" or name in RECIPE_CHANGES else "tiny-camera",
+        "seed": int(seed),
         "steps": args.steps, "scenes": args.scenes, "data": str(args.data), "config": cfg.to_dict(),
         "commit": checkout_commit(__file__),
         "command": shlex.join(["python", "-m", "experiments.camera.camera_levers", *sys.argv[1:]]),
@@ -119,7 +136,8 @@ def report(runs: str, out: str) -> None:
         f"Commit(s) {sorted({r['commit'] for r in results})}; "
         f"command of the first job: `{first['command']}`. Car AP within 30 m is the mean over the 0.5 / 1 / 2 / 4 m "
         "thresholds; found = a prediction of the class within 4 m among the frame's 50 best; score = the median "
-        "score of the found boxes; Δ = the variant minus range30 at the same seed.", "",
+        "score of the found boxes; Δ = the variant minus range30 at the same seed (a lever on the recipe, "
+        "recipe-...: minus recipe).", "",
         "| variant | seed | car AP ≤30 m | Δ car AP | found % 0-10 / 10-20 / 20-30 m | score 10-20 m "
         "| loss first → last 25 | train s |", "|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
@@ -129,8 +147,8 @@ def report(runs: str, out: str) -> None:
             if r is None:
                 continue
             ap = r["probe"]["ap"]["30.0"]["AP_car"]
-            ref = by.get(("range30", seed))
-            delta = "" if ref is None or name == "range30" else f"{ap - ref['probe']['ap']['30.0']['AP_car']:+.3f}"
+            ref = by.get((reference_of(name), seed))
+            delta = "" if ref is None or ref is r else f"{ap - ref['probe']['ap']['30.0']['AP_car']:+.3f}"
             bands = r["probe"]["bands"]
             found = " / ".join(f"{100 * b['found']:.0f}" for b in bands)
             lines.append(f"| {name} | {seed} | {ap:.3f} | {delta} | {found} | {bands[1]['score']:.3f} | "
