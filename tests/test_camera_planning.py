@@ -43,12 +43,14 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
     planning = report["planning"]
     for name, row in planning["rows"].items():
         assert row["episodes"] == 1 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
+        assert 0.0 <= row["rescore_flags"] <= 100.0, name  # every planner here is a checkpoint: it traces decisions
     rows = planning["rows"]
     assert rows["cam_gamead"]["L2_over_object"] == pytest.approx(rows["cam_gamead"]["L2_avg"] /
                                                                  rows["obj_gamead"]["L2_avg"])  # fmt: skip
     assert {p["pairs"] for p in planning["pairs"].values()} == {1}
     text = (tmp_path / "res" / "camera_study.md").read_text()
     assert text.startswith("# Camera-mode perception on the world's cameras") and "| rta |" in text
+    assert "| rescore flag % | mode flip % |" in text
     assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 1 |" in text
     done = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed

@@ -176,6 +176,7 @@ def gather_planning(cfg: Any) -> dict[str, Any] | None:
             "episodes": len(drives),
             **{key: finite_mean([paired_score(r, key) for r in drives]) for key in ("collision", "driving_score",
                                                                                 "route_completion")},
+            **{key: finite_mean([r.get(key) for r in ok]) for key in ("rescore_flags", "mode_flips")},
             "ms_per_keyframe": 1000.0 * seconds * KEYFRAME_SECONDS / simulated if simulated > 0 else None,
         }  # fmt: skip
     for planner, twin in TWIN.items():
@@ -204,13 +205,16 @@ def planning_markdown(data: Mapping[str, Any]) -> list[str]:
         "", f"## Closed loop from images: {data['family']}, episode seeds from {data['episode_seed']}, "
         f"{data['ego']} ego, rescoring on", "",
         "Wall time per keyframe: world step, camera rendering (camera models) and the model, one thread, per 0.5 s "
-        "of simulated time. A failed episode counts 0 in DS and RC.", "",
-        "| planner | episodes | col % | DS | RC % | ms per keyframe |", "|---|---|---|---|---|---|",
+        "of simulated time. A failed episode counts 0 in DS and RC. Rescore flag %: keyframes at which rescoring "
+        "penalised a mode (docs/metrics.md); mode flip %: chosen-mode changes under one command.", "",
+        "| planner | episodes | col % | DS | RC % | rescore flag % | mode flip % | ms per keyframe |",
+        "|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for name, row in data["rows"].items():
         col = None if row["collision"] is None else 100.0 * row["collision"]
         lines.append(f"| {name} | {row['episodes']} | {cell(col, 1)} | {cell(row['driving_score'], 1)} | "
-                     f"{cell(row['route_completion'], 1)} | {cell(row['ms_per_keyframe'], 0)} |")  # fmt: skip
+                     f"{cell(row['route_completion'], 1)} | {cell(row.get('rescore_flags'), 1)} | "
+                     f"{cell(row.get('mode_flips'), 1)} | {cell(row['ms_per_keyframe'], 0)} |")  # fmt: skip
     lines += ["", "Paired (same training seed and episode seeds), bootstrap 95 % CI over training seeds and episodes; "
               "McNemar b = only the first collides, c = only the second:", "",
               "| comparison | pairs | Δcol % [95 % CI] | ΔDS [95 % CI] | ΔRC % [95 % CI] | McNemar b / c, p |",
