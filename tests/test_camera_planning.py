@@ -10,7 +10,7 @@ import pytest
 
 from gamead.cli import main
 from gamead.data.record import record_dataset
-from gamead.study.camera_planning import PLANNERS
+from gamead.study.camera_planning import PAIRS, PLANNERS
 
 
 @pytest.mark.slow
@@ -23,7 +23,7 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
                    world_overrides={"episode_keyframes": 8}, progress=False)  # fmt: skip
     argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
             "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1", "--variants", "rta_off", "rta",
-            "--seeds", "0", "--workers", "2", "--steps", "2", "--plan-steps", "1", "--family", "intersection",
+            "--seeds", "0", "--workers", "2", "--steps", "2", "--plan-steps", "1", "--families", "intersection",
             "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
     assert main(argv) == 0
     report = json.loads((tmp_path / "res" / "camera_study.json").read_text())
@@ -39,19 +39,28 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
     assert {f"{k} {p}-seed0" for p in PLANNERS for k in ("plan_train", "plan_test", "drive")} <= set(tasks)
     # a camera planner trains after its stage-1 model (stage 2 starts from it)
     assert tasks.index("plan_train cam_gamead-seed0") > tasks.index("train rta-seed0")
-    assert tasks.index("plan_train cam_baseline-seed0") > tasks.index("train rta_off-seed0")
+    assert tasks.index("plan_train cam_baseline-seed0") > tasks.index("train rta-seed0")
+    assert tasks.index("plan_train cam_gamead_norta-seed0") > tasks.index("train rta_off-seed0")
     planning = report["planning"]
     for name, row in planning["rows"].items():
-        assert row["episodes"] == 1 and row["L2_avg"] > 0 and row["ms_per_keyframe"] > 0, name
-        assert 0.0 <= row["rescore_flags"] <= 100.0, name  # every planner here is a checkpoint: it traces decisions
+        assert row["L2_avg"] > 0 and set(row["drive"]) == {"rescore on", "rescore off"}, name
+        for setting, drive in row["drive"].items():
+            assert drive["episodes"] == 1 and drive["ms_per_keyframe"] > 0, (name, setting)
+            assert 0.0 <= drive["rescore_flags"] <= 100.0, name  # every planner here is a checkpoint: it traces
+        assert row["drive"]["rescore off"]["rescore_flags"] == 0.0  # rescoring off penalises nothing
     rows = planning["rows"]
     assert rows["cam_gamead"]["L2_over_object"] == pytest.approx(rows["cam_gamead"]["L2_avg"] /
                                                                  rows["obj_gamead"]["L2_avg"])  # fmt: skip
-    assert {p["pairs"] for p in planning["pairs"].values()} == {1}
+    drive = json.loads((tmp_path / "res" / "camera_drive.json").read_text())
+    assert {(c["name"], c["rescore"]) for c in drive} == {(n, r) for n, _, _ in PAIRS for r in (True, False)}
+    assert all(c["pairs"] == 1 and c["family"] == "intersection" and len(c["mcnemar"]) == 3 for c in drive)
+    assert {"delta_col", "ci", "delta_ds", "delta_rc"} <= set(drive[0])
     text = (tmp_path / "res" / "camera_study.md").read_text()
     assert text.startswith("# Camera-mode perception on the world's cameras") and "| rta |" in text
     assert "| rescore flag % | mode flip % |" in text
-    assert "## Closed loop from images: intersection" in text and "| cam_gamead − cam_baseline | 1 |" in text
+    assert "## Closed loop from images: intersection" in text
+    assert "| camera GameAD − camera baseline | intersection | rescore on | 1 |" in text
+    assert (tmp_path / "res" / "camera_drive.md").read_text().startswith("# Driving from images")
     done = (tmp_path / "runs" / "timings.jsonl").read_text().splitlines()
     assert main(argv) == 0  # a rerun finds every task finished: no new work is timed
     assert (tmp_path / "runs" / "timings.jsonl").read_text().splitlines() == done

@@ -31,7 +31,9 @@ from gamead.study.camera_planning import INIT_JSON, PLANNERS, planner_config, st
     ({"steps": 0}, "camera_study.steps"),
     ({"workers": True}, "camera_study.workers"),
     ({"plan_steps": 5, "variants": ("rta_off",)}, r"--plan-steps: .*\['rta'\]"),
-    ({"plan_steps": 5, "family": "moon"}, "--family"),
+    ({"plan_steps": 5, "families": ("moon",)}, "--families"),
+    ({"plan_steps": 5, "families": ()}, "--families"),
+    ({"plan_steps": 5, "rescoring": ()}, "--rescoring"),
     ({"plan_steps": 5, "ego": "rocket"}, "--ego"),
     ({"plan_steps": -1}, "camera_study.plan_steps"),
     ({"episodes": -2}, "camera_study.episodes"),
@@ -61,7 +63,8 @@ def test_planning_tasks_wait_for_their_stage_one_model(episodes: int) -> None:
     assert {t.kind for t in tasks.values()} == {"train", "test", *kinds}
     assert len(tasks) == 4 + len(kinds) * len(PLANNERS)
     assert tasks["plan_train cam_gamead-seed2"].needs == "train rta-seed2"
-    assert tasks["plan_train cam_baseline-seed2"].needs == "train rta_off-seed2"
+    assert tasks["plan_train cam_baseline-seed2"].needs == "train rta-seed2"  # the same perception as cam_gamead
+    assert tasks["plan_train cam_gamead_norta-seed2"].needs == "train rta_off-seed2"
     assert tasks["plan_train obj_gamead-seed2"].needs is None and tasks["plan_train obj_baseline-seed2"].needs is None
     for t in tasks.values():
         if t.kind in ("plan_test", "drive"):
@@ -72,15 +75,16 @@ def test_planning_tasks_wait_for_their_stage_one_model(episodes: int) -> None:
 
 def test_planner_configs_pair_camera_with_object_on_the_same_planner() -> None:
     cfg = CameraStudyConfig(data="x", plan_steps=9, batch_size=3)
-    cam, cam_base, obj, obj_base = (planner_config(cfg, p, 4) for p in PLANNERS)
-    assert cam.mode == cam_base.mode == "camera" and obj.mode == obj_base.mode == "object"
+    cam, cam_base, norta, obj, obj_base = (planner_config(cfg, p, 4) for p in PLANNERS)
+    assert cam.mode == cam_base.mode == norta.mode == "camera" and obj.mode == obj_base.mode == "object"
     assert cam.camera.stage == cam_base.camera.stage == 2 and cam.camera.backbone.lr_scale == 0.1
-    assert cam.modules.rta is not None and cam_base.modules.rta is None  # from the RTA / RTA-off stage-1 model
+    assert cam.modules.rta is not None and cam.modules.rta == cam_base.modules.rta  # one stage-1 model, RTA on
+    assert norta.modules.rta is None and norta.modules.spa == cam.modules.spa  # GameAD's planner, RTA off
     for base in (cam_base, obj_base):
         assert (base.modules.spa, base.modules.mrsa, base.modules.rces) == (None, None, None)
     assert cam.modules.spa is not None and cam.modules.mrsa is not None and cam.modules.rces is not None
     assert cam.planner == obj.planner and cam.modules.mrsa == obj.modules.mrsa  # the same planner in both modes
-    for c in (cam, cam_base, obj, obj_base):
+    for c in (cam, cam_base, norta, obj, obj_base):
         assert (c.train.steps, c.train.batch_size, c.train.seed) == (9, 3, 4)
 
 

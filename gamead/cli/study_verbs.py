@@ -92,8 +92,12 @@ def _camera_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan-steps", type=int, default=d.plan_steps,
                    help="stage-2 steps of camera GameAD and its baseline, and of their object twins (0: no "
                         "planning)")  # fmt: skip
-    p.add_argument("--family", default=d.family, help="closed-loop family of the planners")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="closed-loop episodes per planner and seed")
+    p.add_argument("--families", nargs="+", default=list(d.families), help="closed-loop families of the planners")
+    p.add_argument("--rescoring", nargs="+", choices=["on", "off"],
+                   default=["on" if r else "off" for r in d.rescoring],
+                   help="drive the planners with collision-aware rescoring on, off or both (same seeds)")  # fmt: skip
+    p.add_argument("--episodes", type=int, default=d.episodes,
+                   help="closed-loop episodes per planner, family, rescoring and seed")  # fmt: skip
     p.add_argument("--episode-seed", type=int, default=d.episode_seed, help="first closed-loop episode seed")
     p.add_argument("--ego", default=d.ego, help="closed-loop ego model (exact or pid)")
 
@@ -102,7 +106,9 @@ def _camera_study(args: argparse.Namespace) -> int:
     from gamead.study import camera
 
     stop = stop_after_seconds(args.stop_after)
-    cfg = config_from_args(camera.CameraStudyConfig, args, variants=tuple(dict.fromkeys(args.variants)))
+    rescoring = tuple(dict.fromkeys(r == "on" for r in args.rescoring))
+    cfg = config_from_args(camera.CameraStudyConfig, args, variants=tuple(dict.fromkeys(args.variants)),
+                           rescoring=rescoring)  # fmt: skip
     command = command_line("camera-study")
     camera.check_camera_store(cfg.data)
     camera.camera_variant_config(cfg, camera.REFERENCE, cfg.seeds[0])  # a non-camera preset fails before any work

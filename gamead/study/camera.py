@@ -11,9 +11,10 @@ paper's unidirectional map -> detection gate) and bidirectional, paired by train
    RUN/val_curve.json.
 3. **Test.** Each final model's detection and map AP on the test scenes (RUN/test_metrics.json, reused while the
    step and the scene list are the same).
-4. **Planning** (with `plan_steps`; gamead/study/camera_planning.py). Stage 2 of camera GameAD (from the RTA model)
-   and of its camera baseline (from RTA off), their object-mode twins on the same scenes, open loop on the test
-   scenes and paired closed loop on one family, with the wall time per keyframe.
+4. **Planning** (with `plan_steps`; gamead/study/camera_planning.py). Stage 2 of camera GameAD and of its camera
+   baseline from the same RTA model, GameAD's planner from RTA off, their object-mode twins on the same scenes, open
+   loop on the test scenes and paired closed loop in each family, rescoring on and off, with the decision traces and
+   the wall time per keyframe (RESULTS/camera_drive.md and camera_drive.json).
 5. **Report.** RESULTS/camera_study.md, camera_study.json and camera_study_curves.png: per variant the test metrics
    per seed and their mean, the difference to RTA off at the same training seed, the train and validation curves,
    the planning tables, the training throughput and the wall time of every task, and every start's command and
@@ -49,6 +50,7 @@ from gamead.study.camera_base import (
     store_resolution,
 )
 from gamead.study.camera_planning import (
+    drive_markdown,
     gather_planning,
     planner_config,
     planning_markdown,
@@ -298,7 +300,25 @@ def write_camera_report(cfg: CameraStudyConfig, command: str = "") -> dict[str, 
     curves = _plot(data, results / "camera_study_curves.png")
     with atomic_open(results / "camera_study.md", "w") as handle:
         handle.write(camera_markdown(data, curves))
+    if data["planning"] is not None:
+        write_json(data["planning"]["comparisons"], results / "camera_drive.json")
+        with atomic_open(results / "camera_drive.md", "w") as handle:
+            handle.write(drive_report(data))
     return data
+
+
+def drive_report(data: Mapping[str, Any]) -> str:
+    """RESULTS/camera_drive.md: the camera planners' closed loop and its paired comparisons, with what made them."""
+    cfg, planning = data["config"], data["planning"]
+    drive_seconds = sum(t["seconds"] for t in data["timings"] if t["task"].startswith("drive "))
+    lines = [
+        "# Driving from images: camera GameAD against its baseline on the same perception", "",
+        f"Made by `gamead camera-study` at commit `{data['commit']}`: `{data['command'] or '(called from Python)'}`. "
+        f"Preset `{cfg['preset']}`: stage 1 {cfg['steps']} steps, stage 2 and the object twins {cfg['plan_steps']} "
+        f"steps, batch {cfg['batch_size']}, training seeds {cfg['seeds']}. Closed-loop wall time of the drive tasks: "
+        f"{drive_seconds:.0f} s. camera_drive.json lists every comparison below.", "",
+    ]  # fmt: skip
+    return "\n".join([*lines, *drive_markdown(planning)])
 
 
 def camera_markdown(data: Mapping[str, Any], curves: Path | None) -> str:

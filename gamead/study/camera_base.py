@@ -26,11 +26,15 @@ REFERENCE = "rta_off"
 PLANNER_OFF = (("modules__spa", None), ("modules__mrsa", None), ("modules__rces", None))
 PLANNERS: dict[str, tuple[str | None, tuple[tuple[str, Any], ...]]] = {
     "cam_gamead": ("rta", ()),
-    "cam_baseline": ("rta_off", PLANNER_OFF),
+    "cam_baseline": ("rta", PLANNER_OFF),
+    "cam_gamead_norta": ("rta_off", ()),
     "obj_gamead": (None, ()),
     "obj_baseline": (None, PLANNER_OFF),
 }
-"""planner -> (the stage-1 variant it starts from, None for object mode; its ExperimentConfig.replace changes)."""
+"""planner -> (the stage-1 variant it starts from, None for object mode; its ExperimentConfig.replace changes).
+Camera GameAD and the camera baseline start from the same stage-1 model (the paper's RTA), so that the planner
+modules are their only difference; `cam_gamead_norta` is GameAD's planner on the RTA-off perception (RTA's share,
+the planner fixed); the object twins train the same planners on object input."""
 
 
 def stage1_of(planner: str) -> str | None:
@@ -55,9 +59,11 @@ class CameraStudyConfig:
         workers: processes running tasks at once.
         plan_steps: stage-2 steps of the camera planners and training steps of their object twins
             (gamead/study/camera_planning.py); 0 runs no planning at all.
-        family, episodes, episode_seed, ego: the closed loop of every planner: the family, episodes per planner and
-            training seed, the first episode seed (test seeds, as `gamead study`'s), the ego model; 0 episodes
-            drives none.
+        families, episodes, episode_seed, ego: the closed loop of every planner: the families, episodes per planner,
+            family and training seed, the first episode seed (test seeds, as `gamead study`'s), the ego model; 0
+            episodes drives none.
+        rescoring: the planners drive with collision-aware rescoring on (True), off (False) or both, on the same
+            episode seeds.
         episode_keyframes: closed-loop episode length (None: the world's, 40 keyframes = 20 s).
     """
 
@@ -76,11 +82,12 @@ class CameraStudyConfig:
     eval_batch_size: int = 4
     workers: int = 2
     plan_steps: int = 0
-    family: str = "intersection"
+    families: tuple[str, ...] = ("city", "intersection")
     episodes: int = 100
     episode_seed: int = 40_000
     ego: str = "pid"
     episode_keyframes: int | None = None
+    rescoring: tuple[bool, ...] = (True, False)
 
     def __post_init__(self) -> None:
         require_integers(self, "camera_study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
@@ -104,8 +111,12 @@ class CameraStudyConfig:
             from gamead.sim.controller import EGO_MODELS
             from gamead.world.families import FAMILIES
 
-            if self.family not in FAMILIES:
-                raise ValueError(f"--family: expected one of {list(FAMILIES)}, got {self.family!r}")
+            unknown_families = [f for f in self.families if f not in FAMILIES]
+            if not self.families or unknown_families or len(set(self.families)) != len(self.families):
+                raise ValueError(f"--families: expected distinct names among {list(FAMILIES)}, got "
+                                 f"{list(self.families)}")  # fmt: skip
+            if not self.rescoring or len(set(self.rescoring)) != len(self.rescoring):
+                raise ValueError(f"--rescoring: expected on, off or both, got {list(self.rescoring)}")
             if self.ego not in EGO_MODELS:
                 raise ValueError(f"--ego: expected one of {list(EGO_MODELS)}, got {self.ego!r}")
         if self.episode_keyframes is not None and self.episode_keyframes < 1:

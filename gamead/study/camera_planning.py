@@ -1,9 +1,12 @@
-"""Planning in the camera study: stage 2 of camera GameAD and of its camera baseline,
-their object-mode twins trained on the same scenes, open loop on the test scenes, and paired closed loop on one family.
+"""Planning in the camera study: stage 2 of camera GameAD and of its camera baseline on the same perception, GameAD's
+planner on the perception without RTA, their object-mode twins trained on the same scenes, open loop on the test
+scenes, and paired closed loop in each of `families`, rescoring on and off (RESULTS/camera_drive.md and .json).
 
 - `cam_gamead`: stage 2 from the stage-1 model with the paper's RTA at the same training seed, every planner module
   on (the preset's).
-- `cam_baseline`: stage 2 from the RTA-off stage-1 model, SPA, MRSA and RCES off: SparseDrive in camera mode.
+- `cam_baseline`: stage 2 from the same stage-1 model, SPA, MRSA and RCES off: the planner modules are the only
+  difference to `cam_gamead`.
+- `cam_gamead_norta`: GameAD's planner, stage 2 from the RTA-off stage-1 model: RTA's share with the planner fixed.
 - `obj_gamead`, `obj_baseline`: the same planners (the preset's planner and training settings, same steps, batch and
   seed) in object mode, on the same training scenes: the reference of the L2 goal (camera within 1.5x of object).
 
@@ -14,7 +17,7 @@ episode is never redone (episodes are keyed on their run, see gamead.sim.closed_
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,9 +34,17 @@ from gamead.study.camera_base import (
     store_resolution,
 )
 
-PAIRS = (("cam_gamead", "cam_baseline"), ("obj_gamead", "obj_baseline"), ("cam_gamead", "obj_gamead"),
-         ("cam_baseline", "obj_baseline"))  # fmt: skip
-"""The paired closed-loop comparisons (first minus second, same training seed and episode seeds)."""
+PAIRS: tuple[tuple[str, str, str], ...] = (
+    ("camera GameAD − object GameAD", "cam_gamead", "obj_gamead"),
+    ("camera GameAD − camera baseline", "cam_gamead", "cam_baseline"),
+    ("camera RTA − camera no RTA", "cam_gamead", "cam_gamead_norta"),
+    ("object GameAD − object baseline", "obj_gamead", "obj_baseline"),
+    ("camera baseline − object baseline", "cam_baseline", "obj_baseline"),
+)
+"""The paired closed-loop comparisons: (name, first, second), first minus second on the same training seed, family,
+episode seed and rescoring."""
+ALL_FAMILIES = "all"
+"""The `family` of a comparison pooled over the study's families."""
 TWIN = {"cam_gamead": "obj_gamead", "cam_baseline": "obj_baseline"}
 PLAN_METRICS = "plan_metrics.json"
 INIT_JSON = "init.json"
@@ -60,15 +71,20 @@ def planner_config(cfg: CameraStudyConfig, planner: str, seed: int):
     return base.replace(**dict(changes))
 
 
-def closed_loop_run(cfg: CameraStudyConfig, planner: str, seed: int):
-    """The ClosedLoopConfig of a planner's episodes (under OUT/closed_loop/)."""
+def closed_loop_run(cfg: CameraStudyConfig, planner: str, seed: int, family: str, rescore: bool = True):
+    """The ClosedLoopConfig of a planner's episodes in one family (under OUT/closed_loop/)."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.sim.closed_loop import ClosedLoopConfig
 
     overrides = {} if cfg.episode_keyframes is None else {"episode_keyframes": cfg.episode_keyframes}
-    return ClosedLoopConfig(planner=str(camera_run_dir(cfg, planner, seed) / CHECKPOINT), family=cfg.family,
+    return ClosedLoopConfig(planner=str(camera_run_dir(cfg, planner, seed) / CHECKPOINT), family=family,
                             out=str(cfg.root / "closed_loop"), episodes=cfg.episodes, seed=cfg.episode_seed,
-                            ego=cfg.ego, world_overrides=overrides)  # fmt: skip
+                            ego=cfg.ego, world_overrides=overrides, rescore=rescore)  # fmt: skip
+
+
+def drives(cfg: CameraStudyConfig) -> list[tuple[str, bool]]:
+    """The (family, rescoring) settings every planner drives, in order."""
+    return [(f, r) for f in cfg.families for r in cfg.rescoring]
 
 
 # --- tasks (run in worker processes) --------------------------------------------------------------------------------
@@ -143,86 +159,133 @@ def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
 def _drive(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     from gamead.sim.closed_loop import episode_history, pending_seeds, run_closed_loop
 
-    run = closed_loop_run(cfg, task.variant, task.seed)
-    todo = pending_seeds(run, episode_history(run))
-    run_closed_loop(run, progress=False, restart=True)
-    return bool(todo)
+    worked = False
+    for family, rescore in drives(cfg):
+        run = closed_loop_run(cfg, task.variant, task.seed, family, rescore)
+        worked |= bool(pending_seeds(run, episode_history(run)))
+        run_closed_loop(run, progress=False, restart=True)
+    return worked
 
 
 # --- the report -----------------------------------------------------------------------------------------------------
 
 
-def gather_planning(cfg: Any) -> dict[str, Any] | None:
-    """The planning part of the report, from what is on disk (None when the study has no stage 2)."""
-    from gamead.metrics.paired import paired_difference, paired_score
+def gather_planning(cfg: CameraStudyConfig) -> dict[str, Any] | None:
+    """The planning part of the report, from what is on disk (None when the study has no stage 2): open loop per
+    planner, closed loop per planner and rescoring setting (pooled over families and seeds), and the paired
+    comparisons (`comparisons`)."""
     from gamead.sim.closed_loop import finished_episodes
 
     if not cfg.plan_steps:
         return None
-    episodes = {(p, s): finished_episodes(closed_loop_run(cfg, p, s)) if cfg.episodes else {}
-                for p in PLANNERS for s in cfg.seeds}  # fmt: skip
+    episodes = {(p, s, f, r): finished_episodes(closed_loop_run(cfg, p, s, f, r)) if cfg.episodes else {}
+                for p in PLANNERS for s in cfg.seeds for f, r in drives(cfg)}  # fmt: skip
     rows: dict[str, Any] = {}
     for planner in PLANNERS:
         tests = {s: read_json(camera_run_dir(cfg, planner, s) / PLAN_METRICS) for s in cfg.seeds}
         tests = {s: t for s, t in tests.items() if t}
-        drives = [r for s in cfg.seeds for r in episodes[(planner, s)].values()]
-        ok = [r for r in drives if r.get("status") == "ok"]
-        seconds, simulated = sum(r.get("seconds", 0.0) for r in ok), sum(r.get("sim_seconds", 0.0) for r in ok)
         rows[planner] = {
             "seeds": sorted(tests),
             "L2_avg": finite_mean([tests[s]["L2_avg"] for s in sorted(tests)]),
             "col_avg": finite_mean([tests[s]["col_avg"] for s in sorted(tests)]),
             "L2_per_seed": [tests[s]["L2_avg"] for s in sorted(tests)],
-            "episodes": len(drives),
-            **{key: finite_mean([paired_score(r, key) for r in drives]) for key in ("collision", "driving_score",
-                                                                                "route_completion")},
-            **{key: finite_mean([r.get(key) for r in ok]) for key in ("rescore_flags", "mode_flips")},
-            "ms_per_keyframe": 1000.0 * seconds * KEYFRAME_SECONDS / simulated if simulated > 0 else None,
+            "drive": {_setting(r): _drive_row([e for (p, _, _, r2), got in episodes.items() if p == planner
+                                                 and r2 == r for e in got.values()]) for r in cfg.rescoring},
         }  # fmt: skip
     for planner, twin in TWIN.items():
         mine, theirs = rows[planner]["L2_avg"], rows[twin]["L2_avg"]
         rows[planner]["L2_over_object"] = mine / theirs if mine is not None and theirs else None
-    pairs = {f"{a} − {b}": paired_difference({s: (episodes[(b, s)], episodes[(a, s)]) for s in cfg.seeds})
-             for a, b in PAIRS}  # fmt: skip
-    return {"plan_steps": cfg.plan_steps, "family": cfg.family, "episode_seed": cfg.episode_seed,
-            "ego": cfg.ego, "rows": rows, "pairs": pairs}  # fmt: skip
+    return {"plan_steps": cfg.plan_steps, "families": list(cfg.families), "episode_seed": cfg.episode_seed,
+            "episodes": cfg.episodes, "ego": cfg.ego, "seeds": list(cfg.seeds), "rows": rows,
+            "comparisons": comparisons(cfg, episodes)}  # fmt: skip
+
+
+def _setting(rescore: bool) -> str:
+    return "rescore on" if rescore else "rescore off"
+
+
+def _drive_row(records: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """One planner's closed loop in one rescoring setting: episodes, mean scores, its decision traces, wall time."""
+    from gamead.metrics.paired import paired_score
+
+    ok = [r for r in records if r.get("status") == "ok"]
+    seconds, simulated = sum(r.get("seconds", 0.0) for r in ok), sum(r.get("sim_seconds", 0.0) for r in ok)
+    return {"episodes": len(records),
+            **{k: finite_mean([paired_score(r, k) for r in records]) for k in ("collision", "driving_score",
+                                                                                "route_completion")},
+            **{k: finite_mean([r.get(k) for r in ok]) for k in ("rescore_flags", "mode_flips")},
+            "ms_per_keyframe": 1000.0 * seconds * KEYFRAME_SECONDS / simulated if simulated > 0 else None}  # fmt: skip
+
+
+def comparisons(cfg: CameraStudyConfig, episodes: Mapping[tuple, Mapping[int, Any]]) -> list[dict[str, Any]]:
+    """Every PAIRS comparison per rescoring setting, in each family and pooled over them (family ALL_FAMILIES):
+    {"name", "family", "rescore", "pairs", "delta_col", "ci", "delta_ds", "delta_rc", "mcnemar": [b, c, p]} with
+    the paired bootstrap 95 % CI of Δcol (over training seeds and episodes), b = episodes where only the first
+    collides, c = only the second (gamead.metrics.paired)."""
+    from gamead.metrics.paired import paired_difference
+
+    def pooled(planner: str, seed: int, families: Sequence[str], rescore: bool) -> dict[tuple[str, int], Any]:
+        return {(f, e): r for f in families for e, r in episodes[(planner, seed, f, rescore)].items()}
+
+    out = []
+    for name, first, second in PAIRS:
+        for rescore in cfg.rescoring:
+            for family in [*cfg.families, ALL_FAMILIES] if len(cfg.families) > 1 else list(cfg.families):
+                wanted = cfg.families if family == ALL_FAMILIES else (family,)
+                diff = paired_difference({s: (pooled(second, s, wanted, rescore), pooled(first, s, wanted, rescore))
+                                          for s in cfg.seeds})  # fmt: skip
+                col, ds, rc = (diff["scores"][k] for k in ("collision", "driving_score", "route_completion"))
+                mc = diff["mcnemar"]
+                out.append({"name": name, "family": family, "rescore": rescore, "pairs": diff["pairs"],
+                            "delta_col": col["mean"], "ci": [col["ci_low"], col["ci_high"]],
+                            "delta_ds": ds["mean"], "delta_rc": rc["mean"],
+                            "mcnemar": [mc["only_b"], mc["only_a"], mc["p"]]})  # fmt: skip
+    return out
 
 
 def planning_markdown(data: Mapping[str, Any]) -> list[str]:
     """The report's planning sections."""
     lines = [
         f"## Planning: stage 2 ({data['plan_steps']} steps) and its object-mode twins, test scenes, open loop", "",
-        "Stage 2 of camera GameAD starts from the RTA (paper's) stage-1 model, the camera baseline from RTA off; the "
-        "object twins train the same planners on object input, same scenes, steps, batch and seeds. Cumulative L2 "
-        "and collision rate, rescoring on; the goal is camera L2 within 1.5x of its object twin.", "",
+        "Stage 2 of camera GameAD and of the camera baseline start from the same stage-1 model (the paper's RTA); "
+        "cam_gamead_norta is GameAD's planner from the RTA-off model; the object twins train the same planners on "
+        "object input, same scenes, steps, batch and seeds. Cumulative L2 and collision rate, rescoring on; the goal "
+        "is camera L2 within 1.5x of its object twin.", "",
         "| planner | seeds | L2 avg m [per seed] | col avg % | L2 / object twin |", "|---|---|---|---|---|",
     ]  # fmt: skip
     for name, row in data["rows"].items():
         per_seed = ", ".join(cell(v) for v in row["L2_per_seed"])
         lines.append(f"| {name} | {len(row['seeds'])} | {cell(row['L2_avg'])} [{per_seed}] | "
                      f"{cell(row['col_avg'])} | {cell(row.get('L2_over_object'), 2)} |")  # fmt: skip
-    lines += [
-        "", f"## Closed loop from images: {data['family']}, episode seeds from {data['episode_seed']}, "
-        f"{data['ego']} ego, rescoring on", "",
+    return [*lines, "", *drive_markdown(data)]
+
+
+def drive_markdown(data: Mapping[str, Any]) -> list[str]:
+    """The closed-loop sections: per planner and rescoring setting, then the paired comparisons."""
+    lines = [
+        f"## Closed loop from images: {', '.join(data['families'])}, {data['episodes']} episodes per family and "
+        f"training seed from seed {data['episode_seed']}, {data['ego']} ego", "",
+        "Pooled over families and training seeds. A failed episode counts 0 in DS and RC. Rescore flag %: keyframes "
+        "at which rescoring penalised a mode (docs/metrics.md); mode flip %: chosen-mode changes under one command. "
         "Wall time per keyframe: world step, camera rendering (camera models) and the model, one thread, per 0.5 s "
-        "of simulated time. A failed episode counts 0 in DS and RC. Rescore flag %: keyframes at which rescoring "
-        "penalised a mode (docs/metrics.md); mode flip %: chosen-mode changes under one command.", "",
-        "| planner | episodes | col % | DS | RC % | rescore flag % | mode flip % | ms per keyframe |",
-        "|---|---|---|---|---|---|---|---|",
+        "of simulated time.", "",
+        "| planner | rescoring | episodes | col % | DS | RC % | rescore flag % | mode flip % | ms per keyframe |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
     for name, row in data["rows"].items():
-        col = None if row["collision"] is None else 100.0 * row["collision"]
-        lines.append(f"| {name} | {row['episodes']} | {cell(col, 1)} | {cell(row['driving_score'], 1)} | "
-                     f"{cell(row['route_completion'], 1)} | {cell(row.get('rescore_flags'), 1)} | "
-                     f"{cell(row.get('mode_flips'), 1)} | {cell(row['ms_per_keyframe'], 0)} |")  # fmt: skip
-    lines += ["", "Paired (same training seed and episode seeds), bootstrap 95 % CI over training seeds and episodes; "
-              "McNemar b = only the first collides, c = only the second:", "",
-              "| comparison | pairs | Δcol % [95 % CI] | ΔDS [95 % CI] | ΔRC % [95 % CI] | McNemar b / c, p |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
-    for name, pair in data["pairs"].items():
-        cells = [f"{cell(s['mean'], 1, True)} [{cell(s['ci_low'], 1, True)}, {cell(s['ci_high'], 1, True)}]"
-                 for s in pair["scores"].values()]  # fmt: skip
-        mc = pair["mcnemar"]
-        lines.append(f"| {name} | {pair['pairs']} | " + " | ".join(cells) +
-                     f" | {mc['only_b']} / {mc['only_a']}, {mc['p']:.3g} |")  # fmt: skip
+        for setting, d in row["drive"].items():
+            col = None if d["collision"] is None else 100.0 * d["collision"]
+            lines.append(f"| {name} | {setting} | {d['episodes']} | {cell(col, 1)} | {cell(d['driving_score'], 1)} | "
+                         f"{cell(d['route_completion'], 1)} | {cell(d['rescore_flags'], 1)} | "
+                         f"{cell(d['mode_flips'], 1)} | {cell(d['ms_per_keyframe'], 0)} |")  # fmt: skip
+    lines += ["", "Paired (same training seed, family, episode seed and rescoring), bootstrap 95 % CI over training "
+              "seeds and episodes; McNemar b = only the first collides, c = only the second:", "",
+              "| comparison | family | rescoring | pairs | Δcol % [95 % CI] | ΔDS | ΔRC % | McNemar b / c, p |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for c in data["comparisons"]:
+        b, c2, pv = c["mcnemar"]
+        ci = f"[{cell(c['ci'][0], 1, True)}, {cell(c['ci'][1], 1, True)}]"
+        lines.append(f"| {c['name']} | {c['family']} | {_setting(c['rescore'])} | {c['pairs']} | "
+                     f"{cell(c['delta_col'], 1, True)} {ci} | {cell(c['delta_ds'], 1, True)} | "
+                     f"{cell(c['delta_rc'], 1, True)} | {b} / {c2}, {pv:.3g} |")  # fmt: skip
     return [*lines, ""]
