@@ -30,7 +30,7 @@ test-fast: venv
 # Speed benchmarks, each with its in-run baseline and the ratio printed. (bench/device_check.sh is the GPU check,
 # run by hand on a GPU machine; experiments/ holds the investigations, each with its README.)
 BENCHES := metrics_speed render_speed deformable_speed planner_latency model_latency camera_profile export_speed \
-	regulation_speed
+	regulation_speed camera_keyframe
 
 bench: venv
 	@for name in $(BENCHES); do echo "== bench/$$name.py"; $(PY) bench/$$name.py || exit 1; done
