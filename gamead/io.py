@@ -78,10 +78,10 @@ def write_json(obj: Any, path: str | os.PathLike) -> None:
         handle.write("\n")
 
 
-def write_npz(path: str | os.PathLike, compressed: bool = True, **arrays: np.ndarray) -> None:
-    """Write arrays to an .npz atomically."""
+def write_npz(path: str | os.PathLike, /, **arrays: np.ndarray) -> None:
+    """Write arrays to a compressed .npz atomically (any array name, `path` too)."""
     with atomic_open(path, "wb") as handle:
-        (np.savez_compressed if compressed else np.savez)(handle, **arrays)
+        np.savez_compressed(handle, **arrays)
 
 
 def save_torch(obj: Any, path: str | os.PathLike) -> None:

@@ -20,6 +20,7 @@ naming the file; the other clips convert.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import json
 import math
@@ -176,6 +177,7 @@ def agent_class(box: dict) -> int | None:
     """Index into AGENT_CLASSES of an annotated actor, None for actors we do not detect (lights, signs, ego)."""
     kind = box["class"]
     type_id = str(box.get("type_id", ""))
+    name: str | None
     if kind == "walker":
         name = "pedestrian"
     elif kind == "vehicle":
@@ -259,7 +261,7 @@ class TownMap:
         from shapely import affinity
 
         patch_global, patch_local, to_local = _patch(pose, size)
-        lines = []
+        lines: list[np.ndarray] = []
         for i in sorted(self.tree.query(patch_global)):
             clipped = affinity.affine_transform(self.lines[i], to_local).intersection(patch_local)
             lines.extend(resample_polyline(piece, MAP_POINTS) for piece in _pieces(clipped))
@@ -341,9 +343,10 @@ def _velocities(boxes: list[dict[int, _Box]], k: int) -> dict[int, np.ndarray]:
         nxt = boxes[k + 1].get(track) if k + 1 < len(boxes) else None
         if prev is not None and nxt is not None:
             out[track] = (nxt.centre[:2] - prev.centre[:2]) / (2 * KEYFRAME_DT)
-        elif prev is not None or nxt is not None:
-            a, b = (prev, box) if prev is not None else (box, nxt)
-            out[track] = (b.centre[:2] - a.centre[:2]) / KEYFRAME_DT
+        elif prev is not None:
+            out[track] = (box.centre[:2] - prev.centre[:2]) / KEYFRAME_DT
+        elif nxt is not None:
+            out[track] = (nxt.centre[:2] - box.centre[:2]) / KEYFRAME_DT
         else:
             out[track] = np.zeros(2)
     return out
@@ -366,14 +369,15 @@ def _agents(boxes: list[dict[int, _Box]], vel: list[dict[int, np.ndarray]], pose
         cls.append(box.label)
         track.append(tid)
         points.append(box.points)
-        traj, mask = future_track(lambda j, tid=tid: _centre(boxes, k + j + 1, tid), poses[k])
+        traj, mask = future_track(functools.partial(_later_centre, boxes, k, tid), poses[k])
         future.append(traj)
         fmask.append(mask)
     return agent_arrays(rows, velocity, cls, track, points, future, fmask)
 
 
-def _centre(boxes: list[dict[int, _Box]], k: int, tid: int) -> np.ndarray | None:
-    box = boxes[k].get(tid) if k < len(boxes) else None
+def _later_centre(boxes: list[dict[int, _Box]], k: int, tid: int, j: int) -> np.ndarray | None:
+    """Track `tid`'s centre at keyframe k + j + 1 (None where it is not annotated)."""
+    box = boxes[k + j + 1].get(tid) if k + j + 1 < len(boxes) else None
     return None if box is None else box.centre[:2]
 
 
@@ -563,7 +567,7 @@ def convert_bench2drive(
     remove_stale_temporaries(out)
     cameras = config.image_size is not None
     result = ConvertResult()
-    todo = []
+    todo: list[str] = []
     for name in names:
         (result.skipped if _clip_complete(out, found[name], cameras) else todo).append(name)
     maps = load_town_maps(root, [clip_town(c) for c in todo])

@@ -187,7 +187,7 @@ def collate_indexed(items: list[tuple[Frame, bool]]) -> Batch:
 class IndexedDataset(torch.utils.data.Dataset):
     """Wraps a frame dataset so that a sampler item (index, is_first) gives (frame, is_first)."""
 
-    def __init__(self, dataset: torch.utils.data.Dataset) -> None:
+    def __init__(self, dataset: FrameDataset) -> None:
         self.dataset = dataset
 
     def __len__(self) -> int:
@@ -201,7 +201,7 @@ class IndexedDataset(torch.utils.data.Dataset):
 class SkipFirst(torch.utils.data.Sampler):
     """A batch sampler that leaves out the first `skip` batches of another (resume mid-epoch)."""
 
-    def __init__(self, sampler: torch.utils.data.Sampler, skip: int) -> None:
+    def __init__(self, sampler: SequenceSampler, skip: int) -> None:
         self.sampler, self.skip = sampler, skip
 
     def __iter__(self) -> Iterator[list[tuple[int, bool]]]:

@@ -33,10 +33,11 @@ Per keyframe (one `Frame`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -307,10 +308,15 @@ def _agents(nusc: Any, index: _SceneIndex, k: int) -> dict[str, np.ndarray]:
         track.append(nusc.getind("instance", ann["instance_token"]))
         points.append(ann["num_lidar_pts"])
         seen = index.by_instance[ann["instance_token"]]
-        traj, mask = future_track(lambda j, seen=seen: _translation(seen.get(k + j + 1)), pose)
+        traj, mask = future_track(functools.partial(_later_translation, seen, k), pose)
         future.append(traj)
         fmask.append(mask)
     return agent_arrays(boxes, vel, cls, track, points, future, fmask)
+
+
+def _later_translation(seen: Mapping[int, dict], k: int, j: int) -> np.ndarray | None:
+    """The instance's global centre at keyframe k + j + 1 (None where it is not annotated)."""
+    return _translation(seen.get(k + j + 1))
 
 
 def _translation(ann: dict | None) -> np.ndarray | None:

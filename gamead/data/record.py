@@ -287,7 +287,7 @@ def record_dataset(
     check_overrides(overrides)
     for name in families_of(family):  # every override checked before anything is written (WorldConfig validates)
         family_config(name, **overrides)
-    resolution = tuple(resolution)
+    resolution = (int(resolution[0]), int(resolution[1]))
     first = SceneJob(families_of(family)[0], 0, seed, str(out), cameras, resolution, tuple(overrides.items()), depth)
     jobs = [dataclasses.replace(first, family=f, index=i) for f in families_of(family) for i in range(num_scenes)]
     check_store(out, seed, cameras, resolution, overrides, depth)

@@ -103,10 +103,10 @@ def _validate_frames(scene_id: str, frames: Sequence[Frame]) -> None:
     has_cameras = {f.cameras is not None for f in frames}
     if len(has_cameras) > 1:
         raise StoreError(f"scene {scene_id}: cameras: expected on every frame or on none, got a mix")
-    if frames[0].cameras is not None:
-        first = frames[0].cameras
-        for i, frame in enumerate(frames):
-            cams = frame.cameras
+    cameras = [f.cameras for f in frames if f.cameras is not None]  # all or none (checked above)
+    if cameras:
+        first = cameras[0]
+        for i, cams in enumerate(cameras):
             if cams.images.shape != first.images.shape or tuple(cams.names) != tuple(first.names):
                 raise StoreError(
                     f"scene {scene_id}, frame {i}: cameras: expected the scene's rig {tuple(first.names)} at"
@@ -146,7 +146,7 @@ def _encode_image(image: np.ndarray, fmt: str, jpeg_quality: int) -> bytes:
     return buf.tobytes()
 
 
-def _write_synced(path: Path, data: bytes | None = None, **arrays: np.ndarray) -> None:
+def _write_synced(path: Path, data: bytes | None = None, /, **arrays: np.ndarray) -> None:
     """Write `data`, or `arrays` as a compressed .npz, to a new file and fsync it before returning."""
     with open(path, "xb") as handle:
         if data is not None:
@@ -160,14 +160,15 @@ def _write_synced(path: Path, data: bytes | None = None, **arrays: np.ndarray) -
 def _write_cameras(scene_dir: Path, frames: Sequence[Frame], fmt: str, jpeg_quality: int) -> None:
     """Write every camera image (and depth map) of the frames, each file fsynced, then their directories."""
     (scene_dir / IMAGE_DIR).mkdir()
-    with_depth = frames[0].cameras.depth is not None
+    cameras = [frame.cameras for frame in frames if frame.cameras is not None]  # every frame's (checked)
+    with_depth = cameras[0].depth is not None
     if with_depth:
         (scene_dir / DEPTH_DIR).mkdir()
-    for t, frame in enumerate(frames):
-        for v, image in enumerate(frame.cameras.images):
+    for t, cams in enumerate(cameras):
+        for v, image in enumerate(cams.images):
             _write_synced(scene_dir / IMAGE_DIR / f"{t:06d}_{v}.{fmt}", _encode_image(image, fmt, jpeg_quality))
-        if with_depth:
-            _write_synced(scene_dir / DEPTH_DIR / f"{t:06d}.npz", depth=frame.cameras.depth)
+        if cams.depth is not None:
+            _write_synced(scene_dir / DEPTH_DIR / f"{t:06d}.npz", depth=cams.depth)
     _fsync_dir(scene_dir / IMAGE_DIR)
     if with_depth:
         _fsync_dir(scene_dir / DEPTH_DIR)
