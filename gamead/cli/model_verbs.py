@@ -4,6 +4,7 @@ export."""
 from __future__ import annotations
 
 import argparse
+from typing import cast
 
 from gamead.cli.verb import OUT_DIR, Verb, check_nuscenes_root, config_from_args, read_scene_list
 
@@ -150,7 +151,7 @@ def _eval_planning(args: argparse.Namespace) -> int:
     params = config_from_args(planning.PlanningMetricParams, args)
     result = planning.evaluate_planning(planning.load_results(args.results), convention=args.convention, params=params)
     print(planning.format_table(result))
-    for warning in result["warnings"]:
+    for warning in cast(list, result["warnings"]):
         print(f"gamead eval-planning: warning: {warning}", file=sys.stderr)
     if args.json_out:
         planning.write_json(result, args.json_out)

@@ -32,7 +32,7 @@ import zipfile
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -466,7 +466,7 @@ def _warnings(source: str, evaluated: int, total: int, convention: str) -> list[
     return [f"{source}: no sample evaluated (0 of {total} have {need}); every column is n/a"]
 
 
-def format_table(result: Mapping[str, float | int | str | None]) -> str:
+def format_table(result: Mapping[str, Any]) -> str:
     """A plain-text table of a result dict from evaluate_planning."""
     header = f"{'metric':<22}" + "".join(f"{c:>9}" for c in (*COLUMNS, "avg"))
     units = {"L2": "L2 (m)", "col": "collision (%)", "PRE": "PRE (%)", "TPC": "TPC legacy (m)"}
