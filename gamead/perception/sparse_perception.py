@@ -7,7 +7,7 @@ planner also gets from the object encoder in object mode:
 
 - agent tokens = Linear(detection instance feature + anchor embedding) of the (top-k most confident) detection
   queries, with their decoded centre, yaw, velocity, size (detached: geometry seeds the planner, gradients reach the
-  detection features only), argmax class, track id and confidence = max class probability x centerness;
+  detection features only), argmax class, track id and confidence = max class probability (SparseDrive's);
 - map tokens = Linear(map instance feature + anchor embedding), centred at each polyline's mean point;
 - the ego feature = Linear(mean over the front camera's stride-32 FPN map), SparseDrive's ego
   feature, added to the planner's ego token.
@@ -42,7 +42,7 @@ from gamead.perception.backbone import ImageEncoder, load_backbone_weights
 from gamead.perception.deformable import FeatureTable
 from gamead.perception.denoising import DenoisingQueries, make_denoising_queries
 from gamead.perception.dense_heads import Aux2DHead, DenseDepthHead, lift_peaks
-from gamead.perception.detection import DetectionHead, QualityIndex, random_box_anchors
+from gamead.perception.detection import DetectionHead, random_box_anchors
 from gamead.perception.detection_loss import DetectionTargets
 from gamead.perception.instance_bank import AnchorIndex, anchor_size, anchor_yaw, boxes_to_anchor
 from gamead.perception.online_map import MapHead, random_polyline_anchors
@@ -212,8 +212,9 @@ class SparsePerception(nn.Module):
     def _tokens(self, det: HeadOutput, mp: HeadOutput, ego: torch.Tensor) -> tuple[ObjectTokens, torch.Tensor]:
         """ObjectTokens of the last layer's instances (module docstring) and the query index (B, N) of each agent."""
         last = det.last
-        confidence = last.cls_logits.sigmoid().amax(-1) * last.quality[..., QualityIndex.CENTERNESS].sigmoid()
-        confidence = confidence.detach()  # (B, Q)
+        # SparseDrive's planner reads the max class probability alone (its decoder, not the planner, multiplies by
+        # the centerness): the agents kept, the instance queue and collision-aware rescoring all use it
+        confidence = last.cls_logits.sigmoid().amax(-1).detach()  # (B, Q)
         b, q = confidence.shape
         k = self.cfg.planner_agents or q
         query = top_k_indices(confidence, k, dim=1) if k < q else torch.arange(q, device=confidence.device).expand(b, q)

@@ -120,7 +120,7 @@ def test_tokens_follow_the_detection_head() -> None:
         out, _ = model(batch)
     p, tokens = out.perception, out.tokens
     last = p.detection.last
-    conf = last.cls_logits.sigmoid().amax(-1) * last.quality[..., 0].sigmoid()  # (B, Q)
+    conf = last.cls_logits.sigmoid().amax(-1)  # (B, Q): the max class probability, SparseDrive's (no centerness)
     assert tokens.agent_feat.shape == (2, 5, cfg.planner.embed_dim)
     assert torch.equal(p.agent_query, conf.topk(5, dim=1).indices)
     q = p.agent_query[0, 0]
