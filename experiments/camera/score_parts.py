@@ -1,0 +1,115 @@
+"""Experiment: what a found car's score is made of, the class probability and the centerness, per 10 m band.
+
+A camera detection's box score (perception.detection.decode_detections, Sparse4D's decoder) is sigmoid(class logit) x
+sigmoid(centerness logit), and the centerness is trained towards exp(-centre error in m), so a box found 0.6 m off
+scores at most about half its class probability. SparseDrive's planner reads the class probability alone. For each
+visible GT car within 30 m of a checkpoint's test frames (the memory carried, as `gamead eval` runs them), the query
+of the car class nearest to it within 4 m among the frame's 50 best boxes is "found"; per band the script reports the
+found share and the medians of the found queries' class probability, centerness, their product and centre error.
+
+    OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.score_parts --ckpt RUN/checkpoint.pt --data STORE \
+        --scenes city-000042 intersection-000042 ... [--out results/camera_score_parts]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from gamead.checkpoint import model_from_checkpoint
+from gamead.evaluate import run_model
+from gamead.io import checkout_commit, write_results
+from gamead.perception.detection import QualityIndex
+from gamead.types import AGENT_CLASSES, BoxIndex
+
+BANDS = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0))
+CAR = AGENT_CLASSES.index("car")
+TOP = 50
+RADIUS = 4.0
+
+
+class Parts:
+    """Per band: the found cars' (class probability, centerness, product, centre error), and the GT count."""
+
+    def __init__(self) -> None:
+        self.found: dict[int, list[tuple[float, float, float, float]]] = {b: [] for b in range(len(BANDS))}
+        self.gt = dict.fromkeys(range(len(BANDS)), 0)
+
+    def add(self, batch: Any, out: Any, keep: list[int]) -> None:
+        last = out.perception.detection.last
+        cls = last.cls_logits.sigmoid()  # (B, Q, K)
+        centre = last.quality[..., QualityIndex.CENTERNESS].sigmoid()  # (B, Q)
+        for i in keep:
+            prob, label = cls[i].max(-1)  # (Q,)
+            product = prob * centre[i]
+            best = torch.topk(product, min(TOP, len(product))).indices
+            cars = best[label[best] == CAR]
+            xy = last.anchor[i, cars, :2].numpy()  # (n, 2)
+            seen = batch.agent_mask[i] & (batch.agent_num_points[i] >= 1) & (batch.agent_class[i] == CAR)
+            for g in torch.nonzero(seen).flatten().tolist():
+                gt_xy = batch.agent_boxes[i, g, [BoxIndex.X, BoxIndex.Y]].numpy()
+                band = next((b for b, (lo, hi) in enumerate(BANDS) if lo <= np.linalg.norm(gt_xy) < hi), None)
+                if band is None:
+                    continue
+                self.gt[band] += 1
+                dist = np.linalg.norm(xy - gt_xy, axis=-1) if len(xy) else np.zeros(0)
+                if len(dist) and dist.min() < RADIUS:
+                    q = int(cars[int(np.argmin(dist))])
+                    self.found[band].append((float(cls[i, q, CAR]), float(centre[i, q]), float(product[q]),
+                                             float(dist.min())))  # fmt: skip
+
+    def table(self) -> list[dict[str, Any]]:
+        rows = []
+        for b, (lo, hi) in enumerate(BANDS):
+            found = np.asarray(self.found[b]).reshape(-1, 4)
+            med = np.median(found, 0) if len(found) else np.full(4, np.nan)
+            share = lambda col: float((found[:, col] >= 0.5).mean()) if len(found) else None  # noqa: E731
+            rows.append({"band": [lo, hi], "gt": self.gt[b], "found": len(found) / self.gt[b] if self.gt[b] else None,
+                         "class_prob": float(med[0]), "centerness": float(med[1]), "score": float(med[2]),
+                         "centre_error_m": float(med[3]), "class_prob_at_least_half": share(0),
+                         "score_at_least_half": share(2)})  # fmt: skip
+        return rows
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.0f} %"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ckpt", required=True)
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--scenes", nargs="+", required=True)
+    parser.add_argument("--out", default=None, help="write OUT.json and OUT.md")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    model, _, state = model_from_checkpoint(args.ckpt)
+    parts = Parts()
+    start = time.perf_counter()
+    with torch.no_grad():
+        run_model(model, args.data, args.scenes, 4, "cpu", False, parts.add)
+    rows = parts.table()
+    lines = [f"# What a found car's score is made of: {args.ckpt} (step {state['step']})", "",
+             f"Commit `{checkout_commit(__file__)}`, {len(args.scenes)} scenes ({' '.join(args.scenes)}), "
+             f"{time.perf_counter() - start:.0f} s. Found: the nearest car-class query within {RADIUS:g} m among the "
+             f"frame's {TOP} best boxes; medians over the found.", "",
+             "| band m | GT cars | found | class probability | centerness | box score (product) | centre error m | "
+             "class p >= 0.5 | score >= 0.5 |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        found = "-" if r["found"] is None else f"{100 * r['found']:.0f} %"
+        lines.append(f"| {r['band'][0]:.0f}-{r['band'][1]:.0f} | {r['gt']} | {found} | {r['class_prob']:.3f} | "
+                     f"{r['centerness']:.3f} | {r['score']:.3f} | {r['centre_error_m']:.2f} | "
+                     f"{_pct(r['class_prob_at_least_half'])} | {_pct(r['score_at_least_half'])} |")  # fmt: skip
+    result = {"checkpoint": args.ckpt, "step": int(state["step"]), "scenes": args.scenes, "rows": rows}
+    if args.out:
+        write_results(args.out, result, lines)
+    else:
+        print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
