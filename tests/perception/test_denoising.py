@@ -19,6 +19,7 @@ from gamead.perception.instance_bank import ANCHOR_DIM, AnchorIndex
 from gamead.perception.sparse_decoder import FrameContext, SparseDecoder, joint_attention_mask
 from gamead.perception.topology_anchoring import run_anchored_heads
 from gamead.testing.fakes import random_frame
+from gamead.testing.fit import loss_history
 from gamead.types import Batch, collate
 
 SMALL = {
@@ -215,16 +216,7 @@ def test_denoising_terms_fall_in_a_short_fit() -> None:
     torch.manual_seed(0)
     cfg = _cfg(DenoiseConfig(groups=3))
     model = build_model(cfg).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=5e-4)
-    batch = _batch(3)
-    history = []
-    for _ in range(25):
-        out, _ = model(batch)
-        terms = compute_losses(out, batch, cfg)
-        opt.zero_grad()
-        terms.total.backward()
-        opt.step()
-        history.append({k: v for k, v in terms.scalars().items() if k in ("det_dn_cls", "det_dn_box")})
+    history = loss_history(model, _batch(3), cfg, ("det_dn_cls", "det_dn_box"))
     assert set(history[0]) == {"det_dn_cls", "det_dn_box"}
     for key in history[0]:
         first, last = np.mean([h[key] for h in history[:3]]), np.mean([h[key] for h in history[-3:]])

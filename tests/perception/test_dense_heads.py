@@ -24,6 +24,7 @@ from gamead.perception.dense_heads import (
 )
 from gamead.perception.instance_bank import boxes_to_anchor
 from gamead.testing.fakes import random_cameras, random_frame
+from gamead.testing.fit import loss_history
 from gamead.types import collate
 
 SMALL = {
@@ -189,18 +190,10 @@ def test_dense_terms_fall_in_a_short_fit() -> None:
         camera__detection__loss__match_code_weights=REFERENCE_MATCH_WEIGHTS,
     )  # fmt: skip
     model = build_model(cfg).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=5e-4)
     batch = _batch(3, True)
     rows = torch.arange(IMAGE[0], dtype=torch.float32)
     batch.depth = (4.0 + 40.0 * rows / IMAGE[0]).view(1, 1, -1, 1).expand_as(batch.depth).contiguous()  # learnable
-    history = []
-    for _ in range(25):
-        out, _ = model(batch)
-        terms = compute_losses(out, batch, cfg)
-        opt.zero_grad()
-        terms.total.backward()
-        opt.step()
-        history.append({k: v for k, v in terms.scalars().items() if k in ("depth", "aux_heatmap", "aux_depth")})
+    history = loss_history(model, batch, cfg, ("depth", "aux_heatmap", "aux_depth"))
     assert set(history[0]) == {"depth", "aux_heatmap", "aux_depth"}
     for key in history[0]:
         first, last = history[0][key], np.mean([h[key] for h in history[-3:]])
