@@ -42,7 +42,7 @@ def checkpoint_state(
     cfg: ExperimentConfig,
 ) -> dict[str, Any]:
     """Everything a resume needs, as weights_only-loadable plain containers."""
-    rng = {"torch": torch.get_rng_state()}
+    rng: dict[str, Any] = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         rng["cuda"] = torch.cuda.get_rng_state_all()
     return {

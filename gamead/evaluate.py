@@ -13,7 +13,7 @@ import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -22,6 +22,9 @@ from gamead.device import autocast
 from gamead.model import GameAD, place_model
 from gamead.outputs import Outputs
 from gamead.types import Batch
+
+if TYPE_CHECKING:
+    from gamead.metrics.planning import Convention
 
 RESULTS_NPZ = "planning.npz"
 METRICS_JSON = "metrics.json"
@@ -122,7 +125,8 @@ def heldout_loss(
         raise ValueError(f"{data}: the held-out scenes hold no frames: {list(scenes)[:5]}")
     sampler = SequenceSampler(dataset, min(batch_size, len(dataset.scenes)), shuffle=False)
     model = model.eval()
-    memory, sums, count = None, {}, 0
+    memory, count = None, 0
+    sums: dict[str, float] = {}
     for items in sampler:
         batch = collate_indexed([(dataset[i], first) for i, first in items])
         out, memory = model(batch, memory)
@@ -137,7 +141,7 @@ def evaluate(
     data: str | os.PathLike,
     out: str | os.PathLike,
     scenes: Sequence[str] | None = None,
-    convention: str = "cumulative",
+    convention: Convention = "cumulative",
     batch_size: int = 8,
     progress: bool = True,
     nuscenes: tuple[str, str, str] | None = None,
@@ -171,7 +175,7 @@ def evaluate(
     out = Path(out)
     write_npz(out / RESULTS_NPZ, **rows)
     inputs = planning.load_results(out / RESULTS_NPZ)
-    result = planning.evaluate_planning(inputs, convention=convention)
+    result: dict[str, Any] = planning.evaluate_planning(inputs, convention=convention)
     result.update({"checkpoint": str(ckpt), "step": state.get("step"), "config": cfg.name, "data": str(data),
                    "rescore": rescore, "risk_select": model.planner.cfg.risk_select})  # fmt: skip
     if samples.map:
@@ -282,7 +286,7 @@ class CameraSamples:
         for i in keep:
             agents, lines = batch.agent_mask[i], batch.map_mask[i]
             seen = agents & (batch.agent_num_points[i] >= self.min_points)
-            if out.planner is not None:
+            if out.planner is not None and tokens is not None:
                 self.motion.append(MotionSample(
                     cpu(tokens.agent_pos[i]), tokens.agent_class[i].cpu().numpy(), cpu(tokens.agent_confidence[i]),
                     cpu(out.planner.final.motion[i]), cpu(batch.agent_boxes[i, seen, :2]),
@@ -314,7 +318,7 @@ class CameraSamples:
         from gamead.metrics.motion import evaluate_motion
         from gamead.metrics.online_map import evaluate_map
 
-        out = {"motion": evaluate_motion(self.motion)} if self.motion else {}
+        out: dict[str, Any] = {"motion": evaluate_motion(self.motion)} if self.motion else {}
         out["map"] = evaluate_map(self.map)
         frames = list(zip(self.detections, self.gt, self.gt_points))
         out["detection_ap"] = evaluate_detection_ap(frames, self.max_range, min_points=self.min_points)

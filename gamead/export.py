@@ -126,7 +126,8 @@ class _FlatModel(nn.Module):
 
     def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
         n = len(self.fields)
-        batch = dataclasses.replace(self.template, **dict(zip(self.fields, tensors[:n], strict=True)))
+        fields: dict[str, Any] = dict(zip(self.fields, tensors[:n], strict=True))
+        batch = dataclasses.replace(self.template, **fields)
         outputs, memory = self.model(batch, unflatten(self.memory_schema, tensors[n:]))
         return tuple(tensor for _, tensor in flat_results(outputs, memory)[1])
 
@@ -250,7 +251,8 @@ def _trace(wrapper: nn.Module, inputs: list[tuple[str, torch.Tensor]], output_na
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer notes
             torch.onnx.export(
-                wrapper, tuple(t for _, t in inputs), buffer, input_names=[n for n, _ in inputs],
+                wrapper, tuple(t for _, t in inputs), buffer,  # type: ignore[arg-type]  # file objects work too
+                input_names=[n for n, _ in inputs],
                 output_names=output_names, opset_version=OPSET, dynamo=False, do_constant_folding=True,
                 dynamic_axes=axes,
             )  # fmt: skip
@@ -337,11 +339,14 @@ def largest_difference(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def _compared(expected: Outputs, got: Outputs) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     pairs = {}
-    if expected.planner is not None:
+    if (expected.planner is None) != (got.planner is None) or (expected.perception is None) != (got.perception is None):
+        raise ValueError("export check: the exported graph does not return the parts PyTorch's model returns")
+    if expected.planner is not None and got.planner is not None:
         pairs["plan"] = (expected.planner.plan, got.planner.plan)
         pairs["scores"] = (expected.planner.command_scores, got.planner.command_scores)
-    if expected.perception is not None:  # sorted: the decoder orders its queries by confidence after the first layer,
-        # so queries whose confidences are within float rounding may trade places (the same detections, permuted)
+    if expected.perception is not None and got.perception is not None:
+        # sorted: the decoder orders its queries by confidence after the first layer, so queries whose confidences
+        # are within float rounding may trade places (the same detections, permuted)
         sort = lambda x: x.sort(-1, descending=True).values  # noqa: E731
         pairs["detection_confidence"] = (
             sort(expected.perception.detection.confidence),

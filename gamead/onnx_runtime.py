@@ -139,7 +139,8 @@ def pad_batch(batch: Batch, agents: int, map_elements: int) -> Batch:
     """`batch` with its agent axis padded to at least `agents` and its map axis to at least `map_elements` (masked
     entries, track id -1). The model's outputs do not change (tests/test_export.py checks it)."""
     n, k = batch.agent_boxes.shape[1], batch.map_polylines.shape[1]
-    changes = {name: _pad_axis1(getattr(batch, name), max(n, agents), _PAD_VALUE.get(name, 0)) for name in AGENT_FIELDS}
+    changes: dict[str, Any] = {name: _pad_axis1(getattr(batch, name), max(n, agents), _PAD_VALUE.get(name, 0))
+                               for name in AGENT_FIELDS}  # fmt: skip
     changes.update({name: _pad_axis1(getattr(batch, name), max(k, map_elements), 0) for name in MAP_FIELDS})
     return dataclasses.replace(batch, **changes)
 

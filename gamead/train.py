@@ -202,7 +202,7 @@ def train(
     history = _read_history(out, step) if state is not None else []
     losses = _run_steps(net, model, optimizer, scheduler, cfg, dataset, sampler, dist, out,
                         (step, epoch, position, memory), history, progress, stop_after, trained_on)  # fmt: skip
-    return TrainResult(losses=losses, step=losses[-1]["step"] if losses else step, checkpoint=ckpt_path)
+    return TrainResult(losses=losses, step=int(losses[-1]["step"]) if losses else step, checkpoint=ckpt_path)
 
 
 def _camera_store(cfg: ExperimentConfig, dataset: Any, data: str | os.PathLike, fresh: bool,
@@ -455,7 +455,7 @@ def _run_steps(
     dist: Dist,
     out: Path,
     start: tuple[int, int, int, Memory],
-    history: list[dict[str, float]],
+    history: list[dict[str, Any]],
     progress: bool,
     stop_after: int | None = None,
     trained_on: dict[str, Any] | None = None,
@@ -469,7 +469,7 @@ def _run_steps(
     writer = _writer(out) if dist.is_main else None
     bar = tqdm(total=tc.steps, initial=step, disable=not (progress and dist.is_main), desc="train", unit="step")
     batches = stream_batches(dataset, sampler, epoch, position, tc.num_workers)
-    ran: list[dict[str, float]] = []
+    ran: list[dict[str, Any]] = []
     model.train()
     end = tc.steps if stop_after is None else min(tc.steps, step + stop_after)
     while step < end:
