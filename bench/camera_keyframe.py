@@ -27,7 +27,6 @@ from collections import defaultdict
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
 from highway_env.road.regulation import RegulatedRoad
 
@@ -128,7 +127,8 @@ def main() -> None:
           f"speed-up {total_before / total_today:.2f}x")  # fmt: skip
     one, many = batched_ms(model, frames, args.batch)
     print(f"model forward per frame: batch 1 {one:.1f} ms, batch {args.batch} {many:.1f} ms ({one / many:.2f}x)")
-    np.testing.assert_equal(same, True)
+    if not same:
+        raise SystemExit("camera_keyframe: the two loops' episodes differ")
 
 
 if __name__ == "__main__":

@@ -67,11 +67,11 @@ class Parts:
         for b, (lo, hi) in enumerate(BANDS):
             found = np.asarray(self.found[b]).reshape(-1, 4)
             med = np.median(found, 0) if len(found) else np.full(4, np.nan)
-            share = [float((found[:, col] >= 0.5).mean()) if len(found) else None for col in range(4)]
+            prob_half, score_half = (float((found[:, col] >= 0.5).mean()) if len(found) else None for col in (0, 2))
             rows.append({"band": [lo, hi], "gt": self.gt[b], "found": len(found) / self.gt[b] if self.gt[b] else None,
                          "class_prob": float(med[0]), "centerness": float(med[1]), "score": float(med[2]),
-                         "centre_error_m": float(med[3]), "class_prob_at_least_half": share[0],
-                         "score_at_least_half": share[2]})  # fmt: skip
+                         "centre_error_m": float(med[3]), "class_prob_at_least_half": prob_half,
+                         "score_at_least_half": score_half})  # fmt: skip
         return rows
 
 

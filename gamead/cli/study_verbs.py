@@ -56,11 +56,10 @@ def _study(args: argparse.Namespace) -> int:
     stop = stop_after_seconds(args.stop_after)
     cfg = config_from_args(study.StudyConfig, args, variants=tuple(dict.fromkeys(args.variants)))
     command = command_line("study")
-    splits = study.split_scenes(cfg.data, cfg.train_per_family, cfg.val_per_family)
+    splits = study.check_split(cfg)  # the split, refused where the --out was made with another one
     families = list(cfg.families or study.store_families(splits["train"]))
     if args.report_only:
         study.check_study_models(cfg)
-        study.check_split(cfg)
         study.write_report(cfg, families, command)
     else:
         raise_failed("study", study.run_study(cfg, command, stop_after=stop))
