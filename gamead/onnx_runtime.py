@@ -364,9 +364,11 @@ def load_model(path: str | os.PathLike) -> tuple[Any, ExperimentConfig, dict[str
     return model_from_checkpoint(path)
 
 
-def set_postprocessing(model: Any, rescore: bool, risk_select: float | None, where: str) -> None:
-    """Set a loaded model's collision-aware rescoring and (None: keep its own) risk-aware choice weight. A GameAD
-    takes any; an exported file has them in its graph and refuses others, naming the export flags."""
+def set_postprocessing(model: Any, rescore: bool, risk_select: float | None, where: str,
+                       rescore_confidence: float | None = None) -> None:  # fmt: skip
+    """Set a loaded model's collision-aware rescoring, (None: keep its own) risk-aware choice weight and (None: keep
+    its own) rescoring confidence threshold. A GameAD takes any; an exported file has them in its graph and refuses
+    others, naming the export flags."""
     if model.planner is None:
         return
     if isinstance(model, OnnxModel):
@@ -378,7 +380,12 @@ def set_postprocessing(model: Any, rescore: bool, risk_select: float | None, whe
         if risk_select is not None and float(risk_select) != cfg.risk_select:
             raise ValueError(f"{where}: the file was exported with risk_select {cfg.risk_select}; export it again "
                              f"with --risk-select {risk_select}")  # fmt: skip
+        if rescore_confidence is not None and float(rescore_confidence) != cfg.rescore_confidence:
+            raise ValueError(f"{where}: the file was exported with rescore_confidence {cfg.rescore_confidence}; "
+                             f"drive the checkpoint to rescore at {rescore_confidence}")  # fmt: skip
         return
     model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore=rescore)
     if risk_select is not None:
         model.planner.cfg = dataclasses.replace(model.planner.cfg, risk_select=risk_select)
+    if rescore_confidence is not None:
+        model.planner.cfg = dataclasses.replace(model.planner.cfg, rescore_confidence=float(rescore_confidence))

@@ -10,6 +10,7 @@ import pytest
 
 from gamead.cli import main
 from gamead.data.record import record_dataset
+from gamead.study.camera_base import RESCORING
 from gamead.study.camera_planning import PAIRS, PLANNERS
 
 
@@ -24,7 +25,7 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
     argv = ["camera-study", "--data", str(data), "--out", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
             "--chunk", "1", "--train-per-family", "1", "--val-per-family", "1", "--variants", "rta_off", "rta",
             "--seeds", "0", "--workers", "2", "--steps", "2", "--plan-steps", "1", "--families", "intersection",
-            "--episodes", "1", "--episode-keyframes", "3"]  # fmt: skip
+            "--episodes", "1", "--episode-keyframes", "3", "--rescoring", "on", "off", "val"]  # fmt: skip
     assert main(argv) == 0
     report = json.loads((tmp_path / "res" / "camera_study.json").read_text())
     assert report["split"] == {"train": 1, "val": 1, "test": 1}
@@ -43,7 +44,7 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
     assert tasks.index("plan_train cam_gamead_norta-seed0") > tasks.index("train rta_off-seed0")
     planning = report["planning"]
     for name, row in planning["rows"].items():
-        assert row["L2_avg"] > 0 and set(row["drive"]) == {"rescore on", "rescore off"}, name
+        assert row["L2_avg"] > 0 and set(row["drive"]) == set(RESCORING.values()), name
         for setting, drive in row["drive"].items():
             assert drive["episodes"] == 1 and drive["ms_per_keyframe"] > 0, (name, setting)
             assert 0.0 <= drive["rescore_flags"] <= 100.0, name  # every planner here is a checkpoint: it traces
@@ -52,7 +53,17 @@ def test_tiny_camera_study_runs_both_stages_reports_and_resumes(tmp_path, monkey
     assert rows["cam_gamead"]["L2_over_object"] == pytest.approx(rows["cam_gamead"]["L2_avg"] /
                                                                  rows["obj_gamead"]["L2_avg"])  # fmt: skip
     drive = json.loads((tmp_path / "res" / "camera_drive.json").read_text())
-    assert {(c["name"], c["rescore"]) for c in drive} == {(n, r) for n, _, _ in PAIRS for r in (True, False)}
+    assert {(c["name"], c["rescore"]) for c in drive} == {(n, r) for n, _, _ in PAIRS for r in RESCORING}
+    # every planner was calibrated on the validation scene, and its "val" episodes drive at that threshold
+    calibration = {(r["planner"], r["seed"]): r for r in planning["calibration"]}
+    assert set(calibration) == {(p, 0) for p in PLANNERS}
+    for (planner, _), r in calibration.items():
+        assert r["own_threshold"] == 0.5 and r["targets"] > 0, planner
+        if r["threshold"] is not None:
+            assert 0.0 <= r["threshold"] <= 1.0 and 0.0 < r["f1"] <= 1.0, planner
+            pattern = f"episodes_{planner}-seed0_conf*_intersection*.jsonl"
+            files = list((tmp_path / "runs" / "closed_loop").glob(pattern))
+            assert len(files) == 1, (planner, files)
     assert all(c["pairs"] == 1 and c["family"] == "intersection" and len(c["mcnemar"]) == 3 for c in drive)
     assert {"delta_col", "ci", "delta_ds", "delta_rc"} <= set(drive[0])
     text = (tmp_path / "res" / "camera_study.md").read_text()

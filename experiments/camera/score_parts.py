@@ -7,6 +7,11 @@ visible GT car within 30 m of a checkpoint's test frames (the memory carried, as
 of the car class nearest to it within 4 m among the frame's 50 best boxes is "found"; per band the script reports the
 found share and the medians of the found queries' class probability, centerness, their product and centre error.
 
+Duplicates: one-to-one matching trains one query per car positive and its neighbours negative, so k queries a
+classifier cannot tell apart would each settle near 1/k. Per found car the script also counts the car-class queries
+(all of them, not only the 50 best) whose centre lies within DUP_RADIUS of the GT with class probability >= DUP_FLOOR,
+and sums their class probabilities.
+
     OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.score_parts --ckpt RUN/checkpoint.pt --data STORE \
         --scenes city-000042 intersection-000042 ... [--out results/camera_score_parts]
 """
@@ -30,13 +35,16 @@ BANDS = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0))
 CAR = AGENT_CLASSES.index("car")
 TOP = 50
 RADIUS = 4.0
+DUP_RADIUS = 2.0
+DUP_FLOOR = 0.05
 
 
 class Parts:
-    """Per band: the found cars' (class probability, centerness, product, centre error), and the GT count."""
+    """Per band: the found cars' (class probability, centerness, product, centre error, duplicates, their summed class
+    probability), and the GT count."""
 
     def __init__(self) -> None:
-        self.found: dict[int, list[tuple[float, float, float, float]]] = {b: [] for b in range(len(BANDS))}
+        self.found: dict[int, list[tuple[float, ...]]] = {b: [] for b in range(len(BANDS))}
         self.gt = dict.fromkeys(range(len(BANDS)), 0)
 
     def add(self, batch: Any, out: Any, keep: list[int]) -> None:
@@ -49,6 +57,8 @@ class Parts:
             best = torch.topk(product, min(TOP, len(product))).indices
             cars = best[label[best] == CAR]
             xy = last.anchor[i, cars, :2].numpy()  # (n, 2)
+            every = torch.nonzero((label == CAR) & (prob >= DUP_FLOOR)).flatten()
+            every_xy, every_p = last.anchor[i, every, :2].numpy(), prob[every].numpy()
             seen = batch.agent_mask[i] & (batch.agent_num_points[i] >= 1) & (batch.agent_class[i] == CAR)
             for g in torch.nonzero(seen).flatten().tolist():
                 gt_xy = batch.agent_boxes[i, g, [BoxIndex.X, BoxIndex.Y]].numpy()
@@ -59,18 +69,28 @@ class Parts:
                 dist = np.linalg.norm(xy - gt_xy, axis=-1) if len(xy) else np.zeros(0)
                 if len(dist) and dist.min() < RADIUS:
                     q = int(cars[int(np.argmin(dist))])
-                    self.found[band].append((float(cls[i, q, CAR]), float(centre[i, q]), float(product[q]),
-                                             float(dist.min())))  # fmt: skip
+                    near = np.linalg.norm(every_xy - gt_xy, axis=-1) < DUP_RADIUS
+                    self.found[band].append(
+                        (
+                            float(cls[i, q, CAR]),
+                            float(centre[i, q]),
+                            float(product[q]),
+                            float(dist.min()),
+                            float(near.sum()),
+                            float(every_p[near].sum()),
+                        )
+                    )
 
     def table(self) -> list[dict[str, Any]]:
         rows = []
         for b, (lo, hi) in enumerate(BANDS):
-            found = np.asarray(self.found[b]).reshape(-1, 4)
-            med = np.median(found, 0) if len(found) else np.full(4, np.nan)
+            found = np.asarray(self.found[b]).reshape(-1, 6)
+            med = np.median(found, 0) if len(found) else np.full(6, np.nan)
             prob_half, score_half = (float((found[:, col] >= 0.5).mean()) if len(found) else None for col in (0, 2))
             rows.append({"band": [lo, hi], "gt": self.gt[b], "found": len(found) / self.gt[b] if self.gt[b] else None,
                          "class_prob": float(med[0]), "centerness": float(med[1]), "score": float(med[2]),
-                         "centre_error_m": float(med[3]), "class_prob_at_least_half": prob_half,
+                         "centre_error_m": float(med[3]), "duplicates": float(med[4]),
+                         "duplicate_prob_sum": float(med[5]), "class_prob_at_least_half": prob_half,
                          "score_at_least_half": score_half})  # fmt: skip
         return rows
 
@@ -96,13 +116,16 @@ def main() -> None:
     lines = [f"# What a found car's score is made of: {args.ckpt} (step {state['step']})", "",
              f"Commit `{checkout_commit(__file__)}`, {len(args.scenes)} scenes ({' '.join(args.scenes)}), "
              f"{time.perf_counter() - start:.0f} s. Found: the nearest car-class query within {RADIUS:g} m among the "
-             f"frame's {TOP} best boxes; medians over the found.", "",
+             f"frame's {TOP} best boxes; medians over the found. Duplicates: car-class queries within {DUP_RADIUS:g} m "
+             f"of the GT with class probability >= {DUP_FLOOR:g}, and their summed class probability.", "",
              "| band m | GT cars | found | class probability | centerness | box score (product) | centre error m | "
-             "class p >= 0.5 | score >= 0.5 |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "duplicates | their class p sum | class p >= 0.5 | score >= 0.5 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         found = "-" if r["found"] is None else f"{100 * r['found']:.0f} %"
         lines.append(f"| {r['band'][0]:.0f}-{r['band'][1]:.0f} | {r['gt']} | {found} | {r['class_prob']:.3f} | "
-                     f"{r['centerness']:.3f} | {r['score']:.3f} | {r['centre_error_m']:.2f} | "
+                     f"{r['centerness']:.3f} | {r['score']:.3f} | {r['centre_error_m']:.2f} | {r['duplicates']:.0f} | "
+                     f"{r['duplicate_prob_sum']:.2f} | "
                      f"{_pct(r['class_prob_at_least_half'])} | {_pct(r['score_at_least_half'])} |")  # fmt: skip
     result = {"checkpoint": args.ckpt, "step": int(state["step"]), "scenes": args.scenes, "rows": rows}
     if args.out:

@@ -29,6 +29,9 @@ def _closed_loop_arguments(p: argparse.ArgumentParser) -> None:
                    help="a checkpoint drives its best-scoring mode without collision-aware rescoring")  # fmt: skip
     p.add_argument("--risk-select", type=float, default=None, metavar="W",
                    help="risk-aware mode choice weight (PlannerConfig.risk_select; default: as saved)")  # fmt: skip
+    p.add_argument("--rescore-confidence", type=float, default=None, metavar="T",
+                   help="rescoring counts agents with confidence >= T (PlannerConfig.rescore_confidence; default: "
+                   "as saved)")  # fmt: skip
     p.add_argument("--through", choices=["native", "bench2drive"], default="native",
                    help="bench2drive: the checkpoint drives as the Bench2Drive leaderboard agent, our world playing "
                    "CARLA (20 Hz sensors, VehicleControl through a bicycle; docs/bench2drive.md)")  # fmt: skip

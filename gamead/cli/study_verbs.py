@@ -79,6 +79,7 @@ STUDY = Verb(
 
 def _camera_study_arguments(p: argparse.ArgumentParser) -> None:
     from gamead.study.camera import CAMERA_VARIANTS, CameraStudyConfig
+    from gamead.study.camera_base import RESCORING
 
     d = CameraStudyConfig(data="")
     _study_common(p, d, "record store with cameras (gamead record ... --cameras)",
@@ -92,9 +93,9 @@ def _camera_study_arguments(p: argparse.ArgumentParser) -> None:
                    help="stage-2 steps of camera GameAD and its baseline, and of their object twins (0: no "
                         "planning)")  # fmt: skip
     p.add_argument("--families", nargs="+", default=list(d.families), help="closed-loop families of the planners")
-    p.add_argument("--rescoring", nargs="+", choices=["on", "off"],
-                   default=["on" if r else "off" for r in d.rescoring],
-                   help="drive the planners with collision-aware rescoring on, off or both (same seeds)")  # fmt: skip
+    p.add_argument("--rescoring", nargs="+", choices=list(RESCORING), default=list(d.rescoring),
+                   help="drive the planners with collision-aware rescoring on (the checkpoint's threshold), off, "
+                   "val (the threshold chosen on the validation scenes), or several (same seeds)")  # fmt: skip
     p.add_argument("--episodes", type=int, default=d.episodes,
                    help="closed-loop episodes per planner, family, rescoring and seed")  # fmt: skip
     p.add_argument("--episode-seed", type=int, default=d.episode_seed, help="first closed-loop episode seed")
@@ -105,7 +106,7 @@ def _camera_study(args: argparse.Namespace) -> int:
     from gamead.study import camera
 
     stop = stop_after_seconds(args.stop_after)
-    rescoring = tuple(dict.fromkeys(r == "on" for r in args.rescoring))
+    rescoring = tuple(dict.fromkeys(args.rescoring))
     cfg = config_from_args(camera.CameraStudyConfig, args, variants=tuple(dict.fromkeys(args.variants)),
                            rescoring=rescoring)  # fmt: skip
     command = command_line("camera-study")

@@ -90,6 +90,9 @@ class ClosedLoopConfig:
         through_config: what configures that driver (JSON-ready); part of the run identity when not native.
         risk_select: a checkpoint planner's risk-aware mode choice weight (PlannerConfig.risk_select); None drives
             the checkpoint's own. Part of the file names (`_rs<W>`) and the run identity when set.
+        rescore_confidence: the confidence from which a checkpoint planner's rescoring counts an agent
+            (PlannerConfig.rescore_confidence); None drives the checkpoint's own. Part of the file names
+            (`_conf<T>`) and the run identity when set.
     """
 
     planner: str
@@ -110,6 +113,7 @@ class ClosedLoopConfig:
     through: str = NATIVE
     through_config: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     risk_select: float | None = None
+    rescore_confidence: float | None = None
 
     def __post_init__(self) -> None:
         if self.ego not in ctl.EGO_MODELS:
@@ -129,6 +133,8 @@ class ClosedLoopConfig:
             raise ValueError(f"--through: expected a driver name such as {NATIVE!r}, got {self.through!r}")
         if self.risk_select is not None and not self.risk_select >= 0:
             raise ValueError(f"--risk-select: expected a weight >= 0 (0 = off), got {self.risk_select}")
+        if self.rescore_confidence is not None and not 0.0 <= self.rescore_confidence <= 1.0:
+            raise ValueError(f"--rescore-confidence: expected a confidence in [0, 1], got {self.rescore_confidence}")
 
     @property
     def stem(self) -> str:
@@ -137,8 +143,9 @@ class ClosedLoopConfig:
         builtin = self.planner in BUILTIN_PLANNERS
         rescore = "" if self.rescore or builtin else "_norescore"
         risk = "" if self.risk_select is None or builtin else f"_rs{self.risk_select:g}"
+        conf = "" if self.rescore_confidence is None or builtin else f"_conf{self.rescore_confidence:.6g}"
         through = "" if self.through == NATIVE else f"_{self.through}"
-        return f"{planner_tag(self.planner)}{rescore}{risk}_{self.family}{ego}{through}"
+        return f"{planner_tag(self.planner)}{rescore}{risk}{conf}_{self.family}{ego}{through}"
 
     @property
     def episode_file(self) -> Path:
@@ -311,7 +318,7 @@ def run_identity(cfg: ClosedLoopConfig) -> dict[str, Any]:
         **through,
         "schema": EPISODE_SCHEMA,
         "code": code_fingerprint(),
-        "planner": planner_identity(cfg.planner, cfg.rescore, cfg.risk_select),
+        "planner": planner_identity(cfg.planner, cfg.rescore, cfg.risk_select, cfg.rescore_confidence),
         "family": cfg.family,
         "ego": cfg.ego,
         "controller": dataclasses.asdict(cfg.controller) if cfg.ego == "pid" else None,
@@ -509,7 +516,7 @@ def run_closed_loop(
         todo = pending_seeds(cfg, history)
         if todo:
             world = (world_factory or make_world)(cfg)
-            factory = factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select)
+            factory = factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select, cfg.rescore_confidence)
             planner = factory(world)
             bar = tqdm(todo, desc=f"closed-loop {cfg.stem}", unit="ep", disable=not progress)
             for seed in bar:

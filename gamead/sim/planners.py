@@ -269,11 +269,13 @@ def planner_tag(spec: str) -> str:
     return path.parent.name if path.stem == "checkpoint" and path.parent.name not in ("", ".", "..") else path.stem
 
 
-def planner_identity(spec: str, rescore: bool = True, risk_select: float | None = None) -> dict[str, Any]:
+def planner_identity(spec: str, rescore: bool = True, risk_select: float | None = None,
+                     rescore_confidence: float | None = None) -> dict[str, Any]:  # fmt: skip
     """What determines a planner's behaviour, JSON-ready: a builtin's name and configuration, or the sha256 of a
     checkpoint file's bytes (so a checkpoint retrained in place is a different planner), with `rescore: False` when
-    its collision-aware rescoring is switched off and `risk_select` when the risk-aware mode choice's weight is set
-    (both absent by default, so older run keys stay valid)."""
+    its collision-aware rescoring is switched off, `risk_select` when the risk-aware mode choice's weight is set and
+    `rescore_confidence` when rescoring's confidence threshold is (all absent by default, so older run keys stay
+    valid)."""
     if spec == "expert":
         from gamead.world.expert import ExpertConfig
 
@@ -291,13 +293,17 @@ def planner_identity(spec: str, rescore: bool = True, risk_select: float | None 
         identity["rescore"] = False
     if risk_select is not None:
         identity["risk_select"] = float(risk_select)
+    if rescore_confidence is not None:
+        identity["rescore_confidence"] = float(rescore_confidence)
     return identity
 
 
-def planner_factory(spec: str, rescore: bool = True, risk_select: float | None = None) -> PlannerFactory:
+def planner_factory(spec: str, rescore: bool = True, risk_select: float | None = None,
+                    rescore_confidence: float | None = None) -> PlannerFactory:  # fmt: skip
     """World -> Planner for "expert", "cv", "idm" or a checkpoint path (loaded once, here); `rescore` sets a
     checkpoint planner's collision-aware rescoring (PlannerConfig.rescore), `risk_select` (None: the checkpoint's own)
-    the weight of its risk-aware mode choice (PlannerConfig.risk_select)."""
+    the weight of its risk-aware mode choice (PlannerConfig.risk_select), `rescore_confidence` (None: the
+    checkpoint's own) the confidence from which rescoring counts an agent (PlannerConfig.rescore_confidence)."""
     if spec == "expert":
         return ExpertPlanner
     if spec == "cv":
@@ -312,7 +318,7 @@ def planner_factory(spec: str, rescore: bool = True, risk_select: float | None =
     model, cfg, _ = load_model(path)
     if model.planner is None:
         raise ValueError(f"{path}: a stage-1 (perception-only) camera checkpoint has no planner; drive a stage-2 one")
-    set_postprocessing(model, rescore, risk_select, f"--planner {path}")
+    set_postprocessing(model, rescore, risk_select, f"--planner {path}", rescore_confidence)
     if not model.needs_images:
         return lambda world: CheckpointPlanner(model)
     size = (cfg.camera.image_width, cfg.camera.image_height)

@@ -116,7 +116,9 @@ def record_episode(
     `ended` says how the episode ended), and run_episode's scored record.
     """
     world = make_world(cfg)
-    planner = RecordingPlanner((factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select))(world))
+    planner = RecordingPlanner(
+        (factory or planner_factory(cfg.planner, cfg.rescore, cfg.risk_select, cfg.rescore_confidence))(world)
+    )
     record = run_episode(world, planner, cfg.seed, cfg)
     last = world.observation()
     panels = planner.panels

@@ -13,8 +13,9 @@ paper's unidirectional map -> detection gate) and bidirectional, paired by train
    step and the scene list are the same).
 4. **Planning** (with `plan_steps`; gamead/study/camera_planning.py). Stage 2 of camera GameAD and of its camera
    baseline from the same RTA model, GameAD's planner from RTA off, their object-mode twins on the same scenes, open
-   loop on the test scenes and paired closed loop in each family, rescoring on and off, with the decision traces and
-   the wall time per keyframe (RESULTS/camera_drive.md and camera_drive.json).
+   loop on the test scenes and paired closed loop in each family, rescoring on, off and at the threshold chosen on
+   validation, with the decision traces and the wall time per keyframe (RESULTS/camera_drive.md and
+   camera_drive.json).
 5. **Report.** RESULTS/camera_study.md, camera_study.json and camera_study_curves.png: per variant the test metrics
    per seed and their mean, the difference to RTA off at the same training seed, the train and validation curves,
    the planning tables, the training throughput and the wall time of every task, and every start's command and

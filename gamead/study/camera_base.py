@@ -37,6 +37,15 @@ modules are their only difference; `cam_gamead_norta` is GameAD's planner on the
 the planner fixed); the object twins train the same planners on object input."""
 
 
+RESCORING: dict[str, str] = {
+    "on": "rescore on",
+    "off": "rescore off",
+    "val": "rescore at val F1",
+}
+"""The closed loop's rescoring settings and their names in reports: the checkpoint's own confidence threshold
+(SparseDrive's 0.5), none, and the threshold chosen on the validation scenes (gamead/study/rescore_calibration.py)."""
+
+
 def stage1_of(planner: str) -> str | None:
     return PLANNERS[planner][0]
 
@@ -62,8 +71,8 @@ class CameraStudyConfig:
         families, episodes, episode_seed, ego: the closed loop of every planner: the families, episodes per planner,
             family and training seed, the first episode seed (test seeds, as `gamead study`'s), the ego model; 0
             episodes drives none.
-        rescoring: the planners drive with collision-aware rescoring on (True), off (False) or both, on the same
-            episode seeds.
+        rescoring: the RESCORING settings every planner drives, on the same episode seeds: collision-aware rescoring
+            "on" (the checkpoint's threshold), "off", "val" (the threshold chosen on the validation scenes).
         episode_keyframes: closed-loop episode length (None: the world's, 40 keyframes = 20 s).
     """
 
@@ -87,7 +96,7 @@ class CameraStudyConfig:
     episode_seed: int = 40_000
     ego: str = "pid"
     episode_keyframes: int | None = None
-    rescoring: tuple[bool, ...] = (True, False)
+    rescoring: tuple[str, ...] = ("on", "off")
 
     def __post_init__(self) -> None:
         require_integers(self, "camera_study", ("steps", "chunk", "batch_size", "train_per_family", "val_per_family",
@@ -115,8 +124,10 @@ class CameraStudyConfig:
             if not self.families or unknown_families or len(set(self.families)) != len(self.families):
                 raise ValueError(f"--families: expected distinct names among {list(FAMILIES)}, got "
                                  f"{list(self.families)}")  # fmt: skip
-            if not self.rescoring or len(set(self.rescoring)) != len(self.rescoring):
-                raise ValueError(f"--rescoring: expected on, off or both, got {list(self.rescoring)}")
+            unknown_settings = [r for r in self.rescoring if r not in RESCORING]
+            if not self.rescoring or unknown_settings or len(set(self.rescoring)) != len(self.rescoring):
+                raise ValueError(f"--rescoring: expected distinct settings among {list(RESCORING)}, got "
+                                 f"{list(self.rescoring)}")  # fmt: skip
             if self.ego not in EGO_MODELS:
                 raise ValueError(f"--ego: expected one of {list(EGO_MODELS)}, got {self.ego!r}")
         if self.episode_keyframes is not None and self.episode_keyframes < 1:

@@ -1,6 +1,7 @@
 """Planning in the camera study: stage 2 of camera GameAD and of its camera baseline on the same perception, GameAD's
 planner on the perception without RTA, their object-mode twins trained on the same scenes, open loop on the test
-scenes, and paired closed loop in each of `families`, rescoring on and off (RESULTS/camera_drive.md and .json).
+scenes, and paired closed loop in each of `families`, rescoring on, off and at the threshold chosen on validation
+(gamead/study/rescore_calibration.py) (RESULTS/camera_drive.md and .json).
 
 - `cam_gamead`: stage 2 from the stage-1 model with the paper's RTA at the same training seed, every planner module
   on (the preset's).
@@ -24,6 +25,7 @@ from typing import Any
 from gamead.study.camera_base import (
     CAMERA_VARIANTS,
     PLANNERS,
+    RESCORING,
     CameraStudyConfig,
     CameraTask,
     camera_run_dir,
@@ -71,18 +73,25 @@ def planner_config(cfg: CameraStudyConfig, planner: str, seed: int):
     return base.replace(**dict(changes))
 
 
-def closed_loop_run(cfg: CameraStudyConfig, planner: str, seed: int, family: str, rescore: bool = True):
-    """The ClosedLoopConfig of a planner's episodes in one family (under OUT/closed_loop/)."""
+def closed_loop_run(cfg: CameraStudyConfig, planner: str, seed: int, family: str, setting: str = "on"):
+    """The ClosedLoopConfig of a planner's episodes in one family and rescoring setting (under OUT/closed_loop/);
+    None for "val" while the planner is not calibrated."""
     from gamead.checkpoint import CHECKPOINT
     from gamead.sim.closed_loop import ClosedLoopConfig
+    from gamead.study.rescore_calibration import setting_threshold
 
+    try:
+        rescore, threshold = setting_threshold(cfg, planner, seed, setting)
+    except LookupError:
+        return None
     overrides = {} if cfg.episode_keyframes is None else {"episode_keyframes": cfg.episode_keyframes}
     return ClosedLoopConfig(planner=str(camera_run_dir(cfg, planner, seed) / CHECKPOINT), family=family,
                             out=str(cfg.root / "closed_loop"), episodes=cfg.episodes, seed=cfg.episode_seed,
-                            ego=cfg.ego, world_overrides=overrides, rescore=rescore)  # fmt: skip
+                            ego=cfg.ego, world_overrides=overrides, rescore=rescore,
+                            rescore_confidence=threshold)  # fmt: skip
 
 
-def drives(cfg: CameraStudyConfig) -> list[tuple[str, bool]]:
+def drives(cfg: CameraStudyConfig) -> list[tuple[str, str]]:
     """The (family, rescoring) settings every planner drives, in order."""
     return [(f, r) for f in cfg.families for r in cfg.rescoring]
 
@@ -158,10 +167,15 @@ def _test(cfg: CameraStudyConfig, task: CameraTask) -> bool:
 
 def _drive(cfg: CameraStudyConfig, task: CameraTask) -> bool:
     from gamead.sim.closed_loop import episode_history, pending_seeds, run_closed_loop
+    from gamead.study.rescore_calibration import calibrate, read_calibration
 
     worked = False
-    for family, rescore in drives(cfg):
-        run = closed_loop_run(cfg, task.variant, task.seed, family, rescore)
+    if "val" in cfg.rescoring and read_calibration(cfg, task.variant, task.seed) is None:
+        calibrate(cfg, task.variant, task.seed)
+        worked = True
+    for family, setting in drives(cfg):
+        run = closed_loop_run(cfg, task.variant, task.seed, family, setting)
+        assert run is not None  # calibrated above
         worked |= bool(pending_seeds(run, episode_history(run)))
         run_closed_loop(run, progress=False, restart=True)
     return worked
@@ -175,11 +189,13 @@ def gather_planning(cfg: CameraStudyConfig) -> dict[str, Any] | None:
     planner, closed loop per planner and rescoring setting (pooled over families and seeds), and the paired
     comparisons (`comparisons`)."""
     from gamead.sim.closed_loop import finished_episodes
+    from gamead.study.rescore_calibration import calibration_rows
 
     if not cfg.plan_steps:
         return None
-    episodes = {(p, s, f, r): finished_episodes(closed_loop_run(cfg, p, s, f, r)) if cfg.episodes else {}
-                for p in PLANNERS for s in cfg.seeds for f, r in drives(cfg)}  # fmt: skip
+    runs = {(p, s, f, r): closed_loop_run(cfg, p, s, f, r) if cfg.episodes else None
+            for p in PLANNERS for s in cfg.seeds for f, r in drives(cfg)}  # fmt: skip
+    episodes = {key: {} if run is None else finished_episodes(run) for key, run in runs.items()}
     rows: dict[str, Any] = {}
     for planner in PLANNERS:
         tests = {s: read_json(camera_run_dir(cfg, planner, s) / PLAN_METRICS) for s in cfg.seeds}
@@ -197,11 +213,12 @@ def gather_planning(cfg: CameraStudyConfig) -> dict[str, Any] | None:
         rows[planner]["L2_over_object"] = mine / theirs if mine is not None and theirs else None
     return {"plan_steps": cfg.plan_steps, "families": list(cfg.families), "episode_seed": cfg.episode_seed,
             "episodes": cfg.episodes, "ego": cfg.ego, "seeds": list(cfg.seeds), "rows": rows,
+            "calibration": calibration_rows(cfg, list(PLANNERS)) if "val" in cfg.rescoring else [],
             "comparisons": comparisons(cfg, episodes)}  # fmt: skip
 
 
-def _setting(rescore: bool) -> str:
-    return "rescore on" if rescore else "rescore off"
+def _setting(setting: str) -> str:
+    return RESCORING[setting]
 
 
 def _drive_row(records: list[Mapping[str, Any]]) -> dict[str, Any]:
@@ -224,7 +241,7 @@ def comparisons(cfg: CameraStudyConfig, episodes: Mapping[tuple, Mapping[int, An
     collides, c = only the second (gamead.metrics.paired)."""
     from gamead.metrics.paired import paired_difference
 
-    def pooled(planner: str, seed: int, families: Sequence[str], rescore: bool) -> dict[tuple[str, int], Any]:
+    def pooled(planner: str, seed: int, families: Sequence[str], rescore: str) -> dict[tuple[str, int], Any]:
         return {(f, e): r for f in families for e, r in episodes[(planner, seed, f, rescore)].items()}
 
     out = []
@@ -261,7 +278,10 @@ def planning_markdown(data: Mapping[str, Any]) -> list[str]:
 
 
 def drive_markdown(data: Mapping[str, Any]) -> list[str]:
-    """The closed-loop sections: per planner and rescoring setting, then the paired comparisons."""
+    """The closed-loop sections: per planner and rescoring setting, the validation-chosen thresholds, then the paired
+    comparisons."""
+    from gamead.study.rescore_calibration import calibration_markdown
+
     lines = [
         f"## Closed loop from images: {', '.join(data['families'])}, {data['episodes']} episodes per family and "
         f"training seed from seed {data['episode_seed']}, {data['ego']} ego", "",
@@ -278,8 +298,9 @@ def drive_markdown(data: Mapping[str, Any]) -> list[str]:
             lines.append(f"| {name} | {setting} | {d['episodes']} | {cell(col, 1)} | {cell(d['driving_score'], 1)} | "
                          f"{cell(d['route_completion'], 1)} | {cell(d['rescore_flags'], 1)} | "
                          f"{cell(d['mode_flips'], 1)} | {cell(d['ms_per_keyframe'], 0)} |")  # fmt: skip
-    lines += ["", "Paired (same training seed, family, episode seed and rescoring), bootstrap 95 % CI over training "
-              "seeds and episodes; McNemar b = only the first collides, c = only the second:", "",
+    calibration = calibration_markdown(data.get("calibration", []))
+    lines += ["", *calibration, "Paired (same training seed, family, episode seed and rescoring), bootstrap 95 % CI "
+              "over training seeds and episodes; McNemar b = only the first collides, c = only the second:", "",
               "| comparison | family | rescoring | pairs | Δcol % [95 % CI] | ΔDS | ΔRC % | McNemar b / c, p |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for c in data["comparisons"]:

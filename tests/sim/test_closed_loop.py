@@ -257,6 +257,26 @@ def test_risk_select_is_another_run_with_its_own_files(tmp_path):
         dataclasses.replace(plain, risk_select=-1.0)
 
 
+def test_rescore_confidence_is_another_run_with_its_own_files(tmp_path):
+    """`rescore_confidence` (a threshold chosen on validation, gamead.metrics.operating_point) names its own files
+    and run key and reaches the model; unset, the identity is the old one."""
+    from gamead.sim.planners import planner_factory
+
+    _tiny_checkpoint(tmp_path)
+    plain = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
+    low = dataclasses.replace(plain, rescore_confidence=0.125)
+    assert low.episode_file.name == f"episodes_tiny_conf0.125_{FAMILY}.jsonl" != plain.episode_file.name
+    assert "rescore_confidence" not in cl.run_identity(plain)["planner"]
+    assert cl.run_identity(low)["planner"]["rescore_confidence"] == 0.125
+    assert cl.run_key(cl.run_identity(plain)) != cl.run_key(cl.run_identity(low))
+    world = World(family_config(FAMILY, **SHORT))
+    model = planner_factory(str(tmp_path / "tiny.pt"), rescore_confidence=0.125)(world).model
+    assert model.planner.cfg.rescore_confidence == 0.125
+    assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.rescore_confidence == 0.5
+    with pytest.raises(ValueError, match="--rescore-confidence"):
+        dataclasses.replace(plain, rescore_confidence=1.5)
+
+
 def test_the_run_key_follows_the_driving_code(tmp_path):
     """Episodes of changed world/model/closed-loop code are another run: the fingerprint covers their sources only."""
     for name in ("world/a.py", "sim/b.py", "model.py", "demo.py"):
