@@ -10,7 +10,8 @@ found share and the medians of the found queries' class probability, centerness,
 Duplicates: one-to-one matching trains one query per car positive and its neighbours negative, so k queries a
 classifier cannot tell apart would each settle near 1/k. Per found car the script also counts the car-class queries
 (all of them, not only the 50 best) whose centre lies within DUP_RADIUS of the GT with class probability >= DUP_FLOOR,
-and sums their class probabilities.
+and sums their class probabilities, and (when the model seeds queries from its 2D heatmap) how many of the frame's
+seed anchors (dense_heads.lift_peaks, before decoding) lie within DUP_RADIUS of it.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.score_parts --ckpt RUN/checkpoint.pt --data STORE \
         --scenes city-000042 intersection-000042 ... [--out results/camera_score_parts]
@@ -28,6 +29,7 @@ import torch
 from gamead.checkpoint import model_from_checkpoint
 from gamead.evaluate import run_model
 from gamead.io import checkout_commit, write_results
+from gamead.perception import sparse_perception
 from gamead.perception.detection import QualityIndex
 from gamead.types import AGENT_CLASSES, BoxIndex
 
@@ -45,6 +47,7 @@ class Parts:
 
     def __init__(self) -> None:
         self.found: dict[int, list[tuple[float, ...]]] = {b: [] for b in range(len(BANDS))}
+        self.seeds: list[torch.Tensor] = []  # the seed anchors (B, S, D) of the batch being scored, when seeding
         self.gt = dict.fromkeys(range(len(BANDS)), 0)
 
     def add(self, batch: Any, out: Any, keep: list[int]) -> None:
@@ -59,6 +62,7 @@ class Parts:
             xy = last.anchor[i, cars, :2].numpy()  # (n, 2)
             every = torch.nonzero((label == CAR) & (prob >= DUP_FLOOR)).flatten()
             every_xy, every_p = last.anchor[i, every, :2].numpy(), prob[every].numpy()
+            seed_xy = self.seeds[-1][i, :, :2].numpy() if self.seeds else np.zeros((0, 2))
             seen = batch.agent_mask[i] & (batch.agent_num_points[i] >= 1) & (batch.agent_class[i] == CAR)
             for g in torch.nonzero(seen).flatten().tolist():
                 gt_xy = batch.agent_boxes[i, g, [BoxIndex.X, BoxIndex.Y]].numpy()
@@ -70,27 +74,21 @@ class Parts:
                 if len(dist) and dist.min() < RADIUS:
                     q = int(cars[int(np.argmin(dist))])
                     near = np.linalg.norm(every_xy - gt_xy, axis=-1) < DUP_RADIUS
-                    self.found[band].append(
-                        (
-                            float(cls[i, q, CAR]),
-                            float(centre[i, q]),
-                            float(product[q]),
-                            float(dist.min()),
-                            float(near.sum()),
-                            float(every_p[near].sum()),
-                        )
-                    )
+                    seeds = float((np.linalg.norm(seed_xy - gt_xy, axis=-1) < DUP_RADIUS).sum())
+                    row = (cls[i, q, CAR], centre[i, q], product[q], dist.min(), near.sum(), every_p[near].sum(), seeds)
+                    self.found[band].append(tuple(float(v) for v in row))
 
     def table(self) -> list[dict[str, Any]]:
         rows = []
         for b, (lo, hi) in enumerate(BANDS):
-            found = np.asarray(self.found[b]).reshape(-1, 6)
-            med = np.median(found, 0) if len(found) else np.full(6, np.nan)
+            found = np.asarray(self.found[b]).reshape(-1, 7)
+            med = np.median(found, 0) if len(found) else np.full(7, np.nan)
             prob_half, score_half = (float((found[:, col] >= 0.5).mean()) if len(found) else None for col in (0, 2))
             rows.append({"band": [lo, hi], "gt": self.gt[b], "found": len(found) / self.gt[b] if self.gt[b] else None,
                          "class_prob": float(med[0]), "centerness": float(med[1]), "score": float(med[2]),
                          "centre_error_m": float(med[3]), "duplicates": float(med[4]),
-                         "duplicate_prob_sum": float(med[5]), "class_prob_at_least_half": prob_half,
+                         "duplicate_prob_sum": float(med[5]), "seeds_near": float(med[6]),
+                         "class_prob_at_least_half": prob_half,
                          "score_at_least_half": score_half})  # fmt: skip
         return rows
 
@@ -109,6 +107,13 @@ def main() -> None:
     torch.set_num_threads(1)
     model, _, state = model_from_checkpoint(args.ckpt)
     parts = Parts()
+    lift = sparse_perception.lift_peaks
+
+    def recording_lift(*a: Any, **k: Any) -> torch.Tensor:
+        parts.seeds[:] = [lift(*a, **k)]  # the batch's seeds, read by parts.add after the forward
+        return parts.seeds[0]
+
+    sparse_perception.lift_peaks = recording_lift  # type: ignore[assignment]
     start = time.perf_counter()
     with torch.no_grad():
         run_model(model, args.data, args.scenes, 4, "cpu", False, parts.add)
@@ -117,15 +122,16 @@ def main() -> None:
              f"Commit `{checkout_commit(__file__)}`, {len(args.scenes)} scenes ({' '.join(args.scenes)}), "
              f"{time.perf_counter() - start:.0f} s. Found: the nearest car-class query within {RADIUS:g} m among the "
              f"frame's {TOP} best boxes; medians over the found. Duplicates: car-class queries within {DUP_RADIUS:g} m "
-             f"of the GT with class probability >= {DUP_FLOOR:g}, and their summed class probability.", "",
+             f"of the GT with class probability >= {DUP_FLOOR:g}, and their summed class probability; seeds: the "
+             f"frame's seed anchors (2D peaks lifted, before decoding) within {DUP_RADIUS:g} m of the GT.", "",
              "| band m | GT cars | found | class probability | centerness | box score (product) | centre error m | "
-             "duplicates | their class p sum | class p >= 0.5 | score >= 0.5 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "duplicates | their class p sum | seeds | class p >= 0.5 | score >= 0.5 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         found = "-" if r["found"] is None else f"{100 * r['found']:.0f} %"
         lines.append(f"| {r['band'][0]:.0f}-{r['band'][1]:.0f} | {r['gt']} | {found} | {r['class_prob']:.3f} | "
                      f"{r['centerness']:.3f} | {r['score']:.3f} | {r['centre_error_m']:.2f} | {r['duplicates']:.0f} | "
-                     f"{r['duplicate_prob_sum']:.2f} | "
+                     f"{r['duplicate_prob_sum']:.2f} | {r['seeds_near']:.0f} | "
                      f"{_pct(r['class_prob_at_least_half'])} | {_pct(r['score_at_least_half'])} |")  # fmt: skip
     result = {"checkpoint": args.ckpt, "step": int(state["step"]), "scenes": args.scenes, "rows": rows}
     if args.out:

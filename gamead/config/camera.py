@@ -344,6 +344,9 @@ class Aux2DConfig:
         min_sigma: cells.
         seed_fraction: share of the detection queries seeded from heatmap peaks in every frame (0 = none, below 1;
             `seeds_of(num_queries)` of them: at least one when > 0).
+        seed_radius: metres; a seed whose BEV centre lies within this of a stronger seed is dropped and its slot keeps
+            its learned anchor (0 = every peak seeds). A near car gives several peaks (over its cells and in two
+            cameras), and one-to-one matching trains all but one of those queries towards background.
     """
 
     level: int = 1
@@ -353,10 +356,13 @@ class Aux2DConfig:
     sigma_scale: float = 1.0 / 6.0
     min_sigma: float = 0.5
     seed_fraction: float = 0.0
+    seed_radius: float = 0.0
 
     def __post_init__(self) -> None:
         if self.level < 0:
             raise ValueError(f"Aux2DConfig.level: expected >= 0, got {self.level}")
+        if not self.seed_radius >= 0:
+            raise ValueError(f"Aux2DConfig.seed_radius: expected metres >= 0, got {self.seed_radius}")
         if not 0.0 <= self.seed_fraction < 1.0 or not self.min_sigma > 0:
             raise ValueError("Aux2DConfig: seed_fraction must be in [0, 1) and min_sigma > 0")
 

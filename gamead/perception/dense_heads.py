@@ -205,6 +205,18 @@ def aux2d_loss(out: Aux2DOutput, targets: CentreTargets, cfg: Aux2DConfig) -> di
 
 
 @torch.no_grad()
+def distinct_seeds(anchor: torch.Tensor, radius: float) -> torch.Tensor:
+    """(B, S) bool: which seed anchors (B, S, D), strongest first (lift_peaks' order), to keep when a seed within
+    `radius` metres (BEV centre distance) of a stronger kept one is dropped; greedy, as non-maximum suppression."""
+    xy = anchor[..., :2].float()
+    close = torch.cdist(xy, xy) < radius  # (B, S, S)
+    keep = torch.ones(xy.shape[:2], dtype=torch.bool, device=anchor.device)
+    for i in range(1, xy.shape[1]):
+        keep[:, i] = ~(close[:, i, :i] & keep[:, :i]).any(-1)
+    return keep
+
+
+@torch.no_grad()
 def lift_peaks(
     out: Aux2DOutput, lidar2img: torch.Tensor, num: int, box_size: tuple[float, float, float]
 ) -> torch.Tensor:

@@ -41,7 +41,7 @@ from gamead.outputs import Aux2DOutput, HeadOutput, ImageFeatures, ObjectTokens,
 from gamead.perception.backbone import ImageEncoder, load_backbone_weights
 from gamead.perception.deformable import FeatureTable
 from gamead.perception.denoising import DenoisingQueries, make_denoising_queries
-from gamead.perception.dense_heads import Aux2DHead, DenseDepthHead, lift_peaks
+from gamead.perception.dense_heads import Aux2DHead, DenseDepthHead, distinct_seeds, lift_peaks
 from gamead.perception.detection import DetectionHead, random_box_anchors
 from gamead.perception.detection_loss import DetectionTargets
 from gamead.perception.instance_bank import AnchorIndex, anchor_size, anchor_yaw, boxes_to_anchor
@@ -179,6 +179,10 @@ class SparsePerception(nn.Module):
         seeds = None
         if num > 0:
             seeds = lift_peaks(out, batch.lidar2img.float(), num, DEFAULT_BOX_SIZE)
+            if cfg.seed_radius > 0:  # a dropped seed's slot keeps the learned anchor it would have replaced
+                keep = distinct_seeds(seeds, cfg.seed_radius)
+                learned = self.detection.decoder.bank.anchor[-num:].detach().to(seeds.dtype)  # (S, D)
+                seeds = torch.where(keep[..., None], seeds, learned.expand_as(seeds))
         return out, seeds
 
     def _denoising(self, batch: Batch) -> DenoisingQueries | None:

@@ -3,6 +3,7 @@ the lift being the projection's inverse, and a short fit whose dense terms must 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,6 +18,7 @@ from gamead.perception.dense_heads import (
     DenseDepthHead,
     centre_targets,
     depth_loss,
+    distinct_seeds,
     gaussian_focal_loss,
     lift_peaks,
     nearest_per_cell,
@@ -180,6 +182,45 @@ def test_seeds_replace_the_last_learned_anchors_and_reach_inference() -> None:
     assert torch.equal(state.anchor[:, -4:], seeds) and torch.equal(
         state.anchor[:, :-4], decoder.bank.anchor[None, :-4].expand(2, -1, -1)
     )
+
+
+def test_distinct_seeds_drop_only_seeds_near_a_kept_stronger_one() -> None:
+    xy = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [5.0, 0.0], [5.5, 1.0], [0.5, 0.5], [9.0, 9.0]],
+                       [[0.0, 0.0], [1.5, 0.0], [3.0, 0.0], [3.0, 0.0], [-3.0, 0.0], [0.0, 2.5]]])  # fmt: skip
+    anchor = torch.cat([xy, torch.zeros(2, 6, 9)], -1)  # (B, S, 11), strongest first
+    keep = distinct_seeds(anchor, 2.0)
+    assert keep[0].tolist() == [True, False, True, False, False, True]
+    # (3, 0) is 1.5 m from a dropped seed only: kept; its repeat is dropped; (0, 2.5) is 2.5 m from the first
+    assert keep[1].tolist() == [True, False, True, False, True, True]
+    assert distinct_seeds(anchor, 0.1).sum(1).tolist() == [6, 5]  # only the exact repeat goes
+    assert distinct_seeds(anchor, 100.0).sum(1).tolist() == [1, 1]
+
+
+def test_dropped_seeds_keep_their_learned_anchors() -> None:
+    """With seed_radius the seeded slots hold distinct seeds or the learned anchor of that slot; seed_radius 0 is the
+    model it was, bit for bit."""
+    torch.manual_seed(0)
+    aux = Aux2DConfig(seed_fraction=0.25)
+    cfg = get_config("tiny-camera").replace(**SMALL, camera__stage=1, camera__aux2d=aux)
+    model = build_model(cfg).eval()
+    batch = _batch(0, True)
+    features = model.encoder.image_encoder(batch.images)
+    with torch.no_grad():
+        _, plain = model.encoder._aux2d(features, batch)
+        model.encoder.cfg = dataclasses.replace(
+            model.encoder.cfg, aux2d=Aux2DConfig(seed_fraction=0.25, seed_radius=3.0)
+        )
+        _, spread = model.encoder._aux2d(features, batch)
+    assert plain is not None and spread is not None and plain.shape == spread.shape
+    learned = model.encoder.detection.decoder.bank.anchor[-plain.shape[1] :]
+    keep = distinct_seeds(plain, 3.0)
+    assert not keep.all(), "the random model's peaks should crowd somewhere"
+    for b in range(plain.shape[0]):
+        assert torch.equal(spread[b][keep[b]], plain[b][keep[b]])
+        assert torch.equal(spread[b][~keep[b]], learned[~keep[b]])
+        kept = plain[b][keep[b], :2]
+        gaps = torch.cdist(kept, kept) + 1e9 * torch.eye(len(kept))
+        assert gaps.min() >= 3.0
 
 
 def test_dense_terms_fall_in_a_short_fit() -> None:
