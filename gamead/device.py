@@ -16,7 +16,7 @@ Each decision is a small function of the device string and a config switch, so t
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -50,7 +50,8 @@ def apply_channels_last(module: nn.Module, device: str | torch.device, enabled: 
     `wants_channels_last(device, enabled)`; returns whether it did. Values are unchanged, only their strides."""
     if not wants_channels_last(device, enabled):
         return False
-    module.to(memory_format=torch.channels_last)
+    # nn.Module.to parses memory_format at runtime (torch._C._nn._parse_to); torch's overloads for it omit it
+    module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     return True
 
 
@@ -72,7 +73,9 @@ def compile_model(module: nn.Module, device: str | torch.device, enabled: bool) 
     if not hasattr(torch, "compile"):
         raise RuntimeError(f"train.compile: torch {torch.__version__} has no torch.compile; set train.compile false")
     try:
-        return torch.compile(module)
+        # torch.compile of an nn.Module returns a torch._dynamo OptimizedModule (an nn.Module wrapping it); the
+        # stub types the result as a plain callable of the same signature
+        return cast(nn.Module, torch.compile(module))
     except RuntimeError as err:  # e.g. "Dynamo is not supported on Python 3.x"
         raise RuntimeError(
             f"train.compile: torch.compile is not available on {torch.device(device).type} with torch "

@@ -22,6 +22,7 @@ Everything is masked: padded agents, invalid future steps, zero agents and zero 
 from __future__ import annotations
 
 import dataclasses
+from typing import cast
 
 import torch
 
@@ -286,15 +287,17 @@ def dense_losses(
         if batch.depth is not None:
             terms["depth"] = depth_loss(perception.depth, batch.depth, strides, cam.dense_depth)
         else:  # a store without depth maps: 0, kept in the graph so every parameter has a gradient (DDP)
-            terms["depth"] = sum(level.sum() for level in perception.depth) * 0.0
+            # a sum of the level tensors (perception.depth holds one per feature level), so a tensor, not sum's 0
+            terms["depth"] = cast(torch.Tensor, sum(level.sum() for level in perception.depth) * 0.0)
     aux = perception.aux2d
     if aux is not None and cam.aux2d is not None:
         if batch.lidar2img is None or batch.intrinsics is None or batch.images is None:
             raise ValueError("dense_losses: the 2D head's targets need batch.images, lidar2img and intrinsics")
+        image_size = batch.images.shape[-2], batch.images.shape[-1]
+        grid = aux.heatmap.shape[-2], aux.heatmap.shape[-1]
         centres = centre_targets(
             targets.anchor, targets.label, targets.mask, batch.lidar2img.float(), batch.intrinsics.float(),
-            tuple(batch.images.shape[-2:]), tuple(aux.heatmap.shape[-2:]), aux.stride, aux.heatmap.shape[2],
-            cam.aux2d,
+            image_size, grid, aux.stride, aux.heatmap.shape[2], cam.aux2d,
         )  # fmt: skip
         terms.update(aux2d_loss(aux, centres, cam.aux2d))
     return terms

@@ -94,6 +94,9 @@ def place_model(model: GameAD, cfg: ExperimentConfig, device: str | torch.device
     only the move. Returns the model (moved in place, as nn.Module.to does)."""
     model = model.to(device)
     if cfg.mode == "camera":
+        if not isinstance(model.encoder, SparsePerception):
+            name = type(model.encoder).__name__
+            raise TypeError(f"place_model: camera mode needs a SparsePerception encoder, not {name}")
         apply_channels_last(model.encoder.image_encoder, device, cfg.camera.backbone.channels_last)
     return model
 
