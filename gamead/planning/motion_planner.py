@@ -37,6 +37,7 @@ Temporal state goes in and comes out: `outputs, memory = planner(tokens, batch, 
 from __future__ import annotations
 
 import dataclasses
+from typing import cast
 
 import torch
 from torch import nn
@@ -334,6 +335,9 @@ class MotionPlanner(nn.Module):
         spa, mrsa, rces: the GameAD modules' settings, None for a module that is off (all None: SparseDrive's head).
     """
 
+    motion_anchors: torch.Tensor  # buffer (classes, A, Tm, 2)
+    plan_anchors: torch.Tensor  # buffer (commands, modes, Tp, 2)
+
     def __init__(
         self,
         cfg: PlannerConfig,
@@ -390,13 +394,17 @@ class MotionPlanner(nn.Module):
         mode_q = self.motion_mode_embed(self._agent_anchors(tokens).flatten(-2) / 10.0)  # (B, N, A, C)
         plan_est = templates.detach()
         motion_est = self._initial_motion(tokens)
-        agent_q, layers, attn, risk = tokens.agent_feat, [], None, None
+        agent_q, layers = tokens.agent_feat, []
+        attn: torch.Tensor | None = None
+        risk: torch.Tensor | None = None
         for layer, refine in zip(self.layers, self.refines, strict=True):
             inputs.risk = risk = self._risk(plan_est, motion_est, tokens)
             agent_q, plan_q, attn = layer(dataclasses.replace(inputs, agent_q=agent_q, plan_q=plan_q))
             pred = refine(agent_q[:, :, None] + mode_q, plan_q, tokens.agent_pos, tokens.agent_yaw)
             layers.append(pred)
             plan_est, motion_est = pred.plan.detach(), pred.motion.detach()
+        if attn is None or risk is None:
+            raise ValueError("MotionPlanner: config.planner.num_layers must be >= 1, no planner layer ran")
         consistency = torch.zeros_like(layers[-1].plan_score)  # (B, P)
         if self.rces is not None:
             plan_q, layers[-1], consistency = self._stabilise(plan_q, layers[-1], batch, memory)
@@ -489,9 +497,12 @@ class MotionPlanner(nn.Module):
         matching uses the plans before fusion; the consistency term the re-read plans the mode is chosen among. It is
         added only when choosing a mode, not to the supervised scores.
         """
+        if self.rces is None:
+            raise RuntimeError("MotionPlanner._stabilise: RCES is off (config.modules.rces is None)")
         args = (batch.command, batch.ego_pose, batch.timestamp, memory.plan, batch.is_first)
         fused = self.rces(plan_q, last.plan, *args)
-        pred = self.refines[-1].plan(fused, last.motion, last.motion_score)
+        refine = cast(Refine, self.refines[-1])  # self.refines holds only Refine modules (__init__)
+        pred = refine.plan(fused, last.motion, last.motion_score)
         return fused, pred, self.rces.consistency(pred.plan, pred.plan_score, *args).detach()
 
     def _post_process(

@@ -98,9 +98,10 @@ class StrategicPayloadAdapter(nn.Module):
         self.scene_layers = nn.ModuleList(_Block(d, num_heads, ffn_dim, dropout) for _ in range(cfg.num_layers))
         self.query_proj = nn.Linear(steps * 2, d)
         self.cross_layers = nn.ModuleList(_Block(d, num_heads, ffn_dim, dropout) for _ in range(cfg.num_layers))
-        self.decoder = nn.Sequential(nn.Linear(d, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, steps * 2))
-        nn.init.zeros_(self.decoder[-1].weight)
-        nn.init.zeros_(self.decoder[-1].bias)
+        hidden, out = nn.Linear(d, ffn_dim), nn.Linear(ffn_dim, steps * 2)
+        self.decoder = nn.Sequential(hidden, nn.ReLU(), out)
+        nn.init.zeros_(out.weight)
+        nn.init.zeros_(out.bias)
 
     def forward(
         self,
