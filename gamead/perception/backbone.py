@@ -182,7 +182,8 @@ class FPN(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+                if m.bias is not None:  # every conv here has one
+                    nn.init.zeros_(m.bias)
 
     def forward(self, features: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         """features: finest first, (B, C_i, H_i, W_i) -> the same number of (B, out_channels, H_i, W_i) maps."""
@@ -204,6 +205,9 @@ class ImageEncoder(nn.Module):
         config: the ResNet's settings.
         embed_dim: output channels of every FPN level (C; 256 in the paper).
     """
+
+    mean: torch.Tensor  # buffer (1, 3, 1, 1), ImageNet's channel means (not saved)
+    std: torch.Tensor  # buffer (1, 3, 1, 1), ImageNet's channel standard deviations (not saved)
 
     def __init__(self, config: BackboneConfig, embed_dim: int) -> None:
         super().__init__()

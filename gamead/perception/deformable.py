@@ -94,6 +94,8 @@ class BoxKeyPointsConfig:
 class BoxKeyPoints(nn.Module):
     """Anchors (B, Q, 11) + features (B, Q, C) -> key points (B, Q, P, 3) in the ego frame, P = 7 + num_learned."""
 
+    fixed: torch.Tensor  # buffer (7, 3), the fixed points' box-frame offsets (not saved)
+
     def __init__(self, config: BoxKeyPointsConfig) -> None:
         super().__init__()
         self.config = config
@@ -143,6 +145,8 @@ class PolylineKeyPointsConfig:
 
 class PolylineKeyPoints(nn.Module):
     """Polylines (B, Q, L * 2) + features (B, Q, C) -> key points (B, Q, L * num_learned * len(heights), 3)."""
+
+    heights: torch.Tensor  # buffer (Z,), the sampling heights (not saved)
 
     def __init__(self, config: PolylineKeyPointsConfig) -> None:
         super().__init__()
@@ -225,8 +229,8 @@ class FeatureTable:
             raise ValueError("FeatureTable.from_levels: expected a non-empty list of (B, V, C, H, W) feature maps")
         b, v, c = levels[0].shape[:3]
         if any(tuple(lvl.shape[:3]) != (b, v, c) for lvl in levels):
-            shapes = [tuple(x.shape) for x in levels]
-            raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {shapes}")
+            got = [tuple(x.shape) for x in levels]
+            raise ValueError(f"FeatureTable.from_levels: levels differ in (B, V, C): {got}")
         if groups < 1 or c % groups:
             raise ValueError(f"FeatureTable.from_levels: groups {groups} must be >= 1 and divide the channels {c}")
         nhwc = [lvl.permute(0, 1, 3, 4, 2) for lvl in levels]  # (B, V, H, W, C) views
@@ -374,7 +378,7 @@ def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) 
     width = table.channels // g
     uv = uv.permute(0, 2, 1, 3, 4)  # (B, Q, V, P, 2)
     group_weights = weights.permute(0, 2, 5, 1, 3, 4)  # (B, Q, G, V, L, P), a view
-    out = None
+    out: torch.Tensor | None = None
     for segment, (first, end) in zip(table.segments, table.spans):
         gt = segment.shape[0]
         k = g // gt
@@ -411,6 +415,8 @@ def _sample_chunk(table: FeatureTable, uv: torch.Tensor, weights: torch.Tensor) 
                 parts.append(sampled.view(b, q, -1))  # (B, Q, C/G or k * C/G)
         segment_out = parts[0] if len(parts) == 1 else torch.cat(parts, -1)  # (B, Q, C)
         out = segment_out if out is None else out + segment_out
+    if out is None:
+        raise ValueError("_sample_chunk: the feature table has no segments")
     return out
 
 
@@ -437,13 +443,15 @@ def sample_grid(levels: Sequence[torch.Tensor], uv: torch.Tensor, weights: torch
     b, v, q, p = uv.shape[:4]
     c, g = levels[0].shape[2], weights.shape[-1]
     grid = (2.0 * uv - 1.0).flatten(0, 1)  # (B*V, Q, P, 2)
-    out = None
+    out: torch.Tensor | None = None
     for lvl, feat in enumerate(levels):
         sampled = F.grid_sample(feat.flatten(0, 1), grid, padding_mode="zeros", align_corners=False)  # (B*V, C, Q, P)
         sampled = sampled.view(b, v, g, c // g, q, p)  # (B, V, G, C/G, Q, P)
         w = weights[:, :, :, lvl].permute(0, 1, 4, 2, 3)[:, :, :, None]  # (B, V, G, 1, Q, P)
         part = (sampled * w).sum((1, 5))  # (B, G, C/G, Q)
         out = part if out is None else out + part
+    if out is None:
+        raise ValueError("sample_grid: expected at least one feature level")
     return out.permute(0, 3, 1, 2).flatten(2)  # (B, Q, C)
 
 
@@ -465,6 +473,7 @@ class DeformableAggregation(nn.Module):
         self.config = config
         c, g = config.embed_dim, config.num_groups
         per_camera = config.num_levels * config.num_points * g
+        self.camera_encoder: nn.Sequential | None
         if config.camera_embed:
             self.camera_encoder = nn.Sequential(
                 nn.Linear(12, c), nn.ReLU(inplace=True), nn.Linear(c, c), nn.ReLU(inplace=True), nn.LayerNorm(c)

@@ -44,9 +44,11 @@ class DenseDepthHead(nn.Module):
     def __init__(self, cfg: DepthConfig, embed_dim: int) -> None:
         super().__init__()
         self.cfg = cfg
-        self.layers = nn.ModuleList(nn.Conv2d(embed_dim, 1, 1) for _ in range(cfg.num_levels))
-        for conv in self.layers:  # start at a quarter of max_depth, not at exp(0) = 1 m: log depth moves ~lr a step
-            nn.init.constant_(conv.bias, math.log(cfg.max_depth / 4))
+        convs = [nn.Conv2d(embed_dim, 1, 1) for _ in range(cfg.num_levels)]
+        self.layers = nn.ModuleList(convs)
+        for conv in convs:  # start at a quarter of max_depth, not at exp(0) = 1 m: log depth moves ~lr a step
+            if conv.bias is not None:  # nn.Conv2d's default: it has one
+                nn.init.constant_(conv.bias, math.log(cfg.max_depth / 4))
 
     def forward(self, features: ImageFeatures, intrinsics: torch.Tensor) -> list[torch.Tensor]:
         scale = _focal_scale(intrinsics, self.cfg.equal_focal)
@@ -77,7 +79,7 @@ def depth_loss(
     (nearest_per_cell), per supervised cell, summed over the levels."""
     total = depth.new_zeros(())
     for level, stride in zip(pred, strides, strict=False):
-        gt = nearest_per_cell(depth, tuple(level.shape[-2:]), stride, cfg.max_depth)
+        gt = nearest_per_cell(depth, (level.shape[-2], level.shape[-1]), stride, cfg.max_depth)
         valid = gt > 0
         error = (level - gt).abs() * valid
         total = total + error.sum() / valid.sum().clamp_min(1)
@@ -98,8 +100,10 @@ class Aux2DHead(nn.Module):
         self.heatmap = nn.Conv2d(embed_dim, num_classes, 1)
         self.offset = nn.Conv2d(embed_dim, 2, 1)
         self.depth = nn.Conv2d(embed_dim, 1, 1)
-        nn.init.constant_(self.heatmap.bias, _HEATMAP_BIAS)
-        nn.init.constant_(self.depth.bias, math.log(_START_DEPTH))
+        if self.heatmap.bias is not None:  # nn.Conv2d's default: it has one
+            nn.init.constant_(self.heatmap.bias, _HEATMAP_BIAS)
+        if self.depth.bias is not None:
+            nn.init.constant_(self.depth.bias, math.log(_START_DEPTH))
 
     def forward(self, features: ImageFeatures, intrinsics: torch.Tensor) -> Aux2DOutput:
         level = features.levels[self.cfg.level]  # (B, V, C, h, w)

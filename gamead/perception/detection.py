@@ -13,6 +13,7 @@ import dataclasses
 import enum
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import nn
@@ -72,7 +73,8 @@ class BoxRefine(nn.Module):
         self.reg = nn.Sequential(mlp_block(c, c), mlp_block(c, c), nn.Linear(c, ANCHOR_DIM))
         self.cls = nn.Sequential(mlp_block(c, c, 1), mlp_block(c, c, 1), nn.Linear(c, num_classes))
         self.quality = nn.Sequential(mlp_block(c, c, 1), mlp_block(c, c, 1), nn.Linear(c, 2))
-        nn.init.constant_(self.cls[-1].bias, _PRIOR_BIAS)
+        cls_out = cast(nn.Linear, self.cls[-1])  # the Linear built just above
+        nn.init.constant_(cls_out.bias, _PRIOR_BIAS)
 
     def forward(
         self, feature: torch.Tensor, anchor: torch.Tensor, anchor_embed: torch.Tensor, dt: torch.Tensor

@@ -138,6 +138,8 @@ def _layer_losses(
     matching: list[tuple[torch.Tensor, torch.Tensor]],
     cfg: DetectionLossConfig,
 ) -> dict[str, torch.Tensor]:
+    if pred.quality is None:
+        raise ValueError("detection_loss: the predictions have no quality logits (a detection head's layers have)")
     cls_target = torch.zeros_like(pred.cls_logits)
     batch_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(matching)])
     q_idx = torch.cat([q for q, _ in matching])

@@ -178,6 +178,8 @@ def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 class InstanceBank(nn.Module):
     """Learned anchors + the temporal instance memory; state goes in and comes out, nothing is cached here."""
 
+    feature: torch.Tensor  # buffer (Q, C) of zeros, the initial query features (not saved)
+
     def __init__(self, config: InstanceBankConfig, anchors: torch.Tensor, embed_dim: int, warp: WarpFn) -> None:
         super().__init__()
         if anchors.ndim != 2 or anchors.shape[0] != config.num_queries:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import cast
 
 import numpy as np
 import torch
@@ -79,7 +80,8 @@ class PolylineRefine(nn.Module):
         c = embed_dim
         self.reg = nn.Sequential(mlp_block(c, c), mlp_block(c, c), nn.Linear(c, 2 * num_points))
         self.cls = nn.Sequential(mlp_block(c, c, 1), mlp_block(c, c, 1), nn.Linear(c, num_classes))
-        nn.init.constant_(self.cls[-1].bias, _PRIOR_BIAS)
+        cls_out = cast(nn.Linear, self.cls[-1])  # the Linear built just above
+        nn.init.constant_(cls_out.bias, _PRIOR_BIAS)
 
     def forward(
         self, feature: torch.Tensor, anchor: torch.Tensor, anchor_embed: torch.Tensor, dt: torch.Tensor

@@ -178,6 +178,8 @@ class SparsePerception(nn.Module):
         out = self.aux2d(features, batch.intrinsics)
         seeds = None
         if num > 0:
+            if batch.lidar2img is None:
+                raise ValueError("SparsePerception: the 2D head's seeds need batch.lidar2img")
             seeds = lift_peaks(out, batch.lidar2img.float(), num, DEFAULT_BOX_SIZE)
             if cfg.seed_radius > 0:  # a dropped seed's slot keeps the learned anchor it would have replaced
                 keep = distinct_seeds(seeds, cfg.seed_radius)
@@ -244,7 +246,7 @@ class SparsePerception(nn.Module):
         return tokens, query
 
 
-def build_rta(cfg: RTAConfig, embed_dim: int, num_heads: int) -> nn.Module:
+def build_rta(cfg: RTAConfig, embed_dim: int, num_heads: int) -> TopologyAnchoring | BidirectionalTopologyAnchoring:
     """RTA map -> detection, or the paper's bidirectional ablation when `cfg.bidirectional`."""
     if cfg.bidirectional:
         return BidirectionalTopologyAnchoring(cfg, embed_dim, num_heads)

@@ -74,7 +74,8 @@ class Modulation(nn.Module):
         if config.zero_init_delta:
             last = [m for m in self.net if isinstance(m, nn.Conv1d)][-1]
             nn.init.zeros_(last.weight)
-            nn.init.zeros_(last.bias)
+            if last.bias is not None:  # nn.Conv1d's default: it has one
+                nn.init.zeros_(last.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x.transpose(1, 2)).transpose(1, 2)  # (B, C, N) for Conv1d, back to (B, N, C)
