@@ -586,7 +586,7 @@ def rasterize_map(map_json: dict, resolution: float) -> np.ndarray:
         for tok in area["polygon_tokens"]:
             pts = np.array([nodes[n] for n in polys[tok]["exterior_node_tokens"]])
             px = np.stack([pts[:, 0] / resolution, h - pts[:, 1] / resolution], -1)
-            cv2.fillPoly(mask, [np.round(px).astype(np.int32)], 255)
+            cv2.fillPoly(mask, [np.round(px).astype(np.int32)], (255,))  # the Scalar cv2 makes of 255, as typed
     return mask
 
 

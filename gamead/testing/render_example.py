@@ -29,7 +29,10 @@ def example_scene(seed: int = 0, num_vehicles: int = 30, arm_length: float = 80.
     rng = np.random.default_rng(seed)
     centre = np.array([25.0, LANE_WIDTH / 2])  # the ego's lane is the inner inbound lane of the -x arm
     half = 2 * LANE_WIDTH
-    polygons, markings, dashed, offsets = [], [], [], []
+    polygons: list[np.ndarray] = []
+    markings: list[np.ndarray] = []
+    dashed: list[bool] = []
+    offsets: list[float] = []
     for k in range(4):
         _add_arm(centre, k * math.pi / 2, half, arm_length, polygons, markings, dashed, offsets)
     polygons.append(centre + np.array([[half, half], [-half, half], [-half, -half], [half, -half]]))
