@@ -237,44 +237,34 @@ def test_rescoring_off_is_another_run_with_its_own_files(tmp_path):
     assert dataclasses.replace(_cfg(tmp_path, planner="cv"), rescore=False).stem == f"cv_{FAMILY}"
 
 
-def test_risk_select_is_another_run_with_its_own_files(tmp_path):
-    """`risk_select` (issue 12: the risk-aware mode choice) names its own files and run key and reaches the model;
-    unset, the identity is the old one."""
+@pytest.mark.parametrize(
+    ("field", "value", "suffix", "default", "bad", "flag"),
+    [
+        ("risk_select", 3.0, "rs3", 0.0, -1.0, "--risk-select"),  # issue 12: the risk-aware mode choice
+        ("rescore_confidence", 0.125, "conf0.125", 0.5, 1.5, "--rescore-confidence"),  # a threshold chosen on val
+    ],
+)
+def test_a_postprocessing_override_is_another_run_with_its_own_files(tmp_path, field, value, suffix, default, bad,
+                                                                     flag):  # fmt: skip
+    """`risk_select` and `rescore_confidence` each name their own files and run key and reach the model; unset, the
+    identity is the old one, and a builtin planner's file name ignores them."""
     from gamead.sim.planners import planner_factory
 
     _tiny_checkpoint(tmp_path)
     plain = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
-    risky = dataclasses.replace(plain, risk_select=3.0)
-    assert risky.episode_file.name == f"episodes_tiny_rs3_{FAMILY}.jsonl" != plain.episode_file.name
-    assert "risk_select" not in cl.run_identity(plain)["planner"]
-    assert cl.run_identity(risky)["planner"]["risk_select"] == 3.0
-    assert cl.run_key(cl.run_identity(plain)) != cl.run_key(cl.run_identity(risky))
+    changed = dataclasses.replace(plain, **{field: value})
+    assert changed.episode_file.name == f"episodes_tiny_{suffix}_{FAMILY}.jsonl" != plain.episode_file.name
+    assert field not in cl.run_identity(plain)["planner"]
+    assert cl.run_identity(changed)["planner"][field] == value
+    assert cl.run_key(cl.run_identity(plain)) != cl.run_key(cl.run_identity(changed))
     world = World(family_config(FAMILY, **SHORT))
-    assert planner_factory(str(tmp_path / "tiny.pt"), risk_select=3.0)(world).model.planner.cfg.risk_select == 3.0
-    assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.risk_select == 0.0
-    assert dataclasses.replace(_cfg(tmp_path, planner="cv"), risk_select=3.0).stem == f"cv_{FAMILY}"
-    with pytest.raises(ValueError, match="--risk-select"):
-        dataclasses.replace(plain, risk_select=-1.0)
-
-
-def test_rescore_confidence_is_another_run_with_its_own_files(tmp_path):
-    """`rescore_confidence` (a threshold chosen on validation, gamead.metrics.operating_point) names its own files
-    and run key and reaches the model; unset, the identity is the old one."""
-    from gamead.sim.planners import planner_factory
-
-    _tiny_checkpoint(tmp_path)
-    plain = _cfg(tmp_path, planner=str(tmp_path / "tiny.pt"), episodes=1)
-    low = dataclasses.replace(plain, rescore_confidence=0.125)
-    assert low.episode_file.name == f"episodes_tiny_conf0.125_{FAMILY}.jsonl" != plain.episode_file.name
-    assert "rescore_confidence" not in cl.run_identity(plain)["planner"]
-    assert cl.run_identity(low)["planner"]["rescore_confidence"] == 0.125
-    assert cl.run_key(cl.run_identity(plain)) != cl.run_key(cl.run_identity(low))
-    world = World(family_config(FAMILY, **SHORT))
-    model = planner_factory(str(tmp_path / "tiny.pt"), rescore_confidence=0.125)(world).model
-    assert model.planner.cfg.rescore_confidence == 0.125
-    assert planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg.rescore_confidence == 0.5
-    with pytest.raises(ValueError, match="--rescore-confidence"):
-        dataclasses.replace(plain, rescore_confidence=1.5)
+    assert (
+        getattr(planner_factory(str(tmp_path / "tiny.pt"), **{field: value})(world).model.planner.cfg, field) == value
+    )
+    assert getattr(planner_factory(str(tmp_path / "tiny.pt"))(world).model.planner.cfg, field) == default
+    assert dataclasses.replace(_cfg(tmp_path, planner="cv"), **{field: value}).stem == f"cv_{FAMILY}"
+    with pytest.raises(ValueError, match=flag):
+        dataclasses.replace(plain, **{field: bad})
 
 
 def test_the_run_key_follows_the_driving_code(tmp_path):
