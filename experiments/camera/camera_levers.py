@@ -7,7 +7,8 @@ thresholds), the share of vehicles found within 4 m per 10 m band, and the found
 preset as it was (targets within 50 m), `all` every lever together. `recipe` is the preset as it is, and
 `recipe-denoise` the preset plus Sparse4D v3's denoising groups (DenoiseConfig's defaults), `recipe-distinct` the
 preset with seeds at least 2 m apart (Aux2DConfig.seed_radius), `recipe-layers4` the preset with 4 decoder layers
-instead of 2 (more layers in which self-attention can tell duplicates apart); their Δ is to `recipe`.
+instead of 2 (more layers in which self-attention can tell duplicates apart), `recipe-prenorm` the preset with the
+reference's layer norm on the FFN's input (DecoderConfig.ffn_pre_norm); their Δ is to `recipe`.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.camera_levers --data runs/levers/world \
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
@@ -62,6 +63,7 @@ RECIPE_CHANGES: dict[str, dict[str, Any]] = {
     "recipe-denoise": {"camera__detection__denoise": DenoiseConfig()},
     "recipe-distinct": {"camera__aux2d__seed_radius": 2.0},
     "recipe-layers4": {"camera__decoder__num_layers": 4},
+    "recipe-prenorm": {"camera__decoder__ffn_pre_norm": True},
 }
 """Levers tried on top of the preset as it is (`recipe`), after the recipe was set."""
 VARIANTS = ["old", "range30", *LEVER_CHANGES, "all", *TUNING, "recipe", *RECIPE_CHANGES]

@@ -81,6 +81,8 @@ class DecoderConfig:
         first_layer_attention: layer 0 runs temporal and self-attention (on the bank's all-zero features). False
             starts layer 0 at the deformable aggregation, as Sparse4D's operation order does (no attention modules
             are built for it).
+        ffn_pre_norm: layer-normalise the FFN's 2C input (concat of the aggregated and the input features) before
+            its layers and its identity path, as Sparse4D's FFN does (`pre_norm=LN`). False feeds it unnormalised.
     """
 
     num_heads: int = 4
@@ -95,6 +97,7 @@ class DecoderConfig:
     recompute: bool = False
     detach_anchors: bool = True
     first_layer_attention: bool = True
+    ffn_pre_norm: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

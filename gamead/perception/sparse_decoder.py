@@ -88,10 +88,16 @@ class DecoupledAttention(nn.Module):
 
 
 class AsymmetricFFN(nn.Module):
-    """FFN from concat(aggregated, input) (2C) to C, with a linear identity path (Sparse4D's residual mode "cat")."""
+    """FFN from concat(aggregated, input) (2C) to C, with a linear identity path (Sparse4D's residual mode "cat").
 
-    def __init__(self, in_dim: int, hidden: int, out_dim: int, dropout: float) -> None:
+    With `pre_norm` the 2C input is layer-normalised first and both paths read the normalised input, as in the
+    reference's FFN (`pre_norm=LN`); without it (the default, and every checkpoint written before) the input goes in
+    as it is.
+    """
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int, dropout: float, pre_norm: bool = False) -> None:
         super().__init__()
+        self.pre_norm = nn.LayerNorm(in_dim) if pre_norm else None
         self.net = nn.Sequential(
             nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(hidden, out_dim)
         )
@@ -99,6 +105,8 @@ class AsymmetricFFN(nn.Module):
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.pre_norm is not None:
+            x = self.pre_norm(x)
         return self.identity(x) + self.dropout(self.net(x))
 
 
@@ -259,7 +267,9 @@ class SparseDecoder(nn.Module):
         self.keypoints = nn.ModuleList(keypoints() for _ in range(n))
         deformable = deformable_config(config, c, num_levels, num_points)
         self.aggregate = nn.ModuleList(DeformableAggregation(deformable) for _ in range(n))
-        self.ffn = nn.ModuleList(AsymmetricFFN(2 * c, config.ffn_dim, c, config.dropout) for _ in range(n))
+        self.ffn = nn.ModuleList(
+            AsymmetricFFN(2 * c, config.ffn_dim, c, config.dropout, config.ffn_pre_norm) for _ in range(n)
+        )
         self.norm_ffn = nn.ModuleList(nn.LayerNorm(c) for _ in range(n))
         self.refine = nn.ModuleList(refine() for _ in range(n))
 

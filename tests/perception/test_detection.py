@@ -26,7 +26,7 @@ from gamead.perception.instance_bank import (
     warp_box_anchors,
     warp_polyline_anchors,
 )
-from gamead.perception.sparse_decoder import DecoupledAttention, FrameContext
+from gamead.perception.sparse_decoder import AsymmetricFFN, DecoupledAttention, FrameContext
 
 H, W = 64, 176
 
@@ -303,6 +303,28 @@ def test_without_temporal() -> None:
     out, memory = head(make_ctx())
     out2, _ = head(make_ctx(t=0.5, first=False), memory)  # memory is ignored
     assert out2.last.anchor.shape == out.last.anchor.shape
+
+
+@given(st.floats(0.5, 10.0), st.floats(-5.0, 5.0), st.integers(0, 2**16))
+@settings(max_examples=25, deadline=None)
+def test_ffn_pre_norm_ignores_the_input_scale_and_offset(scale: float, offset: float, seed: int) -> None:
+    """With the reference's pre-norm, the FFN (both paths) sees the layer-normalised input: a per-instance affine change
+    of its 2C input does not change the output; without it, it does."""
+    torch.manual_seed(seed)
+    x = torch.randn(2, 5, 16)
+    with_norm, without = AsymmetricFFN(16, 32, 8, 0.0, pre_norm=True), AsymmetricFFN(16, 32, 8, 0.0)
+    torch.testing.assert_close(with_norm(scale * x + offset), with_norm(x), atol=2e-4, rtol=1e-4)
+    assert not torch.allclose(without(3.0 * x + 1.0), without(x), atol=1e-2)
+
+
+def test_ffn_pre_norm_is_one_layer_norm_per_layer_and_off_by_default() -> None:
+    assert DecoderConfig().ffn_pre_norm is False
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in _head().decoder.ffn.modules())
+    head = _head(decoder=dataclasses.replace(TINY_DECODER, ffn_pre_norm=True))
+    norms = [m for m in head.decoder.ffn.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == TINY_DECODER.num_layers and all(n.normalized_shape == (64,) for n in norms)
+    out, _ = head(make_ctx())
+    assert torch.isfinite(out.last.cls_logits).all()
 
 
 def test_targets_from_batch() -> None:
