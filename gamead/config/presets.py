@@ -110,7 +110,10 @@ def small_camera() -> ExperimentConfig:
 
 
 def paper_camera() -> ExperimentConfig:
-    """SparseDrive-S sizes: ResNet-50, 256x704, FPN 256, 900 / 100 queries, 6 layers; 3-layer C = 256 planner."""
+    """SparseDrive-S sizes: ResNet-50, 256x704, FPN 256, 900 / 100 queries, 6 layers; 3-layer C = 256 planner; and
+    the reference's details: layer 0 without attention, anchors kept in the graph, the FFN's pre-norm, Sparse4D's
+    matching weights, the dense depth branch (weight 0.2) and the cosine floor at 1e-3 of the peak. Its targets stay
+    SparseDrive's (within 50 m, no 2D head, no memory gate)."""
     width = 256
     paper = paper_object()
     return dataclasses.replace(
@@ -121,12 +124,16 @@ def paper_camera() -> ExperimentConfig:
         camera=CameraConfig(
             embed_dim=width, image_height=256, image_width=704,
             backbone=BackboneConfig(depth=50, grad_checkpoint=True),
-            decoder=DecoderConfig(num_heads=8, num_layers=6, ffn_dim=1024, dropout=0.1, num_groups=8),
-            detection=DetectionConfig(bank=InstanceBankConfig(num_queries=900, num_temporal=600), num_learned_points=6),
+            decoder=DecoderConfig(num_heads=8, num_layers=6, ffn_dim=1024, dropout=0.1, num_groups=8,
+                                  first_layer_attention=False, detach_anchors=False, ffn_pre_norm=True),
+            detection=DetectionConfig(bank=InstanceBankConfig(num_queries=900, num_temporal=600), num_learned_points=6,
+                                      loss=DetectionLossConfig(match_code_weights=REFERENCE_MATCH_WEIGHTS)),
             map=MapConfig(bank=InstanceBankConfig(num_queries=100, num_temporal=33), num_learned_points=3,
                           num_heights=5),
+            dense_depth=DepthConfig(),
         ),
-        train=TrainConfig(steps=20000, batch_size=8, lr=3e-4, warmup_steps=500, checkpoint_every=1000, log_every=50),
+        train=TrainConfig(steps=20000, batch_size=8, lr=3e-4, warmup_steps=500, min_lr_ratio=1e-3,
+                          checkpoint_every=1000, log_every=50),
     )  # fmt: skip
 
 
