@@ -8,7 +8,8 @@ preset as it was (targets within 50 m), `all` every lever together. `recipe` is 
 `recipe-denoise` the preset plus Sparse4D v3's denoising groups (DenoiseConfig's defaults), `recipe-distinct` the
 preset with seeds at least 2 m apart (Aux2DConfig.seed_radius), `recipe-layers4` the preset with 4 decoder layers
 instead of 2 (more layers in which self-attention can tell duplicates apart), `recipe-prenorm` the preset with the
-reference's layer norm on the FFN's input (DecoderConfig.ffn_pre_norm); their Δ is to `recipe`.
+reference's layer norm on the FFN's input (DecoderConfig.ffn_pre_norm; the presets have it since it was measured,
+so from then on it equals `recipe`); their Δ is to `recipe`.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m experiments.camera.camera_levers --data runs/levers/world \
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
