@@ -112,7 +112,9 @@ def test_array_anchors_read_the_planner_buffers() -> None:
 # sha256 of "name shape dtype" per state-dict entry, in order, measured at the commit before the two model classes
 # were merged: a checkpoint written since then loads only while these stay (or gamead/checkpoint.py maps the names).
 # The tiny-camera rows are the preset before issue 30's recipe (tests/flat_configs.BEFORE_SEEING: what such a
-# checkpoint's saved config builds); "-seeing" rows are today's preset, measured when the recipe landed.
+# checkpoint's saved config builds); "-seeing" rows are the recipe as it landed (before the FFN's pre-norm, what those
+# checkpoints' saved configs build), measured then; "-prenorm" rows are today's preset, measured when it took the
+# pre-norm.
 LAYOUTS = {
     "tiny-object": (193, "7a0ee817d1d25fc194bf4be1b21366d65da9481dd79d7c5e15b2dfca4ea8e218"),
     "paper-object": (387, "60e9f12fc212e1d74ba0fefc1a2aacb1605ced2f3faea03bf7cc3877fa18e5ed"),
@@ -120,14 +122,19 @@ LAYOUTS = {
     "tiny-camera-stage1": (462, "71523d9799b0194d996e240e6c5c5354c6533afcb8ee582ccaabc8084eedae0e"),
     "tiny-camera-seeing": (611, "843efd1c44a8e51557daa634e0b67ffe0f1f5baef44318e3fcc8a3315c5ab4d8"),
     "tiny-camera-seeing-stage1": (440, "d461e2a494a8dc1d443fc8c4e017c12a24daa72aecca7864778394dd55003f2b"),
+    "tiny-camera-prenorm": (619, "8fbf17bdcd1e9e9489ce0d2c451816a13545a7ab7a3f59637a46d4dafcb44202"),
+    "tiny-camera-prenorm-stage1": (448, "c22a479c75178092b9920d02c33fe8e5e1566cff6ebaddcf86b4d28d222eb59c"),
 }
 
 
 @pytest.mark.parametrize("name", sorted(LAYOUTS))
 def test_state_dict_layout_is_the_one_older_checkpoints_have(name: str) -> None:
-    cfg = get_config(name.removesuffix("-stage1").removesuffix("-seeing"))
-    if name.startswith("tiny-camera") and "-seeing" not in name:
+    preset = name.removesuffix("-stage1")
+    cfg = get_config(preset.removesuffix("-seeing").removesuffix("-prenorm"))
+    if preset == "tiny-camera":
         cfg = cfg.replace(**BEFORE_SEEING)
+    elif preset == "tiny-camera-seeing":
+        cfg = cfg.replace(camera__decoder__ffn_pre_norm=False)
     if name.endswith("-stage1"):
         cfg = cfg.replace(camera__stage=1)
     state = build_model(cfg).state_dict()

@@ -71,10 +71,11 @@ def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -
     30 m, the 2D centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit:
     car AP +0.13 to +0.15 at each of 3 seeds), and the details aligned with Sparse4D / SparseDrive, which the fit
     found neutral or slightly negative (depth and the memory gate -0.004 to -0.033): the dense depth branch, a
-    temporal memory carrying only instances scoring >= 0.2, the matching weights, layer 0 without attention and
-    anchors kept in the graph."""
+    temporal memory carrying only instances scoring >= 0.2, the matching weights, layer 0 without attention,
+    anchors kept in the graph, and the FFN's pre-norm (car AP +0.015, +0.004, +0.023 at 3 seeds of the fit,
+    results/camera_levers/recipe_levers_300.md)."""
     return CameraConfig(
-        decoder=DecoderConfig(num_layers=layers, first_layer_attention=False, detach_anchors=False),
+        decoder=DecoderConfig(num_layers=layers, first_layer_attention=False, detach_anchors=False, ffn_pre_norm=True),
         detection=DetectionConfig(
             bank=InstanceBankConfig(num_queries=queries, num_temporal=temporal, memory_threshold=0.2),
             loss=DetectionLossConfig(target_range=WORLD_TARGET_RANGE, match_code_weights=REFERENCE_MATCH_WEIGHTS),
