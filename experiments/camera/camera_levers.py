@@ -15,7 +15,9 @@ so from then on it equals `recipe`); their Δ is to `recipe`.
         --scenes highway-000000 city-000000 --steps 300 --jobs range30/0 depth/0 ... --runs runs/levers
     .venv/bin/python -m experiments.camera.camera_levers --runs runs/levers --report results/camera_levers/levers_300
 
-A job whose run directory already holds a `levers.json` of the same config, store, scenes and steps is not redone,
+A job whose run directory already holds a `levers.json` of the same config, store (its path and the fingerprint
+`gamead.train.data_record` gives, so a store recorded again at the same path is trained on again), scenes and steps
+is not redone,
 so the jobs of one call can be split over two processes and the report gathered at the end; any other file there is
 trained again over.
 """
@@ -41,7 +43,7 @@ from gamead.config import (
     get_config,
 )
 from gamead.evaluate import detection_by_range
-from gamead.io import checkout_commit, write_results
+from gamead.io import checkout_commit, write_json, write_results
 
 RANGE30 = {"camera__detection__loss__target_range": 30.0}
 LEVER_CHANGES: dict[str, dict[str, Any]] = {
@@ -96,15 +98,17 @@ def variant_config(name: str, preset: str = "tiny-camera") -> ExperimentConfig:
 
 def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
     """Train and score one `variant/seed` job (or read its finished result)."""
-    from gamead.train import train
+    from gamead.data.loader import FrameDataset
+    from gamead.train import data_record, train
 
     name, seed = job.split("/")
     out = Path(args.runs) / f"{name}-seed{seed}"
     done = out / "levers.json"
     cfg = variant_config(name, args.preset)
-    if done.is_file():  # reused only when it computed the same thing: config, steps and scenes
+    store = data_record(FrameDataset(args.data, scenes=args.scenes, cameras=False))
+    if done.is_file():  # reused only when it computed the same thing: config, store, steps and scenes
         result = json.loads(done.read_text())
-        same = result.get("config") == cfg.to_dict() and result.get("data") == str(args.data)
+        same = result.get("config") == cfg.to_dict() and result.get("store") == store
         if same and result["steps"] == args.steps and result["scenes"] == args.scenes:
             return result
     start = time.perf_counter()
@@ -116,13 +120,13 @@ def run_job(job: str, args: argparse.Namespace) -> dict[str, Any]:
     result = {
         "variant": name, "preset": args.preset if name == "recipe" or name in RECIPE_CHANGES else "tiny-camera",
         "seed": int(seed),
-        "steps": args.steps, "scenes": args.scenes, "data": str(args.data), "config": cfg.to_dict(),
+        "steps": args.steps, "scenes": args.scenes, "data": str(args.data), "store": store, "config": cfg.to_dict(),
         "commit": checkout_commit(__file__),
         "command": shlex.join(["python", "-m", "experiments.camera.camera_levers", *sys.argv[1:]]),
         "train_seconds": trained,
         "probe": scored, "first_loss": _mean_total(losses[:25]), "last_loss": _mean_total(losses[-25:]),
     }  # fmt: skip
-    done.write_text(json.dumps(result, indent=2))
+    write_json(result, done)
     return result
 
 
