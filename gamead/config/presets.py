@@ -66,6 +66,12 @@ WORLD_TARGET_RANGE = 30.0
 evaluation counts boxes within 30 m). paper-camera keeps SparseDrive's 50 m for nuScenes."""
 
 
+def reference_decoder(**sizes: Any) -> DecoderConfig:
+    """A decoder with Sparse4D's details: layer 0 without attention, anchors kept in the graph between layers and the
+    FFN's pre-norm; `sizes` are the other DecoderConfig fields."""
+    return DecoderConfig(first_layer_attention=False, detach_anchors=False, ffn_pre_norm=True, **sizes)
+
+
 def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -> CameraConfig:
     """The recipe for a from-scratch camera detector (results/camera_levers/levers_300.md): targets within
     30 m, the 2D centre head seeding half the detection queries from its peaks (the lever that moved the two-scene fit:
@@ -75,7 +81,7 @@ def seeing_camera(queries: int, temporal: int, layers: int = 2, **camera: Any) -
     anchors kept in the graph, and the FFN's pre-norm (car AP +0.015, +0.004, +0.023 at 3 seeds of the fit,
     results/camera_levers/recipe_levers_300.md)."""
     return CameraConfig(
-        decoder=DecoderConfig(num_layers=layers, first_layer_attention=False, detach_anchors=False, ffn_pre_norm=True),
+        decoder=reference_decoder(num_layers=layers),
         detection=DetectionConfig(
             bank=InstanceBankConfig(num_queries=queries, num_temporal=temporal, memory_threshold=0.2),
             loss=DetectionLossConfig(target_range=WORLD_TARGET_RANGE, match_code_weights=REFERENCE_MATCH_WEIGHTS),
@@ -125,8 +131,7 @@ def paper_camera() -> ExperimentConfig:
         camera=CameraConfig(
             embed_dim=width, image_height=256, image_width=704,
             backbone=BackboneConfig(depth=50, grad_checkpoint=True),
-            decoder=DecoderConfig(num_heads=8, num_layers=6, ffn_dim=1024, dropout=0.1, num_groups=8,
-                                  first_layer_attention=False, detach_anchors=False, ffn_pre_norm=True),
+            decoder=reference_decoder(num_heads=8, num_layers=6, ffn_dim=1024, dropout=0.1, num_groups=8),
             detection=DetectionConfig(bank=InstanceBankConfig(num_queries=900, num_temporal=600), num_learned_points=6,
                                       loss=DetectionLossConfig(match_code_weights=REFERENCE_MATCH_WEIGHTS)),
             map=MapConfig(bank=InstanceBankConfig(num_queries=100, num_temporal=33), num_learned_points=3,
